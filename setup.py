@@ -1,0 +1,31 @@
+from glob import glob
+
+from setuptools import find_packages, setup
+
+PACKAGE = "skipvla_ros"
+
+# One entry per node: `ros2 run skipvla_ros <name>` on a ROS install, `<name>` on a pip install.
+NODES = {
+    "sim_arm": "skipvla_ros.nodes.sim_arm:main",
+}
+
+setup(
+    name=PACKAGE,
+    version="0.1.0",
+    packages=find_packages(exclude=["test", "test.*"]),
+    data_files=[
+        ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
+        (f"share/{PACKAGE}", ["package.xml"]),
+        (f"share/{PACKAGE}/config", glob("config/*.yaml") + glob("config/*.xml")),
+        (f"share/{PACKAGE}/launch", glob("launch/*.py")),
+    ],
+    install_requires=["setuptools"],
+    zip_safe=False,
+    maintainer="skipvla_ros developers",
+    description="SkipVLA for ROS 2: classical planning for free-space transit, a VLA for contact-rich skills.",
+    license="MIT",
+    entry_points={
+        "console_scripts": [f"{name} = {target}" for name, target in NODES.items()]
+        + ["skipvla = skipvla_ros.cli:main"],
+    },
+)

@@ -1,0 +1,137 @@
+"""ROS message <-> numpy, in one place. Every node converts through here.
+
+Images: ``Image.data`` is filled from ``bytes`` (59 ms for a numpy array against 1 ms for bytes at
+640x480 rgb8, measured here). Durations and stamps in seconds as floats.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from builtin_interfaces.msg import Duration, Time
+from sensor_msgs.msg import CameraInfo, Image, JointState
+from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
+
+ENCODINGS = {  # encoding -> (dtype, channels)
+    "rgb8": (np.uint8, 3),
+    "bgr8": (np.uint8, 3),
+    "mono8": (np.uint8, 1),
+    "16UC1": (np.uint16, 1),
+    "mono16": (np.uint16, 1),
+    "32FC1": (np.float32, 1),
+}
+
+
+class ConversionError(ValueError):
+    """A message that cannot be converted; ``str()`` is the reason."""
+
+
+def to_time(seconds: float) -> Time:
+    sec = math.floor(seconds)
+    return Time(sec=int(sec), nanosec=int(round((seconds - sec) * 1e9)) % 1_000_000_000)
+
+
+def from_time(stamp) -> float:
+    return stamp.sec + stamp.nanosec * 1e-9
+
+
+def to_duration(seconds: float) -> Duration:
+    sec = math.floor(seconds)
+    return Duration(sec=int(sec), nanosec=int(round((seconds - sec) * 1e9)) % 1_000_000_000)
+
+
+from_duration = from_time
+
+
+def image_to_msg(array: np.ndarray, encoding: str, stamp: Time, frame_id: str) -> Image:
+    dtype, channels = ENCODINGS[encoding]
+    array = np.ascontiguousarray(array, dtype=dtype)
+    height, width = array.shape[:2]
+    msg = Image(height=height, width=width, encoding=encoding, is_bigendian=0,
+                step=width * channels * np.dtype(dtype).itemsize)
+    msg.header.stamp = stamp
+    msg.header.frame_id = frame_id
+    msg.data = array.tobytes()
+    return msg
+
+
+def msg_to_image(msg: Image, expect_encoding: str | tuple[str, ...] | None = None) -> np.ndarray:
+    """Image -> array [H, W] or [H, W, C]; ConversionError on an unknown encoding or a size mismatch."""
+    if expect_encoding is not None:
+        allowed = (expect_encoding,) if isinstance(expect_encoding, str) else expect_encoding
+        if msg.encoding not in allowed:
+            raise ConversionError(f"encoding {msg.encoding!r}, expected one of {list(allowed)}")
+    if msg.encoding not in ENCODINGS:
+        raise ConversionError(f"unsupported encoding {msg.encoding!r}")
+    dtype, channels = ENCODINGS[msg.encoding]
+    row = msg.width * channels * np.dtype(dtype).itemsize
+    if msg.height == 0 or msg.width == 0:
+        raise ConversionError("empty image (0 x 0)")
+    if msg.step < row or len(msg.data) != msg.step * msg.height:
+        raise ConversionError(
+            f"{msg.width}x{msg.height} {msg.encoding}: data has {len(msg.data)} bytes, step {msg.step},"
+            f" expected {msg.height} rows of at least {row} bytes")
+    buf = np.frombuffer(bytes(msg.data), dtype=np.uint8).reshape(msg.height, msg.step)[:, :row]
+    array = buf.copy().view(dtype)
+    if msg.is_bigendian != (np.dtype(dtype).byteorder == ">") and np.dtype(dtype).itemsize > 1:
+        array = array.byteswap()
+    shape = (msg.height, msg.width) if channels == 1 else (msg.height, msg.width, channels)
+    return array.reshape(shape)
+
+
+def camera_info_msg(width: int, height: int, fx: float, fy: float, cx: float, cy: float, stamp: Time,
+                    frame_id: str) -> CameraInfo:
+    msg = CameraInfo(width=width, height=height, distortion_model="plumb_bob")
+    msg.header.stamp = stamp
+    msg.header.frame_id = frame_id
+    msg.d = [0.0] * 5
+    msg.k = [fx, 0.0, cx, 0.0, fy, cy, 0.0, 0.0, 1.0]
+    msg.r = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+    msg.p = [fx, 0.0, cx, 0.0, 0.0, fy, cy, 0.0, 0.0, 0.0, 1.0, 0.0]
+    return msg
+
+
+def joint_state_msg(names, positions, velocities, stamp: Time) -> JointState:
+    msg = JointState()
+    msg.header.stamp = stamp
+    msg.name = list(names)
+    msg.position = [float(x) for x in positions]
+    msg.velocity = [float(x) for x in velocities]
+    return msg
+
+
+def joint_state_dict(msg: JointState) -> dict[str, float]:
+    if len(msg.position) != len(msg.name):
+        raise ConversionError(f"joint state: {len(msg.name)} names but {len(msg.position)} positions")
+    return dict(zip(msg.name, msg.position))
+
+
+def trajectory_msg(names, times, positions, velocities=None, stamp: Time | None = None,
+                   frame_id: str = "") -> JointTrajectory:
+    msg = JointTrajectory()
+    if stamp is not None:
+        msg.header.stamp = stamp
+    msg.header.frame_id = frame_id
+    msg.joint_names = list(names)
+    for k, t in enumerate(times):
+        point = JointTrajectoryPoint(positions=[float(x) for x in positions[k]],
+                                     time_from_start=to_duration(float(t)))
+        if velocities is not None:
+            point.velocities = [float(x) for x in velocities[k]]
+        msg.points.append(point)
+    return msg
+
+
+def trajectory_arrays(msg: JointTrajectory) -> tuple[np.ndarray, list[list[float]], list[list[float]] | None]:
+    """(times [P], positions per point, velocities per point or None). Sizes are checked by the core."""
+    times = np.array([from_duration(p.time_from_start) for p in msg.points], dtype=float)
+    positions = [list(p.positions) for p in msg.points]
+    if positions and any(len(p) != len(msg.joint_names) for p in positions):
+        raise ConversionError(f"a point's positions do not match the {len(msg.joint_names)} joint names")
+    velocities = None
+    if msg.points and all(len(p.velocities) for p in msg.points):
+        velocities = [list(p.velocities) for p in msg.points]
+        if any(len(v) != len(msg.joint_names) for v in velocities):
+            raise ConversionError("a point's velocities do not match the joint names")
+    return times, positions, velocities

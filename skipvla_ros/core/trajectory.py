@@ -1,0 +1,155 @@
+"""Joint trajectory commands with ros2_control JointTrajectoryController semantics, without ROS.
+
+Shared by every arm driver of the package (``sim_arm``, ``yam_driver``) so that they take commands the
+same way: a new trajectory replaces the current one, starting from where the joints are; positions are
+interpolated in time (linear between points, cubic Hermite where the command gives velocities); the
+joints hold the last point at the end. A command is checked as a whole before it replaces anything:
+unknown joint names, NaN or Inf, empty or non-increasing times, positions outside the limits or
+implied velocities beyond them are rejected with the reason, and the joints keep what they were doing.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+class TrajectoryRejected(ValueError):
+    """A command that must not be executed; ``str()`` is the reason, for the log and diagnostics."""
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    names: tuple[str, ...]
+    lower: np.ndarray
+    upper: np.ndarray
+    velocity: np.ndarray  # [unit/s], > 0
+
+    @classmethod
+    def make(cls, names, lower, upper, velocity) -> "JointLimits":
+        lower, upper, velocity = (np.asarray(v, dtype=float).reshape(-1) for v in (lower, upper, velocity))
+        if not (len(names) == lower.size == upper.size == velocity.size):
+            raise ValueError("joint limits: names, lower, upper and velocity must have one entry per joint")
+        if np.any(lower > upper) or np.any(velocity <= 0):
+            raise ValueError("joint limits: need lower <= upper and velocity > 0")
+        return cls(tuple(names), lower, upper, velocity)
+
+    def index(self, names) -> np.ndarray:
+        unknown = [n for n in names if n not in self.names]
+        if unknown:
+            raise TrajectoryRejected(f"unknown joint names {unknown}; this controller has {list(self.names)}")
+        if len(set(names)) != len(names):
+            raise TrajectoryRejected(f"duplicate joint names in {list(names)}")
+        return np.array([self.names.index(n) for n in names], dtype=int)
+
+    def clip(self, q: np.ndarray) -> np.ndarray:
+        return np.clip(q, self.lower, self.upper)
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """A validated command over all joints of a controller (joints the command did not name hold)."""
+    start_time: float          # [s] on the caller's clock; the first segment starts here
+    times: np.ndarray          # [P] time_from_start of each point [s], strictly increasing, > 0 or == 0
+    positions: np.ndarray      # [P + 1, J] with row 0 the start state
+    velocities: np.ndarray | None  # [P + 1, J] or None for linear interpolation
+
+    @property
+    def end_time(self) -> float:
+        return self.start_time + float(self.times[-1])
+
+    def sample(self, t: float) -> np.ndarray:
+        """Positions at time ``t`` (held at the start before it and at the last point after it)."""
+        knots = np.concatenate([[0.0], self.times])
+        s = t - self.start_time
+        if s <= 0.0:
+            return self.positions[0].copy()
+        if s >= knots[-1]:
+            return self.positions[-1].copy()
+        k = int(np.searchsorted(knots, s, side="right")) - 1
+        h = knots[k + 1] - knots[k]
+        u = (s - knots[k]) / h
+        q0, q1 = self.positions[k], self.positions[k + 1]
+        if self.velocities is None:
+            return q0 + u * (q1 - q0)
+        v0, v1 = self.velocities[k] * h, self.velocities[k + 1] * h
+        h00, h10, h01, h11 = 2 * u**3 - 3 * u**2 + 1, u**3 - 2 * u**2 + u, -2 * u**3 + 3 * u**2, u**3 - u**2
+        return h00 * q0 + h10 * v0 + h01 * q1 + h11 * v1
+
+
+def hold(start_time: float, q: np.ndarray) -> Trajectory:
+    """A trajectory that stays at ``q``."""
+    q = np.asarray(q, dtype=float)
+    return Trajectory(start_time, np.array([1e-3]), np.stack([q, q]), None)
+
+
+def build(limits: JointLimits, current: np.ndarray, start_time: float, joint_names, times, positions,
+          velocities=None, *, velocity_tolerance: float = 0.02, start_tolerance: float = 1e-3,
+          max_points: int = 100_000) -> Trajectory:
+    """Check a command and turn it into a :class:`Trajectory` starting from ``current`` at ``start_time``.
+
+    ``joint_names``: a subset of the controller's joints; ``times``: [P] time_from_start [s];
+    ``positions``: [P, len(joint_names)]; ``velocities``: same shape, or None / empty.
+    A first point at time 0 must be within ``start_tolerance`` of the current position (as JTC).
+    ``velocity_tolerance``: the fraction by which an implied velocity may exceed its limit.
+    Raises :class:`TrajectoryRejected` with the reason.
+    """
+    index = limits.index(list(joint_names))
+    if len(index) == 0:
+        raise TrajectoryRejected("no joint names")
+    times = np.asarray(times, dtype=float).reshape(-1)
+    if times.size == 0:
+        raise TrajectoryRejected("no trajectory points")
+    if times.size > max_points:
+        raise TrajectoryRejected(f"{times.size} points: more than the {max_points} accepted")
+    try:
+        pos = np.asarray(positions, dtype=float).reshape(times.size, len(index))
+    except ValueError:
+        raise TrajectoryRejected(
+            f"positions do not match: {times.size} points of {len(index)} joints expected") from None
+    vel = None
+    if velocities is not None and np.size(velocities) > 0:
+        try:
+            vel = np.asarray(velocities, dtype=float).reshape(times.size, len(index))
+        except ValueError:
+            raise TrajectoryRejected("velocities do not match the positions in size") from None
+    for label, arr in (("time_from_start", times), ("positions", pos), ("velocities", vel)):
+        if arr is not None and not np.all(np.isfinite(arr)):
+            raise TrajectoryRejected(f"NaN or Inf in {label}")
+    if times[0] < 0 or np.any(np.diff(times) <= 0):
+        raise TrajectoryRejected("time_from_start must be >= 0 and strictly increasing (time runs backwards)")
+    lo, hi = limits.lower[index], limits.upper[index]
+    bad = np.argwhere((pos < lo - 1e-9) | (pos > hi + 1e-9))
+    if bad.size:
+        p, j = bad[0]
+        raise TrajectoryRejected(
+            f"point {p}: {joint_names[j]}={pos[p, j]:.4f} outside its limits [{lo[j]:.4f}, {hi[j]:.4f}]")
+    current = np.asarray(current, dtype=float).reshape(len(limits.names))
+    full = np.repeat(current[None, :], times.size + 1, axis=0)
+    full[1:, index] = pos
+    if times[0] == 0.0:
+        jump = np.abs(full[1] - full[0])
+        if np.any(jump > start_tolerance):
+            j = int(np.argmax(jump))
+            raise TrajectoryRejected(
+                f"first point at time 0 is {jump[j]:.4f} away from the current {limits.names[j]}"
+                f" (start tolerance {start_tolerance})")
+        full[0] = full[1]
+        times = times.copy()
+        times[0] = min(1e-3, times[1] / 2) if times.size > 1 else 1e-3
+    vmax = limits.velocity * (1.0 + velocity_tolerance)
+    implied = np.abs(np.diff(full, axis=0)) / np.diff(np.concatenate([[0.0], times]))[:, None]
+    over = np.argwhere(implied > vmax[None, :])
+    if over.size:
+        p, j = over[0]
+        raise TrajectoryRejected(
+            f"segment to point {p}: {limits.names[j]} at {implied[p, j]:.3f}/s beyond its velocity limit"
+            f" {limits.velocity[j]:.3f}/s")
+    full_vel = None
+    if vel is not None:
+        if np.any(np.abs(vel) > vmax[index][None, :]):
+            raise TrajectoryRejected("a commanded velocity is beyond its limit")
+        full_vel = np.zeros_like(full)
+        full_vel[1:, index] = vel
+    return Trajectory(float(start_time), times, full, full_vel)

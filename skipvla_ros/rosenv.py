@@ -1,0 +1,124 @@
+"""The environment of every process the project starts (nodes, benchmarks, tests).
+
+One place decides it: the ament prefix (so that a pip install in a venv finds its own messages and our
+``share/`` files), discovery limited to this machine, the shipped FastDDS profile, and a ROS domain id
+from the caller or a free one. No rclpy import here: the runner uses it before any node exists.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import os
+import random
+import socket
+import sys
+import tempfile
+from pathlib import Path
+
+PACKAGE = "skipvla_ros"
+FASTDDS_PROFILE = "fastdds.xml"
+# Domain ids that leave the default RTPS port ranges valid on Linux (7400 + 250 * id + offsets < 32768).
+DOMAIN_RANGE = (1, 101)
+_LOCK_DIR = Path(tempfile.gettempdir()) / "skipvla_ros_domains"
+_held_locks: dict[int, int] = {}
+
+
+def share_dir() -> Path:
+    """``share/skipvla_ros`` of the install this module belongs to (a venv, colcon's install/ or /opt/ros)."""
+    for prefix in [sys.prefix, *os.environ.get("AMENT_PREFIX_PATH", "").split(os.pathsep)]:
+        candidate = Path(prefix) / "share" / PACKAGE
+        if (candidate / "package.xml").is_file():
+            return candidate
+    # Running from a source checkout that is not installed: the repository root holds the same files.
+    here = Path(__file__).resolve().parent.parent
+    if (here / "package.xml").is_file():
+        return here
+    raise FileNotFoundError(f"share/{PACKAGE} not found under {sys.prefix} or AMENT_PREFIX_PATH: install the package")
+
+
+def config_path(name: str) -> Path:
+    """A file of ``config/`` (a params file, the FastDDS profile), as installed."""
+    path = Path(name)
+    if path.is_file():
+        return path.resolve()
+    path = share_dir() / "config" / name
+    if not path.is_file():
+        raise FileNotFoundError(f"no config file {name!r} in {share_dir() / 'config'}")
+    return path
+
+
+def _domain_ports_free(domain_id: int) -> bool:
+    # RTPS well-known ports: discovery multicast PB + DG*id, unicast PB + DG*id + d1 (+ 2*participant).
+    base = 7400 + 250 * domain_id
+    for port in (base, base + 10, base + 11, base + 12, base + 13):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            try:
+                sock.bind(("127.0.0.1", port))
+            except OSError:
+                return False
+    return True
+
+
+def free_domain_id(rng: random.Random | None = None) -> int:
+    """A ROS domain id that no other process of this machine holds (a lock file per id, kept for the life
+    of this process) and whose ports are free, so that concurrent test runs never see each other."""
+    rng = rng or random.Random()
+    _LOCK_DIR.mkdir(parents=True, exist_ok=True)
+    ids = list(range(*DOMAIN_RANGE))
+    rng.shuffle(ids)
+    for domain_id in ids:
+        if domain_id in _held_locks:
+            continue
+        fd = os.open(_LOCK_DIR / f"{domain_id}.lock", os.O_CREAT | os.O_RDWR, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            continue
+        if _domain_ports_free(domain_id):
+            _held_locks[domain_id] = fd
+            return domain_id
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        os.close(fd)
+    raise RuntimeError(f"no free ROS domain id in {DOMAIN_RANGE}")
+
+
+def release_domain_id(domain_id: int) -> None:
+    fd = _held_locks.pop(domain_id, None)
+    if fd is not None:
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        os.close(fd)
+
+
+def ros_environment(domain_id: int | None = None, base: dict[str, str] | None = None) -> dict[str, str]:
+    """The environment for a process of the graph.
+
+    ``domain_id``: explicit id; else ``ROS_DOMAIN_ID`` of ``base`` (the caller's); else a free one.
+    """
+    env = dict(os.environ if base is None else base)
+    prefixes = [p for p in env.get("AMENT_PREFIX_PATH", "").split(os.pathsep) if p]
+    if (Path(sys.prefix) / "share" / "ament_index").is_dir() and sys.prefix not in prefixes:
+        prefixes.insert(0, sys.prefix)
+    env["AMENT_PREFIX_PATH"] = os.pathsep.join(prefixes)
+    env["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    env.setdefault("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp")
+    env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(config_path(FASTDDS_PROFILE))
+    env["FASTDDS_DEFAULT_PROFILES_FILE"] = env["FASTRTPS_DEFAULT_PROFILES_FILE"]
+    if domain_id is None:
+        domain_id = int(env["ROS_DOMAIN_ID"]) if env.get("ROS_DOMAIN_ID") else free_domain_id()
+    env["ROS_DOMAIN_ID"] = str(domain_id)
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    # Logs line-buffered and with the node name, so that a runner's merged output stays readable.
+    env.setdefault("RCUTILS_LOGGING_BUFFERED_STREAM", "1")
+    env.setdefault("RCUTILS_CONSOLE_OUTPUT_FORMAT", "[{severity}] [{name}]: {message}")
+    # Ultralytics writes a settings file on import; keep it out of the user's home.
+    env.setdefault("YOLO_CONFIG_DIR", str(Path(tempfile.gettempdir()) / "skipvla_ros_ultralytics"))
+    env.setdefault("HF_HUB_OFFLINE", "1")
+    return env
+
+
+def apply_to_this_process(domain_id: int | None = None) -> dict[str, str]:
+    """Set :func:`ros_environment` on ``os.environ`` (before ``rclpy.init``): for in-process clients."""
+    env = ros_environment(domain_id)
+    os.environ.update(env)
+    return env

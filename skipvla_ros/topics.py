@@ -1,0 +1,49 @@
+"""Topic names and QoS of the graph: the one place each is written (README's contract table lists them).
+
+No rclpy import at module level: QoS profiles are built on first use.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+# Driver side (sim_arm or the real arm's driver and a RealSense driver).
+JOINT_STATES = "/joint_states"
+ARM_COMMAND = "/arm_controller/joint_trajectory"
+GRIPPER_COMMAND = "/gripper_controller/joint_trajectory"
+WORKSPACE_COLOR = "/camera/workspace/color/image_raw"
+WORKSPACE_COLOR_INFO = "/camera/workspace/color/camera_info"
+WORKSPACE_DEPTH = "/camera/workspace/depth/image_raw"
+WORKSPACE_DEPTH_INFO = "/camera/workspace/depth/camera_info"
+WRIST_COLOR = "/camera/wrist/color/image_raw"
+WRIST_COLOR_INFO = "/camera/wrist/color/camera_info"
+DIAGNOSTICS = "/diagnostics"
+
+# Simulation ground truth, for evaluation only.
+SIM_OBJECTS = "/sim/objects"
+SIM_TASK_SUCCESS = "/sim/task_success"
+SIM_RESET = "/sim/reset"
+
+
+@lru_cache(maxsize=None)
+def qos(kind: str):
+    """QoS by role:
+
+    - ``sensor``: camera images; best effort, keep last 2 (a late frame is worth nothing).
+    - ``state``: joint states and command streams; reliable, keep last 10.
+    - ``latched``: status that a late subscriber must still get (mode, task success); reliable,
+      transient local, keep last 1.
+    - ``events``: requests and results; reliable, keep last 10.
+    """
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    if kind == "sensor":
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=2, reliability=ReliabilityPolicy.BEST_EFFORT,
+                          durability=DurabilityPolicy.VOLATILE)
+    if kind in ("state", "events"):
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.VOLATILE)
+    if kind == "latched":
+        return QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=1, reliability=ReliabilityPolicy.RELIABLE,
+                          durability=DurabilityPolicy.TRANSIENT_LOCAL)
+    raise ValueError(f"unknown QoS kind {kind!r}")
