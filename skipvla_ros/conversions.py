@@ -6,6 +6,7 @@ Images: ``Image.data`` is filled from ``bytes`` (59 ms for a numpy array against
 
 from __future__ import annotations
 
+import array
 import math
 
 import numpy as np
@@ -42,6 +43,13 @@ def to_duration(seconds: float) -> Duration:
 
 
 from_duration = from_time
+
+
+def float32_data(values: np.ndarray) -> array.array:
+    """A numpy array as the ``array('f')`` rclpy stores float32[] fields in (fast, no per-element copy)."""
+    out = array.array("f")
+    out.frombytes(np.ascontiguousarray(values, dtype=np.float32).tobytes())
+    return out
 
 
 def image_to_msg(array: np.ndarray, encoding: str, stamp: Time, frame_id: str) -> Image:

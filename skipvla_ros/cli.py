@@ -1,0 +1,83 @@
+"""``skipvla``: the command line, thin over the library.
+
+    skipvla run CONFIG [--nodes a,b] [--duration S]   start a set of nodes (see skipvla_ros.runner)
+    skipvla bench NAME [--quick] [...]                 a benchmark of skipvla_ros/bench (``all``: each)
+    skipvla <command> ...                              the commands registered in COMMANDS
+
+Each registered command is a module with ``add_arguments(parser)`` and ``run_cli(args) -> int``; it is
+imported only when it is asked for, so that ``skipvla --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+
+# command -> (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {}
+
+import skipvla_ros.bench as _bench_pkg  # noqa: E402  (a namespace of benchmark modules)
+
+
+def bench_names() -> list[str]:
+    return sorted(m.name for m in pkgutil.iter_modules(_bench_pkg.__path__) if not m.name.startswith("_"))
+
+
+def _run(args) -> int:
+    from skipvla_ros import runner
+
+    nodes = [n for n in args.nodes.split(",") if n] if args.nodes else None
+    return runner.run(args.config, nodes=nodes, domain_id=args.domain_id, log_dir=args.log_dir,
+                      duration=args.duration)
+
+
+def _bench(args) -> int:
+    names = bench_names() if args.name == "all" else [args.name]
+    code = 0
+    for name in names:
+        module = importlib.import_module(f"skipvla_ros.bench.{name}")
+        argv = list(args.rest) + (["--quick"] if args.quick and "--quick" not in args.rest else [])
+        code = module.main(argv) or code
+    return code
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="skipvla", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("run", help="start a set of nodes as processes from a ROS params file")
+    p.add_argument("config", help="a ROS params file (its top-level keys are the nodes), e.g. sim.yaml")
+    p.add_argument("--nodes", help="comma-separated subset of the file's nodes, in start order")
+    p.add_argument("--domain-id", type=int, default=None, help="ROS_DOMAIN_ID (default: the caller's or a free one)")
+    p.add_argument("--log-dir", default=None, help="one log file per node here (default: this terminal)")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.set_defaults(func=_run)
+
+    p = sub.add_parser("bench", help="run a benchmark; prints one JSON line last")
+    p.add_argument("name", choices=bench_names() + ["all"])
+    p.add_argument("--quick", action="store_true", help="a short run (minutes), as `make bench` does")
+    p.add_argument("rest", nargs=argparse.REMAINDER, help="options of the benchmark")
+    p.set_defaults(func=_bench)
+
+    for name, (module, help_text) in COMMANDS.items():
+        p = sub.add_parser(name, help=help_text)
+        p.set_defaults(func=None, module=module)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser()
+    if argv and argv[0] in COMMANDS:
+        module = importlib.import_module(COMMANDS[argv[0]][0])
+        p = argparse.ArgumentParser(prog=f"skipvla {argv[0]}", description=COMMANDS[argv[0]][1])
+        module.add_arguments(p)
+        return int(module.run_cli(p.parse_args(argv[1:])) or 0)
+    args = parser.parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,132 @@
+"""An in-process ROS client for tools, benchmarks and tests: a private rclpy context in one domain, one
+node spun by a background thread, and small helpers to subscribe, wait for messages, publish and call
+services. It is how a test observes "what crosses the wire".
+
+    with RosClient(graph.domain_id) as ros:
+        states = ros.subscribe("/joint_states", JointState)
+        msg = states.wait(lambda m: len(m.name) == 7, timeout=5)
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from collections import deque
+from typing import Any, Callable
+
+from skipvla_ros import rosenv, topics
+
+
+class Inbox:
+    """Messages of one subscription with their receipt time (``time.monotonic()``)."""
+
+    def __init__(self, maxlen: int = 10_000):
+        self.items: deque[tuple[float, Any]] = deque(maxlen=maxlen)
+        self.cond = threading.Condition()
+        self.count = 0
+
+    def _put(self, msg) -> None:
+        with self.cond:
+            self.items.append((time.monotonic(), msg))
+            self.count += 1
+            self.cond.notify_all()
+
+    @property
+    def messages(self) -> list:
+        with self.cond:
+            return [m for _, m in self.items]
+
+    def last(self):
+        with self.cond:
+            return self.items[-1][1] if self.items else None
+
+    def clear(self) -> None:
+        with self.cond:
+            self.items.clear()
+
+    def wait(self, predicate: Callable[[Any], bool] | None = None, timeout: float = 10.0, new: bool = False):
+        """The first message (after now, if ``new``) for which ``predicate`` holds; TimeoutError if none."""
+        deadline = time.monotonic() + timeout
+        with self.cond:
+            start = self.count if new else self.count - len(self.items)
+            while True:
+                seen = self.count - len(self.items)
+                for k, (_, msg) in enumerate(self.items):
+                    if seen + k >= start and (predicate is None or predicate(msg)):
+                        return msg
+                start = max(start, self.count)
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise TimeoutError(f"no matching message within {timeout:.1f} s")
+                self.cond.wait(remaining)
+
+
+class RosClient:
+    def __init__(self, domain_id: int, name: str = "skipvla_client"):
+        import rclpy
+        from rclpy.context import Context
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.signals import SignalHandlerOptions
+
+        os.environ.update(rosenv.ros_environment(domain_id))
+        self.context = Context()
+        rclpy.init(context=self.context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
+        self.node = rclpy.create_node(name, context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self._thread = threading.Thread(target=self._spin, name=f"{name}_spin", daemon=True)
+        self._thread.start()
+
+    def _spin(self) -> None:
+        from rclpy.executors import ExternalShutdownException
+
+        try:
+            while self.context.ok():
+                self.executor.spin_once(timeout_sec=0.05)
+        except (ExternalShutdownException, Exception):  # shutting down
+            pass
+
+    def subscribe(self, topic: str, msg_type, qos: str = "state", maxlen: int = 10_000) -> Inbox:
+        inbox = Inbox(maxlen)
+        self.node.create_subscription(msg_type, topic, inbox._put, topics.qos(qos))
+        return inbox
+
+    def publisher(self, topic: str, msg_type, qos: str = "state"):
+        return self.node.create_publisher(msg_type, topic, topics.qos(qos))
+
+    def wait_for_subscribers(self, publisher, count: int = 1, timeout: float = 10.0) -> None:
+        deadline = time.monotonic() + timeout
+        while publisher.get_subscription_count() < count:
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"no subscriber on {publisher.topic_name} within {timeout:.0f} s")
+            time.sleep(0.05)
+
+    def call(self, service: str, srv_type, request=None, timeout: float = 10.0):
+        client = self.node.create_client(srv_type, service)
+        try:
+            if not client.wait_for_service(timeout_sec=timeout):
+                raise TimeoutError(f"service {service} not available within {timeout:.0f} s")
+            future = client.call_async(request if request is not None else srv_type.Request())
+            deadline = time.monotonic() + timeout
+            while not future.done():
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f"service {service} did not answer within {timeout:.0f} s")
+                time.sleep(0.01)
+            return future.result()
+        finally:
+            self.node.destroy_client(client)
+
+    def now(self):
+        return self.node.get_clock().now()
+
+    def close(self) -> None:
+        self.context.try_shutdown()
+        self._thread.join(timeout=2.0)
+        self.executor.shutdown()
+
+    def __enter__(self) -> "RosClient":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

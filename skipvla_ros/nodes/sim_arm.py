@@ -1,0 +1,327 @@
+"""``sim_arm``: the PyBullet YAM STAND-IN for the real arm's driver and its cameras.
+
+It exposes what the real robot's drivers do, under the same names, so that the rest of the graph cannot
+tell the difference: ``/joint_states`` (6 arm joints and the gripper opening), ros2_control
+JointTrajectoryController-style command topics for the arm and the gripper, a RealSense-style workspace
+RGB-D camera (rgb8 colour, 16UC1 millimetre depth registered to colour, a camera_info beside each) and a
+wrist colour camera. Ground truth for evaluation only: ``/sim/objects``, ``/sim/task_success``,
+``/sim/reset``. Physics runs at ``physics_rate_hz`` against the wall clock in its own thread; cameras are
+rendered in a worker process (PyBullet's TinyRenderer holds the GIL for tens of ms a frame) from
+snapshots of the physics state, so rendering never stalls the physics or the joint states.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo, Image, JointState
+from std_msgs.msg import Bool
+from std_srvs.srv import Trigger
+from trajectory_msgs.msg import JointTrajectory
+from visualization_msgs.msg import Marker, MarkerArray
+
+from skipvla_ros import conversions, params, topics
+from skipvla_ros.core import robot_model
+from skipvla_ros.core import trajectory as traj
+from skipvla_ros.standins.render_worker import RenderWorker
+from skipvla_ros.standins.yam_sim import YamSim
+
+
+@dataclass
+class SimArmParams:
+    task: str = params.param("single", "task of the scene", choices=("single", "multi", "stack"))
+    colour: str = params.param("red", "block colour of the `single` task", choices=("red", "green", "blue"))
+    seed: int = params.param(0, "layout seed of the first episode; /sim/reset moves to the next", low=0)
+    physics_rate_hz: float = params.param(240.0, "physics steps per second of wall time", low=60.0, high=1000.0)
+    joint_state_rate_hz: float = params.param(100.0, "/joint_states publish rate [Hz]", low=1.0, high=500.0)
+    camera_rate_hz: float = params.param(
+        5.0, "camera publish rate [Hz] (TinyRenderer: about 65 ms per 320x240 frame on one core)",
+        low=0.0, high=60.0)
+    workspace_width: int = params.param(320, "workspace camera width [px]", low=16, high=1920)
+    workspace_height: int = params.param(240, "workspace camera height [px]", low=16, high=1080)
+    wrist_width: int = params.param(160, "wrist camera width [px]", low=16, high=1920)
+    wrist_height: int = params.param(120, "wrist camera height [px]", low=16, high=1080)
+    workspace_camera_xyz: list = params.param(
+        [0.75, 0.0, 0.65], "workspace camera position in the base frame [m] (extrinsics, as calibrated)")
+    workspace_camera_target: list = params.param(
+        [0.3, 0.0, 0.0], "point the workspace camera looks at, base frame [m]")
+    base_frame: str = params.param("base", "frame of the arm base (URDF root link)")
+    workspace_frame: str = params.param("workspace_camera_color_optical_frame", "workspace camera optical frame")
+    wrist_frame: str = params.param("wrist_camera_color_optical_frame", "wrist camera optical frame")
+    velocity_tolerance: float = params.param(
+        0.02, "fraction by which a command's implied velocity may exceed the limit", low=0.0, high=1.0)
+    start_tolerance: float = params.param(
+        0.01, "a point at time 0 may be this far from the current position [rad or m] (as JTC)", low=0.0)
+    rtf_warn_below: float = params.param(0.9, "warn when the real-time factor falls below this", low=0.0, high=1.0)
+
+
+def _status(name: str, level: int, message: str, values: dict) -> DiagnosticStatus:
+    return DiagnosticStatus(level=level, name=name, message=message, hardware_id="pybullet_yam_standin",
+                            values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
+
+
+class SimArm(Node):
+    def __init__(self):
+        super().__init__("sim_arm")
+        self.p = params.declare(self, SimArmParams)
+        self.limits = robot_model.joint_limits()
+        arm_idx = [self.limits.names.index(n) for n in robot_model.ARM_JOINTS]
+        grip_idx = [self.limits.names.index(robot_model.GRIPPER_JOINT)]
+        self.arm_limits = traj.JointLimits.make(robot_model.ARM_JOINTS, self.limits.lower[arm_idx],
+                                                self.limits.upper[arm_idx], self.limits.velocity[arm_idx])
+        self.grip_limits = traj.JointLimits.make((robot_model.GRIPPER_JOINT,), self.limits.lower[grip_idx],
+                                                 self.limits.upper[grip_idx], self.limits.velocity[grip_idx])
+        camera = {"position": self.p.workspace_camera_xyz, "target": self.p.workspace_camera_target}
+        self.seed = self.p.seed
+        self.sim = YamSim(task=self.p.task, seed=self.seed, colour=self.p.colour,
+                          time_step=1.0 / self.p.physics_rate_hz, camera_config=camera)
+        self.lock = threading.Lock()
+        now = self._now()
+        q = self.sim.joint_positions()
+        self.arm_traj = traj.hold(now, q[:6])
+        self.grip_traj = traj.hold(now, q[6:])
+        self.rejected = 0
+        self.last_rejection = ""
+        self.rtf = 1.0
+        self.step_ms = 0.0
+        self.frames = 0
+        self.render_ms = 0.0
+        self.success = None
+
+        self.js_pub = self.create_publisher(JointState, topics.JOINT_STATES, topics.qos("state"))
+        self.diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.qos("events"))
+        self.objects_pub = self.create_publisher(MarkerArray, topics.SIM_OBJECTS, topics.qos("latched"))
+        self.success_pub = self.create_publisher(Bool, topics.SIM_TASK_SUCCESS, topics.qos("latched"))
+        sensor = topics.qos("sensor")
+        self.ws_rgb_pub = self.create_publisher(Image, topics.WORKSPACE_COLOR, sensor)
+        self.ws_rgb_info_pub = self.create_publisher(CameraInfo, topics.WORKSPACE_COLOR_INFO, sensor)
+        self.ws_depth_pub = self.create_publisher(Image, topics.WORKSPACE_DEPTH, sensor)
+        self.ws_depth_info_pub = self.create_publisher(CameraInfo, topics.WORKSPACE_DEPTH_INFO, sensor)
+        self.wr_rgb_pub = self.create_publisher(Image, topics.WRIST_COLOR, sensor)
+        self.wr_rgb_info_pub = self.create_publisher(CameraInfo, topics.WRIST_COLOR_INFO, sensor)
+        self.create_subscription(JointTrajectory, topics.ARM_COMMAND, self._on_arm_command, topics.qos("state"))
+        self.create_subscription(JointTrajectory, topics.GRIPPER_COMMAND, self._on_gripper_command,
+                                 topics.qos("state"))
+        self.create_service(Trigger, topics.SIM_RESET, self._on_reset)
+        self.create_timer(1.0, self._publish_diagnostics)
+        self._publish_ground_truth()
+
+        self.running = True
+        self.physics_thread = threading.Thread(target=self._physics_loop, name="physics", daemon=True)
+        self.physics_thread.start()
+        self.render = None
+        if self.p.camera_rate_hz > 0:
+            self.render = RenderWorker(task=self.p.task, seed=self.seed, colour=self.p.colour, camera_config=camera)
+            self.camera_thread = threading.Thread(target=self._camera_loop, name="cameras", daemon=True)
+            self.camera_thread.start()
+        self.get_logger().info(
+            f"PyBullet YAM stand-in up: task {self.p.task!r} ({self.sim.task_text()}), seed {self.seed},"
+            f" physics {self.p.physics_rate_hz:.0f} Hz, joint states {self.p.joint_state_rate_hz:.0f} Hz,"
+            f" cameras {self.p.camera_rate_hz:.1f} Hz")
+
+    def _now(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    # ---- commands (JointTrajectoryController semantics, see core/trajectory.py) ----
+    def _command(self, msg: JointTrajectory, limits: traj.JointLimits, which: str) -> None:
+        now = self._now()
+        stamp = conversions.from_time(msg.header.stamp)
+        start = stamp if stamp > 0 else now
+        with self.lock:
+            q = self.sim.joint_positions()
+            current = q[:6] if which == "arm" else q[6:]
+            try:
+                times, positions, velocities = conversions.trajectory_arrays(msg)
+                new = traj.build(limits, current, start, msg.joint_names, times, positions, velocities,
+                                 velocity_tolerance=self.p.velocity_tolerance,
+                                 start_tolerance=self.p.start_tolerance)
+            except (traj.TrajectoryRejected, conversions.ConversionError) as exc:
+                self.rejected += 1
+                self.last_rejection = f"{which}: {exc}"
+                new = traj.hold(now, current)
+                self.get_logger().error(f"rejected {which} command: {exc}; holding position")
+            if which == "arm":
+                self.arm_traj = new
+            else:
+                self.grip_traj = new
+
+    def _on_arm_command(self, msg: JointTrajectory) -> None:
+        self._command(msg, self.arm_limits, "arm")
+
+    def _on_gripper_command(self, msg: JointTrajectory) -> None:
+        self._command(msg, self.grip_limits, "gripper")
+
+    # ---- physics against the wall clock ----
+    def _physics_loop(self) -> None:
+        dt = 1.0 / self.p.physics_rate_hz
+        js_period = 1.0 / self.p.joint_state_rate_hz
+        t0 = time.perf_counter()
+        steps = 0
+        next_js = t0
+        window_start, window_steps = t0, 0
+        step_time = 0.0
+        while self.running and rclpy.ok():
+            wall = time.perf_counter()
+            due = int((wall - t0) / dt)
+            behind = due - steps
+            if behind > 0:
+                # Catch up at most a tenth of a second at once; further lag is dropped and shows in the RTF.
+                n = min(behind, int(0.1 / dt) + 1)
+                now = self._now()
+                tic = time.perf_counter()
+                with self.lock:
+                    self.sim.set_arm_target(self.arm_traj.sample(now))
+                    self.sim.set_gripper_target(float(self.grip_traj.sample(now)[0]))
+                    self.sim.step(n)
+                step_time = 0.9 * step_time + 0.1 * (time.perf_counter() - tic) / n
+                steps = due if behind > n else steps + n
+                window_steps += n
+            if wall >= next_js:
+                self._publish_joint_states()
+                next_js += js_period
+                if wall - next_js > js_period:
+                    next_js = wall + js_period
+            if wall - window_start >= 1.0:
+                self.rtf = window_steps * dt / (wall - window_start)
+                self.step_ms = step_time * 1e3
+                window_start, window_steps = wall, 0
+            sleep = min(t0 + (steps + 1) * dt, next_js) - time.perf_counter()
+            if sleep > 0:
+                time.sleep(sleep)
+
+    def _publish_joint_states(self) -> None:
+        with self.lock:
+            q = self.sim.joint_positions()
+            v = self.sim.joint_velocities()
+            success = self.sim.task_success()
+        stamp = self.get_clock().now().to_msg()
+        self.js_pub.publish(conversions.joint_state_msg(robot_model.ALL_JOINTS, q, v, stamp))
+        if success != self.success:
+            self.success = success
+            self.success_pub.publish(Bool(data=bool(success)))
+            if success:
+                self.get_logger().info(f"task success: {self.sim.task_text()}")
+
+    # ---- cameras, in a worker process ----
+    def _camera_loop(self) -> None:
+        period = 1.0 / self.p.camera_rate_hz
+        next_frame = time.perf_counter()
+        while self.running and rclpy.ok():
+            with self.lock:
+                snapshot = self.sim.snapshot()
+            stamp = self.get_clock().now().to_msg()
+            tic = time.perf_counter()
+            try:
+                frame = self.render.render(snapshot, (self.p.workspace_width, self.p.workspace_height),
+                                           (self.p.wrist_width, self.p.wrist_height))
+            except (EOFError, OSError, BrokenPipeError) as exc:
+                if self.running:
+                    self.get_logger().error(f"render worker failed: {exc}; cameras stopped")
+                return
+            self.render_ms = 0.8 * self.render_ms + 0.2 * (time.perf_counter() - tic) * 1e3
+            self._publish_frame(frame, stamp)
+            self.frames += 1
+            if self.frames % max(1, int(self.p.camera_rate_hz)) == 0:
+                self._publish_ground_truth()
+            next_frame += period
+            sleep = next_frame - time.perf_counter()
+            if sleep > 0:
+                time.sleep(sleep)
+            else:
+                next_frame = time.perf_counter()
+
+    def _publish_frame(self, frame: dict, stamp) -> None:
+        ws_w, ws_h = self.p.workspace_width, self.p.workspace_height
+        fx, fy, cx, cy = frame["workspace_intrinsics"]
+        info = conversions.camera_info_msg(ws_w, ws_h, fx, fy, cx, cy, stamp, self.p.workspace_frame)
+        depth_mm = np.clip(np.nan_to_num(frame["workspace_depth"], nan=0.0) * 1000.0, 0, 65535).astype(np.uint16)
+        self.ws_rgb_pub.publish(conversions.image_to_msg(frame["workspace_rgb"], "rgb8", stamp, self.p.workspace_frame))
+        self.ws_rgb_info_pub.publish(info)
+        self.ws_depth_pub.publish(conversions.image_to_msg(depth_mm, "16UC1", stamp, self.p.workspace_frame))
+        self.ws_depth_info_pub.publish(info)
+        fx, fy, cx, cy = frame["wrist_intrinsics"]
+        self.wr_rgb_pub.publish(conversions.image_to_msg(frame["wrist_rgb"], "rgb8", stamp, self.p.wrist_frame))
+        self.wr_rgb_info_pub.publish(conversions.camera_info_msg(
+            self.p.wrist_width, self.p.wrist_height, fx, fy, cx, cy, stamp, self.p.wrist_frame))
+
+    # ---- ground truth and reset ----
+    def _publish_ground_truth(self) -> None:
+        with self.lock:
+            objects = self.sim.objects()
+        stamp = self.get_clock().now().to_msg()
+        markers = MarkerArray()
+        for i, obj in enumerate(objects):
+            m = Marker(type=Marker.CUBE, action=Marker.ADD, id=i, ns=obj.name)
+            m.header.stamp = stamp
+            m.header.frame_id = self.p.base_frame
+            m.pose.position.x, m.pose.position.y, m.pose.position.z = (float(v) for v in obj.position)
+            (m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z,
+             m.pose.orientation.w) = (float(v) for v in obj.quat_xyzw)
+            m.scale.x, m.scale.y, m.scale.z = (float(v) for v in obj.size)
+            m.color.r, m.color.g, m.color.b, m.color.a = (float(v) for v in obj.colour)
+            m.text = obj.kind
+            markers.markers.append(m)
+        self.objects_pub.publish(markers)
+
+    def _on_reset(self, _request, response):
+        with self.lock:
+            self.seed += 1
+            self.sim.reset(self.seed)
+            now = self._now()
+            q = self.sim.joint_positions()
+            self.arm_traj = traj.hold(now, q[:6])
+            self.grip_traj = traj.hold(now, q[6:])
+            self.success = None
+        self._publish_ground_truth()
+        self.get_logger().info(f"reset: seed {self.seed}, {self.sim.task_text()}")
+        response.success = True
+        response.message = f"seed {self.seed}: {self.sim.task_text()}"
+        return response
+
+    def _publish_diagnostics(self) -> None:
+        level = DiagnosticStatus.OK
+        message = "running"
+        if self.rtf < self.p.rtf_warn_below:
+            level, message = DiagnosticStatus.WARN, f"physics behind the wall clock: real-time factor {self.rtf:.2f}"
+            self.get_logger().warn(message, throttle_duration_sec=10.0)
+        values = {"real_time_factor": f"{self.rtf:.3f}", "step_ms": f"{self.step_ms:.3f}",
+                  "camera_frames": self.frames, "render_ms": f"{self.render_ms:.1f}",
+                  "rejected_commands": self.rejected, "last_rejection": self.last_rejection, "seed": self.seed,
+                  "task": self.sim.task_text()}
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status.append(_status("sim_arm: PyBullet YAM stand-in", level, message, values))
+        self.diag_pub.publish(array)
+
+    def destroy_node(self):
+        self.running = False
+        if self.render is not None:
+            self.render.close()
+        self.physics_thread.join(timeout=1.0)
+        super().destroy_node()
+
+
+def main(args=None):
+    try:
+        with rclpy.init(args=args):
+            node = SimArm()
+            executor = MultiThreadedExecutor(num_threads=2)
+            executor.add_node(node)
+            try:
+                executor.spin()
+            finally:
+                node.destroy_node()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+
+
+if __name__ == "__main__":
+    main()
