@@ -16,7 +16,9 @@ import pkgutil
 import sys
 
 # command -> (module, one-line help)
-COMMANDS: dict[str, tuple[str, str]] = {}
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("skipvla_ros.demo", "run the graph on the PyBullet stand-in and print what happened (make demo)"),
+}
 
 import skipvla_ros.bench as _bench_pkg  # noqa: E402  (a namespace of benchmark modules)
 

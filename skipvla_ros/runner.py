@@ -183,6 +183,19 @@ class Graph:
             time.sleep(0.1)
         raise TimeoutError(f"node {name} not up after {timeout:.0f} s")
 
+    def client(self, name: str = "skipvla_client"):
+        """An in-process :class:`~skipvla_ros.client.RosClient` in this graph's domain (a context manager)."""
+        from skipvla_ros.client import RosClient
+
+        return RosClient(self.domain_id, name)
+
+    def logs(self, tail: int = 4000) -> str:
+        """The end of each node's log file (for a failed test or run)."""
+        if not self.log_dir or not self.log_dir.is_dir():
+            return ""
+        return "\n".join(f"----- {p.name} -----\n{p.read_text(errors='replace')[-tail:]}"
+                         for p in sorted(self.log_dir.glob("*.log")))
+
     def __enter__(self) -> "Graph":
         return self
 

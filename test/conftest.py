@@ -14,29 +14,13 @@ Nodes read ``config/sim.yaml`` (installed copy) plus the given overrides; their 
 
 from __future__ import annotations
 
-import contextlib
-
 import pytest
 
 from skipvla_ros import rosenv
-from skipvla_ros.client import RosClient
 from skipvla_ros.runner import Graph
 
 # This process's own participants (clients) use the project's environment too.
 rosenv.apply_to_this_process()
-
-
-class NodeGraph(Graph):
-    @contextlib.contextmanager
-    def client(self, name: str = "test_client"):
-        with RosClient(self.domain_id, name) as ros:
-            yield ros
-
-    def logs(self) -> str:
-        if not self.log_dir or not self.log_dir.is_dir():
-            return ""
-        return "\n".join(f"----- {p.name} -----\n{p.read_text(errors='replace')[-4000:]}"
-                         for p in sorted(self.log_dir.glob("*.log")))
 
 
 @pytest.hookimpl(tryfirst=True, hookwrapper=True)
@@ -46,15 +30,25 @@ def pytest_runtest_makereport(item, call):
     setattr(item, f"rep_{report.when}", report)
 
 
-@pytest.fixture
-def graph(request, tmp_path):
-    g = NodeGraph("sim.yaml", domain_id=rosenv.free_domain_id(), log_dir=tmp_path / "logs")
+def _graph(request, log_dir):
+    g = Graph("sim.yaml", domain_id=rosenv.free_domain_id(), log_dir=log_dir)
     try:
         yield g
     finally:
         g.stop_all()
-        failed = any(getattr(request.node, f"rep_{w}", None) is not None and getattr(request.node, f"rep_{w}").failed
-                     for w in ("setup", "call"))
-        if failed:
+        reports = [getattr(request.node, f"rep_{w}", None) for w in ("setup", "call")]
+        if any(r is not None and r.failed for r in reports) or getattr(request.session, "testsfailed", 0):
             print(g.logs())
         g.__exit__(None, None, None)
+
+
+@pytest.fixture
+def graph(request, tmp_path):
+    """Node processes for one test, in a domain of their own."""
+    yield from _graph(request, tmp_path / "logs")
+
+
+@pytest.fixture(scope="module")
+def module_graph(request, tmp_path_factory):
+    """Node processes shared by the tests of one module (start once, e.g. a sim_arm several tests read)."""
+    yield from _graph(request, tmp_path_factory.mktemp("logs"))

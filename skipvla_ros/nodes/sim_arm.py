@@ -60,6 +60,8 @@ class SimArmParams:
         0.02, "fraction by which a command's implied velocity may exceed the limit", low=0.0, high=1.0)
     start_tolerance: float = params.param(
         0.01, "a point at time 0 may be this far from the current position [rad or m] (as JTC)", low=0.0)
+    ground_truth_rate_hz: float = params.param(10.0, "/sim/objects publish rate [Hz] (evaluation only)",
+                                               low=0.1, high=100.0)
     rtf_warn_below: float = params.param(0.9, "warn when the real-time factor falls below this", low=0.0, high=1.0)
 
 
@@ -112,6 +114,7 @@ class SimArm(Node):
                                  topics.qos("state"))
         self.create_service(Trigger, topics.SIM_RESET, self._on_reset)
         self.create_timer(1.0, self._publish_diagnostics)
+        self.create_timer(1.0 / self.p.ground_truth_rate_hz, self._publish_ground_truth)
         self._publish_ground_truth()
 
         self.running = True
@@ -229,8 +232,6 @@ class SimArm(Node):
             self.render_ms = 0.8 * self.render_ms + 0.2 * (time.perf_counter() - tic) * 1e3
             self._publish_frame(frame, stamp)
             self.frames += 1
-            if self.frames % max(1, int(self.p.camera_rate_hz)) == 0:
-                self._publish_ground_truth()
             next_frame += period
             sleep = next_frame - time.perf_counter()
             if sleep > 0:

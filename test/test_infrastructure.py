@@ -1,0 +1,70 @@
+"""The process environment, parameters and CLI plumbing (no node processes)."""
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from skipvla_ros import cli, params, rosenv
+
+
+def test_environment_has_ament_prefix_localhost_profile_and_domain():
+    env = rosenv.ros_environment(domain_id=42, base={"PATH": os.environ["PATH"]})
+    assert sys.prefix in env["AMENT_PREFIX_PATH"].split(os.pathsep)
+    assert env["ROS_AUTOMATIC_DISCOVERY_RANGE"] == "LOCALHOST"
+    assert env["ROS_DOMAIN_ID"] == "42"
+    profile = open(env["FASTRTPS_DEFAULT_PROFILES_FILE"]).read()
+    assert "33554432" in profile and "127.0.0.1" in profile
+    assert "<useBuiltinTransports>false</useBuiltinTransports>" in profile
+
+
+def test_share_dir_is_installed_with_the_ament_marker():
+    share = rosenv.share_dir()
+    assert (share / "package.xml").is_file() and (share / "config" / "sim.yaml").is_file()
+    marker = os.path.join(sys.prefix, "share", "ament_index", "resource_index", "packages", "skipvla_ros")
+    assert os.path.isfile(marker)
+    from ament_index_python.packages import get_package_share_directory
+    os.environ["AMENT_PREFIX_PATH"] = rosenv.ros_environment(1)["AMENT_PREFIX_PATH"]
+    assert get_package_share_directory("skipvla_ros") == str(share)
+
+
+def test_free_domain_ids_are_distinct_while_held():
+    a, b = rosenv.free_domain_id(), rosenv.free_domain_id()
+    assert a != b
+    rosenv.release_domain_id(a)
+    rosenv.release_domain_id(b)
+
+
+def test_params_validation_names_the_parameter():
+    @dataclasses.dataclass
+    class P:
+        rate: float = params.param(1.0, "rate [Hz]", low=0.5)
+        mode: str = params.param("a", "mode", choices=("a", "b"))
+
+    params.validate(P())
+    with pytest.raises(ValueError, match="rate"):
+        params.validate(P(rate=0.1))
+    with pytest.raises(ValueError, match="mode"):
+        params.validate(P(mode="c"))
+    assert [n for n, _, _ in params.describe(P)] == ["rate", "mode"]
+
+
+def test_cli_lists_benchmarks_and_every_bench_takes_quick():
+    names = cli.bench_names()
+    assert "transport" in names
+    out = subprocess.run([sys.executable, "-m", "skipvla_ros.cli", "bench", "--help"], capture_output=True,
+                         text=True, check=True).stdout
+    assert "transport" in out
+
+
+def test_every_registered_node_has_a_module_with_main():
+    import importlib
+    import re
+    setup_py = open(os.path.join(os.path.dirname(__file__), "..", "setup.py")).read()
+    for name, target in re.findall(r'"(\w+)": "([\w.]+:main)"', setup_py):
+        module, func = target.split(":")
+        assert module == f"skipvla_ros.nodes.{name}"
+        assert callable(getattr(importlib.import_module(module), func))

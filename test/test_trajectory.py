@@ -1,0 +1,67 @@
+"""JointTrajectoryController semantics of core/trajectory.py."""
+
+import numpy as np
+import pytest
+
+from skipvla_ros.core import trajectory as traj
+
+LIMITS = traj.JointLimits.make(("a", "b"), [-1.0, -2.0], [1.0, 2.0], [1.0, 2.0])
+
+
+def test_linear_interpolation_from_current_and_hold_at_end():
+    t = traj.build(LIMITS, np.zeros(2), 10.0, ["a", "b"], [1.0, 2.0], [[0.5, 1.0], [0.5, 0.0]])
+    assert np.allclose(t.sample(9.0), [0.0, 0.0])          # before the start: where it was
+    assert np.allclose(t.sample(10.5), [0.25, 0.5])
+    assert np.allclose(t.sample(11.5), [0.5, 0.5])
+    assert np.allclose(t.sample(99.0), [0.5, 0.0])         # after the end: holds the last point
+    assert t.end_time == pytest.approx(12.0)
+
+
+def test_partial_joints_hold_the_others():
+    t = traj.build(LIMITS, np.array([0.1, 0.2]), 0.0, ["b"], [1.0], [[1.0]])
+    assert np.allclose(t.sample(1.0), [0.1, 1.0])
+
+
+def test_cubic_with_velocities_passes_through_points():
+    t = traj.build(LIMITS, np.zeros(2), 0.0, ["a", "b"], [1.0, 2.0], [[0.5, 0.5], [0.8, 0.8]],
+                   velocities=[[0.5, 0.5], [0.0, 0.0]])
+    assert np.allclose(t.sample(1.0), [0.5, 0.5])
+    assert np.allclose(t.sample(2.0), [0.8, 0.8])
+
+
+def test_point_at_time_zero_must_match_current():
+    traj.build(LIMITS, np.zeros(2), 0.0, ["a", "b"], [0.0, 1.0], [[0.0, 0.0], [0.5, 0.5]])
+    with pytest.raises(traj.TrajectoryRejected, match="time 0"):
+        traj.build(LIMITS, np.zeros(2), 0.0, ["a", "b"], [0.0, 1.0], [[0.5, 0.0], [0.5, 0.5]])
+
+
+@pytest.mark.parametrize("names,times,positions,velocities,reason", [
+    (["a", "x"], [1.0], [[0.0, 0.0]], None, "unknown joint"),
+    (["a", "a"], [1.0], [[0.0, 0.0]], None, "duplicate"),
+    (["a", "b"], [], [], None, "no trajectory points"),
+    (["a", "b"], [1.0], [[np.nan, 0.0]], None, "NaN"),
+    (["a", "b"], [1.0], [[np.inf, 0.0]], None, "NaN or Inf"),
+    (["a", "b"], [float("nan")], [[0.0, 0.0]], None, "NaN"),
+    (["a", "b"], [1.0], [[1.5, 0.0]], None, "outside its limits"),
+    (["a", "b"], [1.0, 0.5], [[0.1, 0.0], [0.2, 0.0]], None, "strictly increasing"),
+    (["a", "b"], [-1.0], [[0.1, 0.0]], None, "strictly increasing"),
+    (["a", "b"], [0.1], [[0.9, 0.0]], None, "velocity limit"),
+    (["a", "b"], [1.0], [[0.1]], None, "do not match"),
+    (["a", "b"], [1.0], [[0.1, 0.0]], [[5.0, 0.0]], "beyond its limit"),
+    ([], [1.0], [[]], None, "no joint names"),
+])
+def test_bad_commands_are_rejected_with_a_reason(names, times, positions, velocities, reason):
+    with pytest.raises(traj.TrajectoryRejected, match=reason):
+        traj.build(LIMITS, np.zeros(2), 0.0, names, times, positions, velocities)
+
+
+def test_huge_command_is_rejected():
+    n = 200_001
+    with pytest.raises(traj.TrajectoryRejected, match="more than"):
+        traj.build(LIMITS, np.zeros(2), 0.0, ["a", "b"], np.arange(1, n + 1) * 1.0, np.zeros((n, 2)))
+
+
+def test_hold_stays():
+    t = traj.hold(5.0, np.array([0.3, -0.2]))
+    for s in (0.0, 5.0, 6.0, 100.0):
+        assert np.allclose(t.sample(s), [0.3, -0.2])
