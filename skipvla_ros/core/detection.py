@@ -1,0 +1,435 @@
+"""Object boxes from one depth frame: the boxes B = {b_i}, b_i = (c_i, e_i) of the paper's target pose
+predictor (Sec. Method, Fig. 3: masks, then DBSCAN, then boxes). No rclpy here.
+
+The pipeline, one function per stage, in order:
+
+1. ``sample_pixels``: crop the depth image to the rectangle the workspace projects to and take every
+   ``stride``-th pixel, before anything is back-projected (back-projecting the full frame first was the
+   250 ms naive version).
+2. ``back_project``: pixels + depth -> points in the camera's optical frame (z forward, x right, y down)
+   with the pinhole intrinsics, then into the robot base frame with ``T_base_camera_optical``.
+3. Workspace crop and arm removal (axis-aligned boxes around the arm's links, or a pixel mask).
+4. ``fit_table``: the table plane by RANSAC (Open3D ``segment_plane``) on a coarse voxel grid; points
+   within ``min_height`` of it are the table.
+5. A mask source (``MASK_SOURCES``, chosen by name) turns the remaining points into segments:
+   ``geometric`` takes them all as one segment and keeps every DBSCAN cluster as an object;
+   ``fastsam`` takes one segment per FastSAM mask and keeps its main DBSCAN cluster.
+6. ``cluster_boxes``: voxel-downsample, Open3D DBSCAN, then an axis-aligned box per cluster.
+
+Box z: the top is the highest point; an object standing on the table (its lowest point within
+``support_tolerance`` of the plane) has its bottom on the plane, since the camera never sees the
+faces below ``min_height`` nor the underside. The centroid z is then (top + table) / 2 and the z extent
+top - table, the same for a block and for the open box (its rim is the top). An object not standing on
+the table (held, stacked on another that merged with it is not separated) keeps its lowest seen point
+as the bottom. xy centre and extents are those of the seen points of the cluster: for a camera above
+the table the whole top face (the rim of the open box) is seen, so xy is the object's footprint.
+
+Limits: objects that touch are one cluster for ``geometric`` (one box around both); ``fastsam`` keeps
+them apart where its masks do. Points outside the workspace bounds are dropped, so an object partly
+off the table is boxed by its part inside.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Protocol, Sequence
+
+import numpy as np
+
+
+class DetectionError(ValueError):
+    """An input the detector cannot use (wrong shape, no valid depth, no table); ``str()`` is the reason."""
+
+
+@dataclass(frozen=True)
+class CameraModel:
+    """Pinhole intrinsics of the (undistorted, registered) depth image, pixel centres at integer (u, v)."""
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+
+    @classmethod
+    def from_k(cls, k: Sequence[float], width: int, height: int) -> "CameraModel":
+        """From a row-major 3x3 K (``sensor_msgs/CameraInfo.k``)."""
+        k = np.asarray(k, dtype=float).reshape(-1)
+        if k.size != 9 or not np.all(np.isfinite(k)) or k[0] <= 0 or k[4] <= 0:
+            raise DetectionError(f"camera K must be 9 finite numbers with fx, fy > 0, got {k.tolist()}")
+        if width <= 0 or height <= 0:
+            raise DetectionError(f"camera size {width}x{height} is empty")
+        return cls(int(width), int(height), float(k[0]), float(k[4]), float(k[2]), float(k[5]))
+
+
+def transform_from_pose(translation: Sequence[float], quaternion_xyzw: Sequence[float]) -> np.ndarray:
+    """4x4 homogeneous transform from a translation [m] and a unit quaternion (x, y, z, w), as in ROS."""
+    import open3d as o3d
+
+    t = np.asarray(translation, dtype=float).reshape(-1)
+    q = np.asarray(quaternion_xyzw, dtype=float).reshape(-1)
+    if t.size != 3 or q.size != 4 or not (np.all(np.isfinite(t)) and np.all(np.isfinite(q))):
+        raise DetectionError(f"extrinsics need 3 + 4 finite numbers, got {t.tolist()} and {q.tolist()}")
+    norm = np.linalg.norm(q)
+    if abs(norm - 1.0) > 1e-3:
+        raise DetectionError(f"extrinsics quaternion {q.tolist()} is not unit length (|q| = {norm:.4f})")
+    T = np.eye(4)
+    T[:3, :3] = o3d.geometry.get_rotation_matrix_from_quaternion(np.r_[q[3], q[:3]] / norm)
+    T[:3, 3] = t
+    return T
+
+
+@dataclass(frozen=True)
+class Box:
+    """An axis-aligned box in the base frame."""
+    center: np.ndarray    # (3,) [m]
+    extents: np.ndarray   # (3,) full side lengths [m]
+    n_points: int         # points of the cluster it was fitted to
+    on_table: bool        # bottom set to the table plane (see the module docstring)
+
+    def contains(self, p: np.ndarray) -> bool:
+        return bool(np.all(np.abs(np.asarray(p) - self.center) <= self.extents / 2))
+
+
+@dataclass
+class DetectorConfig:
+    """Settings of the geometry (the box_detector node's parameters of the same names)."""
+    stride: int = 2                     # take every stride-th pixel in u and v
+    min_depth: float = 0.1              # [m] valid depth range
+    max_depth: float = 3.0
+    workspace_min: tuple[float, float, float] = (0.05, -0.45, -0.05)  # [m] base frame crop
+    workspace_max: tuple[float, float, float] = (0.75, 0.45, 0.40)
+    voxel_size: float = 0.004           # [m] voxel grid before DBSCAN
+    table_voxel_size: float = 0.01      # [m] coarser grid for the RANSAC table fit
+    plane_distance: float = 0.004       # [m] RANSAC inlier threshold
+    plane_iterations: int = 200
+    max_table_tilt_deg: float = 15.0    # the plane found must be this close to horizontal
+    min_table_fraction: float = 0.2     # ... and hold this share of the workspace points
+    min_height: float = 0.006           # [m] points lower than this above the table are table
+    dbscan_eps: float = 0.012           # [m]
+    dbscan_min_points: int = 6
+    min_cluster_points: int = 20        # voxels; smaller clusters are noise
+    min_object_height: float = 0.012    # [m] top above the table
+    min_extent: float = 0.01            # [m] smallest xy side
+    max_extent: float = 0.45            # [m] largest side (bigger is the arm or a table remnant)
+    support_tolerance: float = 0.02     # [m] lowest point this close to the table: standing on it
+    overlap_suppression: float = 0.5    # drop a box with this share of its volume inside a bigger one
+    seed: int = 0                       # RANSAC seed, for repeatable boxes
+
+    def __post_init__(self):
+        if self.stride < 1 or self.voxel_size <= 0 or self.dbscan_eps <= 0 or self.dbscan_min_points < 1:
+            raise ValueError("detector config: stride >= 1, voxel_size > 0, dbscan_eps > 0, dbscan_min_points >= 1")
+        if np.any(np.asarray(self.workspace_min) >= np.asarray(self.workspace_max)):
+            raise ValueError(f"detector config: workspace_min {self.workspace_min} must be below workspace_max")
+
+
+@dataclass
+class Scene:
+    """What a mask source sees: the candidate object points (above the table, arm removed)."""
+    points: np.ndarray          # (N, 3) base frame [m]
+    pixels: np.ndarray          # (N, 2) int (v, u) of each point in the image
+    rgb: np.ndarray | None      # (H, W, 3) uint8, registered to the depth image
+    table: np.ndarray           # (4,) plane a x + b y + c z + d = 0, c > 0, unit normal
+
+
+class MaskSource(Protocol):
+    name: str
+    needs_rgb: bool
+    one_object_per_segment: bool  # True: keep each segment's main cluster; False: every cluster is an object
+
+    def segments(self, scene: Scene) -> list[np.ndarray]:
+        """Index arrays into ``scene.points``, one per candidate segment."""
+
+
+class GeometricSource:
+    """No weights: everything above the table is one segment, split into objects by DBSCAN."""
+    name = "geometric"
+    needs_rgb = False
+    one_object_per_segment = False
+
+    def segments(self, scene: Scene) -> list[np.ndarray]:
+        return [np.arange(len(scene.points))]
+
+
+def _ultralytics_offline() -> None:
+    """Before ultralytics is imported: no online checks, no settings sync (nothing may download)."""
+    os.environ.setdefault("YOLO_OFFLINE", "1")
+
+
+class FastSamSource:
+    """ultralytics FastSAM masks from a local weights file (e.g. FastSAM-s.pt); nothing is downloaded."""
+    name = "fastsam"
+    needs_rgb = True
+    one_object_per_segment = True
+
+    def __init__(self, weights: str | os.PathLike, imgsz: int = 640, conf: float = 0.4, iou: float = 0.9,
+                 max_det: int = 64, device: str = "cpu"):
+        path = Path(weights).expanduser()
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"FastSAM weights {str(path)!r} not found; put FastSAM-s.pt there (nothing is downloaded)"
+                " or use the geometric mask source")
+        _ultralytics_offline()
+        from ultralytics import FastSAM
+
+        # An absolute path of an existing file: ultralytics loads it and never looks for it online.
+        self.model = FastSAM(str(path.resolve()))
+        self.kwargs = dict(imgsz=imgsz, conf=conf, iou=iou, max_det=max_det, device=device, retina_masks=True,
+                           verbose=False)
+
+    def masks(self, rgb: np.ndarray) -> np.ndarray:
+        """(M, H, W) bool masks of an rgb8 image (at the image's size)."""
+        results = self.model.predict(np.ascontiguousarray(rgb[..., ::-1]), **self.kwargs)  # BGR, as cv2
+        if not results or results[0].masks is None:
+            return np.zeros((0,) + rgb.shape[:2], dtype=bool)
+        masks = results[0].masks.data.cpu().numpy() > 0.5
+        if masks.shape[1:] != rgb.shape[:2]:
+            raise DetectionError(f"FastSAM masks have shape {masks.shape[1:]}, the image {rgb.shape[:2]}")
+        return masks
+
+    def warm_up(self, width: int, height: int) -> None:
+        """The first prediction builds the predictor (seconds): do it before the first frame counts."""
+        self.masks(np.zeros((height, width, 3), dtype=np.uint8))
+
+    def segments(self, scene: Scene) -> list[np.ndarray]:
+        masks = self.masks(scene.rgb)
+        inside = masks[:, scene.pixels[:, 0], scene.pixels[:, 1]]  # (M, N)
+        return [np.flatnonzero(row) for row in inside]
+
+
+MASK_SOURCES = {"geometric": GeometricSource, "fastsam": FastSamSource}
+
+
+def make_mask_source(name: str, **kwargs) -> MaskSource:
+    """The mask source registered under ``name`` (``geometric`` takes no arguments, ``fastsam`` a weights path)."""
+    if name not in MASK_SOURCES:
+        raise ValueError(f"unknown mask source {name!r}; one of {sorted(MASK_SOURCES)}")
+    return MASK_SOURCES[name](**kwargs)
+
+
+def _check_transform(T) -> np.ndarray:
+    T = np.asarray(T, dtype=float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not np.allclose(T[3], [0, 0, 0, 1]):
+        raise DetectionError("T_base_camera_optical must be a finite 4x4 homogeneous transform")
+    if not np.allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-4):
+        raise DetectionError("T_base_camera_optical: the rotation part is not orthonormal")
+    return T
+
+
+def sample_pixels(camera: CameraModel, T_base_cam: np.ndarray, config: DetectorConfig) -> tuple[slice, slice]:
+    """Row and column slices (crop + stride) covering the image rectangle the workspace box projects to."""
+    lo, hi = np.asarray(config.workspace_min), np.asarray(config.workspace_max)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    T_cam_base = np.linalg.inv(T_base_cam)
+    pc = corners @ T_cam_base[:3, :3].T + T_cam_base[:3, 3]
+    s = config.stride
+    if np.any(pc[:, 2] <= config.min_depth):  # the workspace reaches behind the camera: no crop
+        return slice(0, camera.height, s), slice(0, camera.width, s)
+    u = camera.fx * pc[:, 0] / pc[:, 2] + camera.cx
+    v = camera.fy * pc[:, 1] / pc[:, 2] + camera.cy
+    u0, u1 = int(np.clip(np.floor(u.min()), 0, camera.width)), int(np.clip(np.ceil(u.max()) + 1, 0, camera.width))
+    v0, v1 = int(np.clip(np.floor(v.min()), 0, camera.height)), int(np.clip(np.ceil(v.max()) + 1, 0, camera.height))
+    return slice(v0, v1, s), slice(u0, u1, s)
+
+
+def back_project(depth: np.ndarray, rows: slice, cols: slice, camera: CameraModel, T_base_cam: np.ndarray,
+                 config: DetectorConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Points (N, 3) in the base frame and their pixels (N, 2) (v, u), valid depth only."""
+    sub = depth[rows, cols]
+    v = np.arange(depth.shape[0])[rows]
+    u = np.arange(depth.shape[1])[cols]
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(sub) & (sub > config.min_depth) & (sub < config.max_depth)
+    vi, ui = np.nonzero(valid)
+    z = sub[vi, ui].astype(np.float64)
+    vv, uu = v[vi], u[ui]
+    pc = np.stack([(uu - camera.cx) / camera.fx * z, (vv - camera.cy) / camera.fy * z, z], axis=1)
+    points = pc @ T_base_cam[:3, :3].T + T_base_cam[:3, 3]
+    return points, np.stack([vv, uu], axis=1)
+
+
+def _cloud(points: np.ndarray):
+    import open3d as o3d
+
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
+
+
+def fit_table(points: np.ndarray, config: DetectorConfig) -> np.ndarray:
+    """The table plane (a, b, c, d), unit normal pointing up; DetectionError if there is none."""
+    import open3d as o3d
+
+    coarse = _cloud(points).voxel_down_sample(config.table_voxel_size)
+    if len(coarse.points) < 3:
+        raise DetectionError(f"no table: {len(points)} points in the workspace")
+    o3d.utility.random.seed(config.seed)
+    plane, inliers = coarse.segment_plane(config.plane_distance, 3, config.plane_iterations)
+    plane = np.asarray(plane, dtype=float)
+    plane /= np.linalg.norm(plane[:3])
+    if plane[2] < 0:
+        plane = -plane
+    tilt = np.degrees(np.arccos(np.clip(plane[2], -1.0, 1.0)))
+    share = len(inliers) / len(coarse.points)
+    if tilt > config.max_table_tilt_deg or share < config.min_table_fraction:
+        raise DetectionError(f"no table: the largest plane is tilted {tilt:.0f} deg and holds {share:.0%}"
+                             f" of the workspace (need <= {config.max_table_tilt_deg:.0f} deg and"
+                             f" >= {config.min_table_fraction:.0%})")
+    return plane
+
+
+def _table_z(plane: np.ndarray, x: float, y: float) -> float:
+    a, b, c, d = plane
+    return float(-(a * x + b * y + d) / c)
+
+
+def _box(points: np.ndarray, plane: np.ndarray, config: DetectorConfig) -> Box | None:
+    lo, hi = points.min(axis=0), points.max(axis=0)
+    cx, cy = (lo[:2] + hi[:2]) / 2
+    table_z = _table_z(plane, cx, cy)
+    top = hi[2]
+    on_table = lo[2] - table_z <= config.support_tolerance
+    bottom = table_z if on_table else lo[2]
+    extents = np.array([hi[0] - lo[0], hi[1] - lo[1], top - bottom])
+    if (top - table_z < config.min_object_height or extents[2] < config.min_object_height
+            or min(extents[:2]) < config.min_extent
+            or max(extents) > config.max_extent):
+        return None
+    return Box(np.array([cx, cy, (top + bottom) / 2]), extents, len(points), bool(on_table))
+
+
+def cluster_boxes(points: np.ndarray, plane: np.ndarray, config: DetectorConfig, main_only: bool) -> list[Box]:
+    """Voxel-downsample, DBSCAN, a box per cluster (only the largest where ``main_only``)."""
+    if len(points) < config.dbscan_min_points:
+        return []
+    voxels = np.asarray(_cloud(points).voxel_down_sample(config.voxel_size).points)
+    if len(voxels) < config.min_cluster_points:
+        return []
+    labels = np.asarray(_cloud(voxels).cluster_dbscan(config.dbscan_eps, config.dbscan_min_points))
+    counts = np.bincount(labels[labels >= 0]) if np.any(labels >= 0) else np.zeros(0, dtype=int)
+    keep = [int(np.argmax(counts))] if main_only and counts.size else range(counts.size)
+    boxes = []
+    for k in keep:
+        if counts[k] < config.min_cluster_points:
+            continue
+        cluster = voxels[labels == k]
+        # Voxel centroids sit up to one voxel inside the object's faces: fit the box to the raw points
+        # of the cluster's (one voxel wider) bounds, so that extents are not shrunk by the grid.
+        lo, hi = cluster.min(axis=0) - config.voxel_size, cluster.max(axis=0) + config.voxel_size
+        raw = points[np.all((points >= lo) & (points <= hi), axis=1)]
+        box = _box(raw, plane, config)
+        if box is not None:
+            boxes.append(box)
+    return boxes
+
+
+def _overlap_volume(a: Box, b: Box) -> float:
+    lo = np.maximum(a.center - a.extents / 2, b.center - b.extents / 2)
+    hi = np.minimum(a.center + a.extents / 2, b.center + b.extents / 2)
+    return float(np.prod(np.clip(hi - lo, 0.0, None)))
+
+
+def suppress_overlaps(boxes: list[Box], share: float) -> list[Box]:
+    """Largest first; drop a box with more than ``share`` of its volume inside one already kept
+    (several masks of one object: the whole, a face, the table mask's leftover)."""
+    kept: list[Box] = []
+    for box in sorted(boxes, key=lambda b: -b.n_points):
+        volume = float(np.prod(box.extents))
+        if all(_overlap_volume(box, k) <= share * volume for k in kept):
+            kept.append(box)
+    return kept
+
+
+def _outside_boxes(points: np.ndarray, boxes: Sequence[tuple[Sequence[float], Sequence[float]]]) -> np.ndarray:
+    keep = np.ones(len(points), dtype=bool)
+    for lo, hi in boxes:
+        keep &= ~np.all((points >= np.asarray(lo)) & (points <= np.asarray(hi)), axis=1)
+    return keep
+
+
+@dataclass
+class Detector:
+    """Depth frame -> boxes. ``source`` is a mask source from ``make_mask_source``."""
+    source: MaskSource = field(default_factory=GeometricSource)
+    config: DetectorConfig = field(default_factory=DetectorConfig)
+
+    def detect(self, depth: np.ndarray, camera: CameraModel, T_base_camera_optical: np.ndarray,
+               rgb: np.ndarray | None = None,
+               exclude_boxes: Sequence[tuple[Sequence[float], Sequence[float]]] = (),
+               exclude_mask: np.ndarray | None = None) -> list[Box]:
+        """Boxes of the objects on the table, sorted by x then y.
+
+        ``depth``: (H, W) float metres along the optical axis, 0 or NaN where unknown. ``exclude_boxes``:
+        (min, max) corners in the base frame of regions to drop (the arm's links); ``exclude_mask``:
+        (H, W) bool, True for pixels to drop. An empty list for an empty table; DetectionError for
+        inputs that cannot be used, with the reason.
+        """
+        cfg = self.config
+        T = _check_transform(T_base_camera_optical)
+        depth = np.asarray(depth)
+        if depth.ndim != 2 or depth.size == 0:
+            raise DetectionError(f"depth must be a non-empty (H, W) image, got shape {depth.shape}")
+        if depth.dtype.kind != "f":
+            raise DetectionError(f"depth must be float metres, got {depth.dtype} (convert 16UC1 millimetres first)")
+        if depth.shape != (camera.height, camera.width):
+            raise DetectionError(f"depth is {depth.shape[1]}x{depth.shape[0]}, camera_info {camera.width}x{camera.height}")
+        if self.source.needs_rgb:
+            if rgb is None or np.asarray(rgb).shape != depth.shape + (3,) or np.asarray(rgb).dtype != np.uint8:
+                got = None if rgb is None else (np.asarray(rgb).shape, np.asarray(rgb).dtype)
+                raise DetectionError(f"mask source {self.source.name} needs an rgb8 image registered to the"
+                                     f" depth ({depth.shape + (3,)} uint8), got {got}")
+        if exclude_mask is not None and np.asarray(exclude_mask).shape != depth.shape:
+            raise DetectionError(f"exclude_mask has shape {np.asarray(exclude_mask).shape}, depth {depth.shape}")
+
+        rows, cols = sample_pixels(camera, T, cfg)
+        points, pixels = back_project(depth, rows, cols, camera, T, cfg)
+        if len(points) == 0:
+            raise DetectionError(f"no valid depth in the workspace's image region (0, NaN or outside"
+                                 f" [{cfg.min_depth}, {cfg.max_depth}] m)")
+        keep = np.all((points >= cfg.workspace_min) & (points <= cfg.workspace_max), axis=1)
+        keep &= _outside_boxes(points, exclude_boxes)
+        if exclude_mask is not None:
+            keep &= ~np.asarray(exclude_mask, dtype=bool)[pixels[:, 0], pixels[:, 1]]
+        points, pixels = points[keep], pixels[keep]
+        plane = fit_table(points, cfg)
+        above = points @ plane[:3] + plane[3] > cfg.min_height
+        scene = Scene(points[above], pixels[above], rgb, plane)
+        boxes = []
+        for idx in self.source.segments(scene):
+            boxes += cluster_boxes(scene.points[idx], plane, cfg, main_only=self.source.one_object_per_segment)
+        if self.source.one_object_per_segment:
+            boxes = suppress_overlaps(boxes, cfg.overlap_suppression)
+        return sorted(boxes, key=lambda b: (float(b.center[0]), float(b.center[1])))
+
+
+class BoxTracker:
+    """Stable ids within an episode: each frame's boxes take the id of the nearest known box (greedy,
+    closest pairs first, within ``max_distance``); the others get new ids. Ids of boxes not seen (under
+    the arm) are kept, with their last position, until ``reset``."""
+
+    def __init__(self, max_distance: float = 0.05):
+        self.max_distance = max_distance
+        self.reset()
+
+    def reset(self) -> None:
+        self.tracks: dict[int, np.ndarray] = {}
+        self._next = 0
+
+    def update(self, boxes: Sequence[Box]) -> list[int]:
+        """The id of each box, in order."""
+        ids = [-1] * len(boxes)
+        known = list(self.tracks)
+        if known and boxes:
+            d = np.linalg.norm(np.array([b.center for b in boxes])[:, None] - np.array([self.tracks[k] for k in known])[None],
+                               axis=2)
+            for flat in np.argsort(d, axis=None):
+                i, j = np.unravel_index(flat, d.shape)
+                if d[i, j] > self.max_distance:
+                    break
+                if ids[i] < 0 and known[j] is not None:
+                    ids[i], known[j] = known[j], None
+        for i, box in enumerate(boxes):
+            if ids[i] < 0:
+                ids[i], self._next = self._next, self._next + 1
+            self.tracks[ids[i]] = np.asarray(box.center, dtype=float)
+        return ids

@@ -1,0 +1,224 @@
+"""skipvla_ros.core.detection on synthetic depth: known boxes rendered analytically, then detected."""
+
+import socket
+
+import numpy as np
+import pytest
+from synthetic_scene import CAMERA_POSE, SyntheticScene, camera, colour, look_at, standard_scene
+
+from skipvla_ros.core.detection import (
+    Box, BoxTracker, CameraModel, DetectionError, Detector, DetectorConfig, FastSamSource, make_mask_source,
+    transform_from_pose)
+
+CAM = camera()
+
+
+def match(boxes, scene):
+    """(recall, centroid errors [m] of the matched objects, unmatched boxes)."""
+    gt = scene.centers()
+    errors, used = [], set()
+    for k, c in enumerate(gt):
+        d = [np.linalg.norm(b.center - c) if i not in used else np.inf for i, b in enumerate(boxes)]
+        if d and min(d) < 0.02:
+            used.add(int(np.argmin(d)))
+            errors.append(min(d))
+    return len(errors) / max(len(gt), 1), np.array(errors), len(boxes) - len(used)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    sc = standard_scene()
+    depth, ids = sc.render(CAM)
+    return sc, depth, ids
+
+
+def test_standard_scene_found_with_small_centroid_error(scene):
+    sc, depth, _ = scene
+    boxes = Detector().detect(depth, CAM, CAMERA_POSE)
+    recall, errors, phantoms = match(boxes, sc)
+    assert recall == 1.0 and phantoms == 0
+    assert np.max(errors) < 0.004, errors
+    for box in boxes:
+        k = int(np.argmin(np.linalg.norm(sc.centers() - box.center, axis=1)))
+        lo, hi = sc.objects[k]
+        assert np.allclose(box.extents, hi - lo, atol=0.008), (box.extents, hi - lo)
+        assert box.on_table and box.center[2] == pytest.approx((hi[2] + lo[2]) / 2, abs=0.002)
+
+
+def test_open_box_top_is_its_rim(scene):
+    sc, depth, _ = scene
+    boxes = Detector().detect(depth, CAM, CAMERA_POSE)
+    big = max(boxes, key=lambda b: np.prod(b.extents))
+    assert big.extents[2] == pytest.approx(0.06, abs=0.002) and big.center[2] == pytest.approx(0.03, abs=0.002)
+
+
+def test_empty_table_has_no_phantom():
+    depth, _ = SyntheticScene().render(CAM)
+    assert Detector().detect(depth, CAM, CAMERA_POSE) == []
+
+
+def test_noise_and_dropouts():
+    sc = standard_scene()
+    depth, _ = sc.render(CAM)
+    rng = np.random.default_rng(0)
+    noisy = depth + rng.normal(0, 0.001, depth.shape).astype(np.float32)
+    noisy[rng.random(depth.shape) < 0.05] = 0.0
+    noisy[rng.random(depth.shape) < 0.02] = np.nan
+    recall, errors, phantoms = match(Detector().detect(noisy, CAM, CAMERA_POSE), sc)
+    assert recall == 1.0 and phantoms == 0 and np.median(errors) < 0.005
+
+
+@pytest.mark.parametrize("fill", [0.0, np.nan, np.inf])
+def test_no_valid_depth_is_a_clear_error(fill):
+    depth = np.full((CAM.height, CAM.width), fill, dtype=np.float32)
+    with pytest.raises(DetectionError, match="no valid depth"):
+        Detector().detect(depth, CAM, CAMERA_POSE)
+
+
+@pytest.mark.parametrize("depth, reason", [
+    (np.zeros((0, 0), np.float32), "non-empty"),
+    (np.zeros((480, 640, 1), np.float32), "non-empty"),
+    (np.ones((240, 320), np.float32), "camera_info"),
+    (np.ones((480, 640), np.uint16), "float metres"),
+])
+def test_bad_depth_shapes_and_types(depth, reason):
+    with pytest.raises(DetectionError, match=reason):
+        Detector().detect(depth, CAM, CAMERA_POSE)
+
+
+def test_bad_extrinsics_and_intrinsics(scene):
+    _, depth, _ = scene
+    for T in (np.eye(3), np.full((4, 4), np.nan), np.diag([2.0, 1, 1, 1])):
+        with pytest.raises(DetectionError):
+            Detector().detect(depth, CAM, T)
+    with pytest.raises(DetectionError):
+        CameraModel.from_k([0.0] * 9, 640, 480)
+    with pytest.raises(DetectionError, match="unit"):
+        transform_from_pose([0, 0, 0], [0, 0, 0, 2.0])
+
+
+def test_transform_from_pose():
+    T = transform_from_pose([1, 2, 3], [0, 0, np.sqrt(0.5), np.sqrt(0.5)])  # 90 deg about z
+    assert np.allclose(T @ [1, 0, 0, 1], [1, 3, 3, 1])
+
+
+def test_no_table_in_view_is_a_clear_error():
+    wall = SyntheticScene(table=False)
+    wall.parts.append((np.array([0.6, -1.0, -0.2]), np.array([0.62, 1.0, 0.4])))  # a wall, no table
+    wall.objects.append(wall.parts[0])
+    T = look_at((0.1, 0.0, 0.1), (0.6, 0.0, 0.1))
+    depth, _ = wall.render(CAM, T)
+    with pytest.raises(DetectionError, match="no table"):
+        Detector().detect(depth, CAM, T)
+
+
+def test_objects_off_the_table():
+    sc = (SyntheticScene()
+          .add_block((0.40, 0.0, 0.12), (0.04, 0.04, 0.04))      # held above the table
+          .add_block((0.40, 0.70, -0.73), (0.04, 0.04, 0.04))    # on the floor, outside the workspace
+          .add_block((0.30, -0.2, 0.02), (0.04, 0.04, 0.04)))
+    depth, _ = sc.render(CAM)
+    boxes = Detector().detect(depth, CAM, CAMERA_POSE)
+    assert len(boxes) == 2
+    held = max(boxes, key=lambda b: b.center[2])
+    assert not held.on_table and held.center[2] == pytest.approx(0.12, abs=0.004)
+    assert held.extents[2] == pytest.approx(0.04, abs=0.006)
+
+
+def test_touching_blocks_give_one_box_around_both():
+    sc = SyntheticScene().add_block((0.40, 0.0, 0.02), (0.04, 0.04, 0.04)).add_block((0.40, 0.04, 0.02),
+                                                                                      (0.04, 0.04, 0.04))
+    depth, _ = sc.render(CAM)
+    boxes = Detector().detect(depth, CAM, CAMERA_POSE)
+    assert len(boxes) == 1 and all(boxes[0].contains(c) for c in sc.centers())
+
+
+def test_arm_points_are_removed_by_boxes_or_a_mask():
+    sc = standard_scene()
+    arm = (np.array([0.38, 0.24, 0.0]), np.array([0.44, 0.30, 0.30]))  # a link reaching down to the table
+    sc.objects.append(arm)
+    sc.parts.append(arm)
+    depth, ids = sc.render(CAM)
+    n = len(standard_scene().objects)
+    assert len(Detector().detect(depth, CAM, CAMERA_POSE)) == n + 1
+    margin = np.array([0.01, 0.01, 0.01])
+    boxes = Detector().detect(depth, CAM, CAMERA_POSE, exclude_boxes=[(arm[0] - margin, arm[1] + margin)])
+    assert len(boxes) == n
+    boxes = Detector().detect(depth, CAM, CAMERA_POSE, exclude_mask=ids == n)
+    assert len(boxes) == n
+    with pytest.raises(DetectionError, match="exclude_mask"):
+        Detector().detect(depth, CAM, CAMERA_POSE, exclude_mask=np.zeros((2, 2), bool))
+
+
+def test_tracker_keeps_ids():
+    def box(x, y):
+        return Box(np.array([x, y, 0.02]), np.full(3, 0.04), 100, True)
+
+    tracker = BoxTracker(max_distance=0.05)
+    assert tracker.update([box(0.3, 0.0), box(0.5, 0.1)]) == [0, 1]
+    assert tracker.update([box(0.51, 0.1), box(0.3, 0.01)]) == [1, 0]           # reordered, moved a little
+    assert tracker.update([box(0.3, 0.0)]) == [0]                                 # one hidden
+    assert tracker.update([box(0.5, 0.1), box(0.3, 0.0), box(0.2, -0.2)]) == [1, 0, 2]
+    tracker.reset()
+    assert tracker.update([box(0.5, 0.1)]) == [0]
+
+
+def test_registry():
+    assert make_mask_source("geometric").name == "geometric"
+    with pytest.raises(ValueError, match="unknown mask source"):
+        make_mask_source("sam2")
+
+
+def test_fastsam_missing_weights_is_a_clear_error(tmp_path):
+    with pytest.raises(FileNotFoundError, match="nothing is downloaded"):
+        make_mask_source("fastsam", weights=tmp_path / "FastSAM-s.pt")
+
+
+class GivenMasks(FastSamSource):
+    """FastSAM's segment path with the renderer's exact masks instead of the network's."""
+
+    def __init__(self, masks):
+        self.given = masks
+
+    def masks(self, rgb):
+        return self.given
+
+
+def test_masks_to_boxes_keep_main_cluster_and_suppress_duplicates(scene):
+    sc, depth, ids = scene
+    n = len(sc.objects)
+    masks = [ids == k for k in range(n)]
+    masks.append(ids >= -1)                                    # a mask of the whole table, as FastSAM gives
+    masks.append((ids == 0) & (np.arange(CAM.width)[None] % 2 == 0))  # a part of an object
+    bleed = (ids == 1).copy()
+    bleed[np.roll(ids == 1, 6, axis=1)] = True                 # a mask bleeding onto the table behind
+    masks[1] = bleed
+    boxes = Detector(source=GivenMasks(np.array(masks))).detect(depth, CAM, CAMERA_POSE, rgb=colour(ids))
+    recall, errors, phantoms = match(boxes, sc)
+    assert recall == 1.0 and phantoms == 0 and np.max(errors) < 0.004
+
+
+@pytest.fixture
+def no_network(monkeypatch):
+    def refuse(*args, **kwargs):
+        raise AssertionError("the test tried to reach the network")
+
+    monkeypatch.setattr(socket.socket, "connect", refuse)
+    monkeypatch.setattr(socket, "getaddrinfo", refuse)
+    monkeypatch.setattr(socket, "create_connection", refuse)
+
+
+def test_fastsam_random_weights_run_through_the_real_path(tmp_path, scene, no_network, monkeypatch):
+    from skipvla_ros.bench.detector import random_fastsam_weights
+
+    monkeypatch.setenv("YOLO_CONFIG_DIR", str(tmp_path))
+    weights = random_fastsam_weights(tmp_path / "random-fastsam.pt", scale="n")
+    source = make_mask_source("fastsam", weights=weights, imgsz=320, conf=0.0, max_det=8)  # random scores: low
+    sc, depth, ids = scene
+    rgb = colour(ids)
+    masks = source.masks(rgb)
+    assert masks.dtype == bool and masks.shape == (8, CAM.height, CAM.width)
+    boxes = Detector(source=source).detect(depth, CAM, CAMERA_POSE, rgb=rgb)
+    assert all(isinstance(b, Box) and np.all(b.extents > 0) for b in boxes)  # whatever random masks give
+    with pytest.raises(DetectionError, match="rgb8"):
+        Detector(source=source).detect(depth, CAM, CAMERA_POSE)
