@@ -1,0 +1,37 @@
+"""Shared VLA test assets: the tiny SmolVLA, built once per test session (offline), and observations.
+
+    from vla_fixtures import tiny_policy, observation  # noqa: F401  (pytest fixtures)
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+
+os.environ["HF_HUB_OFFLINE"] = "1"  # nothing may download; the tiny policy needs nothing
+
+TASK = "put the red block in the box"
+
+
+@pytest.fixture(scope="session")
+def tiny_policy(tmp_path_factory) -> str:
+    """Checkpoint folder of a tiny SmolVLA (random weights, default TinySpec)."""
+    from skipvla_ros.vla.tiny_policy import build_tiny_smolvla
+
+    return str(build_tiny_smolvla(tmp_path_factory.mktemp("tiny_smolvla")))
+
+
+def make_observation(seed: int = 0, workspace=(240, 320), wrist=(120, 160)):
+    from skipvla_ros.vla.backends import Observation
+
+    rng = np.random.default_rng(seed)
+    return Observation(images={"workspace": rng.integers(0, 256, (*workspace, 3), dtype=np.uint8),
+                               "wrist": rng.integers(0, 256, (*wrist, 3), dtype=np.uint8)},
+                       state=rng.uniform(-0.5, 0.5, 7), stamp=1.0)
+
+
+@pytest.fixture
+def observation():
+    return make_observation()
