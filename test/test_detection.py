@@ -222,3 +222,16 @@ def test_fastsam_random_weights_run_through_the_real_path(tmp_path, scene, no_ne
     assert all(isinstance(b, Box) and np.all(b.extents > 0) for b in boxes)  # whatever random masks give
     with pytest.raises(DetectionError, match="rgb8"):
         Detector(source=source).detect(depth, CAM, CAMERA_POSE)
+
+
+def test_arm_boxes_cover_the_links_at_the_joint_state():
+    from skipvla_ros.core.arm_boxes import ArmBoxes
+    from skipvla_ros.core.kinematics import Kinematics
+
+    q = {"joint1": 0.3, "joint2": 1.0, "joint3": 1.0, "joint4": -np.pi / 2, "joint5": 0.0, "joint6": -np.pi / 2,
+         "gripper": 0.05}
+    boxes = ArmBoxes().at(q, margin=0.0)
+    tcp, _ = Kinematics().fk([q[f"joint{i}"] for i in range(1, 7)])
+    assert len(boxes) >= 7 and all(np.all(hi > lo) for lo, hi in boxes)
+    assert any(np.all((tcp >= lo) & (tcp <= hi)) for lo, hi in boxes)
+    assert not any(np.all((tcp + [0, 0, -0.1] >= lo) & (tcp + [0, 0, -0.1] <= hi)) for lo, hi in boxes)

@@ -105,6 +105,7 @@ class DetectorConfig:
     table_voxel_size: float = 0.01      # [m] coarser grid for the RANSAC table fit
     plane_distance: float = 0.004       # [m] RANSAC inlier threshold
     plane_iterations: int = 200
+    table_window: float = 0.03          # [m] RANSAC among points this close to the most common height
     max_table_tilt_deg: float = 15.0    # the plane found must be this close to horizontal
     min_table_fraction: float = 0.2     # ... and hold this share of the workspace points
     min_height: float = 0.006           # [m] points lower than this above the table are table
@@ -260,17 +261,28 @@ def fit_table(points: np.ndarray, config: DetectorConfig) -> np.ndarray:
     """The table plane (a, b, c, d), unit normal pointing up; DetectionError if there is none."""
     import open3d as o3d
 
-    coarse = _cloud(points).voxel_down_sample(config.table_voxel_size)
-    if len(coarse.points) < 3:
+    coarse = np.asarray(_cloud(points).voxel_down_sample(config.table_voxel_size).points)
+    if len(coarse) < 10:
         raise DetectionError(f"no table: {len(points)} points in the workspace")
+    # RANSAC among the points near the most common height only (the table is the largest horizontal
+    # surface), then a least-squares refit to its inliers (RANSAC's plane is off by up to the threshold).
+    counts, edges = np.histogram(coarse[:, 2], bins=max(1, int(np.ptp(coarse[:, 2]) / 0.005)))
+    level = (edges[np.argmax(counts)] + edges[np.argmax(counts) + 1]) / 2
+    near = coarse[np.abs(coarse[:, 2] - level) <= config.table_window]
+    if len(near) < 3:
+        raise DetectionError(f"no table: {len(near)} points near the most common height {level:.3f} m")
     o3d.utility.random.seed(config.seed)
-    plane, inliers = coarse.segment_plane(config.plane_distance, 3, config.plane_iterations)
+    plane, _ = _cloud(near).segment_plane(config.plane_distance, 3, config.plane_iterations)
     plane = np.asarray(plane, dtype=float)
     plane /= np.linalg.norm(plane[:3])
-    if plane[2] < 0:
-        plane = -plane
+    inliers = coarse[np.abs(coarse @ plane[:3] + plane[3]) <= config.plane_distance]
+    centre = inliers.mean(axis=0)
+    normal = np.linalg.svd(inliers - centre, full_matrices=False)[2][2]
+    if normal[2] < 0:
+        normal = -normal
+    plane = np.r_[normal, -normal @ centre]
     tilt = np.degrees(np.arccos(np.clip(plane[2], -1.0, 1.0)))
-    share = len(inliers) / len(coarse.points)
+    share = len(inliers) / len(coarse)
     if tilt > config.max_table_tilt_deg or share < config.min_table_fraction:
         raise DetectionError(f"no table: the largest plane is tilted {tilt:.0f} deg and holds {share:.0%}"
                              f" of the workspace (need <= {config.max_table_tilt_deg:.0f} deg and"
