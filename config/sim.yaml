@@ -14,6 +14,8 @@ sim_arm:
     workspace_height: 240
     wrist_width: 160
     wrist_height: 120
-    # Workspace camera extrinsics (calibration), base frame: position and the point it looks at.
-    workspace_camera_xyz: [0.75, 0.0, 0.65]
-    workspace_camera_target: [0.3, 0.0, 0.0]
+    # Workspace camera extrinsics T_base_camera_optical, as a calibration gives them (box_detector reads
+    # the same numbers: a test checks they agree).
+    workspace_camera_translation: [0.58, -0.25, 0.55]
+    workspace_camera_quaternion: [0.828215, 0.446501, -0.160713, -0.298107]
+    workspace_fov_deg: 55.0

@@ -115,6 +115,18 @@ def joint_state_dict(msg: JointState) -> dict[str, float]:
     return dict(zip(msg.name, msg.position))
 
 
+def joint_positions(msg: JointState, names) -> np.ndarray:
+    """Positions of ``names`` in that order; ConversionError naming the missing joints or a bad message."""
+    named = joint_state_dict(msg)
+    missing = [n for n in names if n not in named]
+    if missing:
+        raise ConversionError(f"joint state lacks {missing}")
+    q = np.array([named[n] for n in names], dtype=float)
+    if not np.all(np.isfinite(q)):
+        raise ConversionError("NaN or Inf in the joint state")
+    return q
+
+
 def trajectory_msg(names, times, positions, velocities=None, stamp: Time | None = None,
                    frame_id: str = "") -> JointTrajectory:
     msg = JointTrajectory()
@@ -143,3 +155,88 @@ def trajectory_arrays(msg: JointTrajectory) -> tuple[np.ndarray, list[list[float
         if any(len(v) != len(msg.joint_names) for v in velocities):
             raise ConversionError("a point's velocities do not match the joint names")
     return times, positions, velocities
+
+
+# VL latents (/skipvla/vla/latent): Float32MultiArray [T, d], row-major. A Float32MultiArray has no
+# header, so the request id and the observation stamp travel in the first dimension's label:
+# ``layout.dim[0].label = "tokens|<request id>|<stamp ns>"``, ``layout.dim[1].label = "dim"``.
+def latent_msg(tokens: np.ndarray, request_id: str = "", stamp_ns: int = 0):
+    from std_msgs.msg import Float32MultiArray, MultiArrayDimension
+
+    tokens = np.asarray(tokens, dtype=np.float32)
+    if tokens.ndim != 2:
+        raise ConversionError(f"latent: expected [T, d] tokens, got shape {list(tokens.shape)}")
+    t, d = tokens.shape
+    msg = Float32MultiArray()
+    msg.layout.dim = [MultiArrayDimension(label=f"tokens|{request_id}|{int(stamp_ns)}", size=t, stride=t * d),
+                      MultiArrayDimension(label="dim", size=d, stride=d)]
+    msg.data = float32_data(tokens)
+    return msg
+
+
+def latent_arrays(msg) -> tuple[np.ndarray, str, int]:
+    """(tokens [T, d], request id, observation stamp in ns) of a latent message."""
+    dims = msg.layout.dim
+    if len(dims) != 2 or not dims[0].label.startswith("tokens|") or dims[1].label != "dim":
+        raise ConversionError(f"latent: expected dims tokens|<id>|<stamp ns>, dim; got {[x.label for x in dims]}")
+    t, d = dims[0].size, dims[1].size
+    if len(msg.data) != t * d:
+        raise ConversionError(f"latent: {len(msg.data)} values for [{t}, {d}]")
+    request_id, stamp_ns = dims[0].label[len("tokens|"):].rsplit("|", 1)
+    tokens = np.array(msg.data, dtype=np.float32).reshape(t, d)
+    return tokens, request_id, int(stamp_ns)
+
+
+def depth_metres(msg: Image) -> np.ndarray:
+    """A depth image (16UC1 / mono16 millimetres or 32FC1 metres) as float32 metres [H, W], NaN where
+    there is no return (0, negative or not finite)."""
+    array = msg_to_image(msg, ("16UC1", "mono16", "32FC1"))
+    depth = array.astype(np.float32) * np.float32(0.001) if array.dtype == np.uint16 else array.astype(np.float32)
+    depth[~(depth > 0) | ~np.isfinite(depth)] = np.nan
+    return depth
+
+
+# Object boxes (/skipvla/boxes): a DELETEALL marker, then per box a CUBE in namespace ``box`` (id = track
+# id, pose = centroid, identity orientation: axis-aligned in the frame, scale = extents) and a
+# TEXT_VIEW_FACING label in namespace ``box_label`` with the same id.
+BOX_NS, BOX_LABEL_NS = "box", "box_label"
+
+
+def box_markers(boxes, ids, stamp: Time, frame_id: str):
+    """MarkerArray of ``boxes`` (skipvla_ros.core.detection.Box) with their track ``ids``."""
+    from visualization_msgs.msg import Marker, MarkerArray
+
+    out = MarkerArray()
+    clear = Marker(action=Marker.DELETEALL)
+    clear.header.stamp, clear.header.frame_id = stamp, frame_id
+    out.markers.append(clear)
+    for box, i in zip(boxes, ids):
+        cube = Marker(type=Marker.CUBE, action=Marker.ADD, ns=BOX_NS, id=int(i))
+        cube.header.stamp, cube.header.frame_id = stamp, frame_id
+        cube.pose.position.x, cube.pose.position.y, cube.pose.position.z = (float(v) for v in box.center)
+        cube.pose.orientation.w = 1.0
+        cube.scale.x, cube.scale.y, cube.scale.z = (float(v) for v in box.extents)
+        cube.color.r, cube.color.g, cube.color.b, cube.color.a = 0.1, 0.8, 0.9, 0.5
+        ex, ey, ez = (100 * float(v) for v in box.extents)
+        label = Marker(type=Marker.TEXT_VIEW_FACING, action=Marker.ADD, ns=BOX_LABEL_NS, id=int(i),
+                       text=f"box {i} ({ex:.0f}x{ey:.0f}x{ez:.0f} cm)")
+        label.header.stamp, label.header.frame_id = stamp, frame_id
+        label.pose.position.x, label.pose.position.y = float(box.center[0]), float(box.center[1])
+        label.pose.position.z = float(box.center[2] + box.extents[2] / 2 + 0.03)
+        label.pose.orientation.w = 1.0
+        label.scale.z = 0.02
+        label.color.r = label.color.g = label.color.b = label.color.a = 1.0
+        out.markers += [cube, label]
+    return out
+
+
+def boxes_from_markers(msg) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """(id, centroid [3], extents [3]) of each box CUBE of a /skipvla/boxes MarkerArray."""
+    from visualization_msgs.msg import Marker
+
+    out = []
+    for m in msg.markers:
+        if m.ns == BOX_NS and m.type == Marker.CUBE and m.action == Marker.ADD:
+            p, s = m.pose.position, m.scale
+            out.append((m.id, np.array([p.x, p.y, p.z]), np.array([s.x, s.y, s.z])))
+    return out

@@ -15,7 +15,7 @@ from visualization_msgs.msg import MarkerArray
 from skipvla_ros import conversions, topics
 from skipvla_ros.core import robot_model
 from skipvla_ros.core.kinematics import Kinematics, top_down_quat
-from skipvla_ros.standins.expert_driver import joint_vector, objects_from_markers
+from skipvla_ros.standins.ground_truth import objects_from_markers
 
 ARM = robot_model.ARM_JOINTS
 
@@ -36,7 +36,7 @@ def sim(module_graph):
 
 
 def q_now(ros) -> np.ndarray:
-    return joint_vector(ros.js.wait(timeout=2, new=True))
+    return conversions.joint_positions(ros.js.wait(timeout=2, new=True), robot_model.ALL_JOINTS)
 
 
 def move_arm(ros, q, duration=2.0, settle=1.0):
@@ -87,7 +87,10 @@ def test_cameras_publish_realsense_style_images(sim):
 
 
 def test_trajectory_reaches_commanded_positions_within_1_mrad(sim):
-    target = q_now(sim)[:6] + np.array([0.3, 0.2, 0.2, -0.2, 0.3, 0.4])
+    limits = robot_model.joint_limits()
+    q = q_now(sim)[:6]
+    middle = (limits.lower[:6] + limits.upper[:6]) / 2
+    target = q + np.array([0.3, 0.2, 0.2, 0.2, 0.3, 0.4]) * np.sign(middle - q)   # towards the middle
     move_arm(sim, target, duration=2.0, settle=1.5)
     error = np.abs(q_now(sim)[:6] - target)
     assert error.max() < 1e-3, f"joint errors {error}"

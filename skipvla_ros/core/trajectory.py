@@ -46,6 +46,11 @@ class JointLimits:
     def clip(self, q: np.ndarray) -> np.ndarray:
         return np.clip(q, self.lower, self.upper)
 
+    def subset(self, names) -> "JointLimits":
+        """The limits of some of the joints, in the order of ``names`` (e.g. one controller's joints)."""
+        index = [self.names.index(n) for n in names]
+        return JointLimits.make(tuple(names), self.lower[index], self.upper[index], self.velocity[index])
+
 
 @dataclass(frozen=True)
 class Trajectory:

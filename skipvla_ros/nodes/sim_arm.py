@@ -26,11 +26,12 @@ from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_msgs.msg import Bool
 from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
-from visualization_msgs.msg import Marker, MarkerArray
+from visualization_msgs.msg import MarkerArray
 
 from skipvla_ros import conversions, params, topics
-from skipvla_ros.core import robot_model
+from skipvla_ros.core import robot_model, transforms
 from skipvla_ros.core import trajectory as traj
+from skipvla_ros.standins.ground_truth import objects_to_markers
 from skipvla_ros.standins.render_worker import RenderWorker
 from skipvla_ros.standins.yam_sim import YamSim
 
@@ -49,10 +50,14 @@ class SimArmParams:
     workspace_height: int = params.param(240, "workspace camera height [px]", low=16, high=1080)
     wrist_width: int = params.param(160, "wrist camera width [px]", low=16, high=1920)
     wrist_height: int = params.param(120, "wrist camera height [px]", low=16, high=1080)
-    workspace_camera_xyz: list = params.param(
-        [0.75, 0.0, 0.65], "workspace camera position in the base frame [m] (extrinsics, as calibrated)")
-    workspace_camera_target: list = params.param(
-        [0.3, 0.0, 0.0], "point the workspace camera looks at, base frame [m]")
+    workspace_camera_translation: list = params.param(
+        [0.58, -0.25, 0.55], "workspace camera extrinsics T_base_camera_optical: translation [m]")
+    workspace_camera_quaternion: list = params.param(
+        [0.828215, 0.446501, -0.160713, -0.298107],
+        "workspace camera extrinsics T_base_camera_optical: rotation quaternion x, y, z, w (optical frame:"
+        " z forward, x right, y down)")
+    workspace_fov_deg: float = params.param(55.0, "workspace camera vertical field of view [deg]", low=10.0,
+                                            high=120.0)
     base_frame: str = params.param("base", "frame of the arm base (URDF root link)")
     workspace_frame: str = params.param("workspace_camera_color_optical_frame", "workspace camera optical frame")
     wrist_frame: str = params.param("wrist_camera_color_optical_frame", "wrist camera optical frame")
@@ -74,14 +79,12 @@ class SimArm(Node):
     def __init__(self):
         super().__init__("sim_arm")
         self.p = params.declare(self, SimArmParams)
-        self.limits = robot_model.joint_limits()
-        arm_idx = [self.limits.names.index(n) for n in robot_model.ARM_JOINTS]
-        grip_idx = [self.limits.names.index(robot_model.GRIPPER_JOINT)]
-        self.arm_limits = traj.JointLimits.make(robot_model.ARM_JOINTS, self.limits.lower[arm_idx],
-                                                self.limits.upper[arm_idx], self.limits.velocity[arm_idx])
-        self.grip_limits = traj.JointLimits.make((robot_model.GRIPPER_JOINT,), self.limits.lower[grip_idx],
-                                                 self.limits.upper[grip_idx], self.limits.velocity[grip_idx])
-        camera = {"position": self.p.workspace_camera_xyz, "target": self.p.workspace_camera_target}
+        limits = robot_model.joint_limits()
+        self.arm_limits = limits.subset(robot_model.ARM_JOINTS)
+        self.grip_limits = limits.subset((robot_model.GRIPPER_JOINT,))
+        camera = {"T_base_camera": transforms.pose_matrix(self.p.workspace_camera_translation,
+                                                          self.p.workspace_camera_quaternion),
+                  "fov_deg": self.p.workspace_fov_deg}
         self.seed = self.p.seed
         self.sim = YamSim(task=self.p.task, seed=self.seed, colour=self.p.colour,
                           time_step=1.0 / self.p.physics_rate_hz, camera_config=camera)
@@ -257,20 +260,7 @@ class SimArm(Node):
     def _publish_ground_truth(self) -> None:
         with self.lock:
             objects = self.sim.objects()
-        stamp = self.get_clock().now().to_msg()
-        markers = MarkerArray()
-        for i, obj in enumerate(objects):
-            m = Marker(type=Marker.CUBE, action=Marker.ADD, id=i, ns=obj.name)
-            m.header.stamp = stamp
-            m.header.frame_id = self.p.base_frame
-            m.pose.position.x, m.pose.position.y, m.pose.position.z = (float(v) for v in obj.position)
-            (m.pose.orientation.x, m.pose.orientation.y, m.pose.orientation.z,
-             m.pose.orientation.w) = (float(v) for v in obj.quat_xyzw)
-            m.scale.x, m.scale.y, m.scale.z = (float(v) for v in obj.size)
-            m.color.r, m.color.g, m.color.b, m.color.a = (float(v) for v in obj.colour)
-            m.text = obj.kind
-            markers.markers.append(m)
-        self.objects_pub.publish(markers)
+        self.objects_pub.publish(objects_to_markers(objects, self.get_clock().now().to_msg(), self.p.base_frame))
 
     def _on_reset(self, _request, response):
         with self.lock:
@@ -311,17 +301,19 @@ class SimArm(Node):
 
 
 def main(args=None):
+    rclpy.init(args=args)
+    node = None
     try:
-        with rclpy.init(args=args):
-            node = SimArm()
-            executor = MultiThreadedExecutor(num_threads=2)
-            executor.add_node(node)
-            try:
-                executor.spin()
-            finally:
-                node.destroy_node()
+        node = SimArm()
+        executor = MultiThreadedExecutor(num_threads=2)
+        executor.add_node(node)
+        executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
 
 
 if __name__ == "__main__":

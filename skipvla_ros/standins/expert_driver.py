@@ -23,23 +23,7 @@ from skipvla_ros import conversions, topics
 from skipvla_ros.client import RosClient
 from skipvla_ros.core import robot_model
 from skipvla_ros.standins.expert import ScriptedExpert
-from skipvla_ros.standins.yam_sim import SimObject
-
-
-def objects_from_markers(msg: MarkerArray) -> list[SimObject]:
-    """``/sim/objects`` markers (ns = object name, text = kind) back to the stand-in's objects."""
-    out = []
-    for m in msg.markers:
-        p, o, s, c = m.pose.position, m.pose.orientation, m.scale, m.color
-        out.append(SimObject(name=m.ns, kind=m.text, colour=(c.r, c.g, c.b, c.a),
-                             position=np.array([p.x, p.y, p.z]), quat_xyzw=np.array([o.x, o.y, o.z, o.w]),
-                             size=np.array([s.x, s.y, s.z])))
-    return out
-
-
-def joint_vector(msg: JointState) -> np.ndarray:
-    named = conversions.joint_state_dict(msg)
-    return np.array([named[n] for n in robot_model.ALL_JOINTS])
+from skipvla_ros.standins.ground_truth import objects_from_markers
 
 
 @dataclass
@@ -90,7 +74,7 @@ class ExpertDriver:
             if last is not None and last.data:
                 success = True
                 break
-            q = joint_vector(self.joint_states.last())
+            q = conversions.joint_positions(self.joint_states.last(), robot_model.ALL_JOINTS)
             actions = expert.chunk(q, objects_from_markers(self.objects.last()), self.k)[: self.n]
             self._send(actions)
             chunks += 1

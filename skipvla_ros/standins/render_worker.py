@@ -8,6 +8,7 @@ snapshot of the physics state, renders, and sends the images back through a pipe
 from __future__ import annotations
 
 import multiprocessing as mp
+import signal
 
 
 def _serve(conn, sim_kwargs: dict) -> None:
@@ -15,6 +16,7 @@ def _serve(conn, sim_kwargs: dict) -> None:
     from skipvla_ros.standins.yam_sim import YamSim
 
     die_with_parent()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the node closes the worker on its own shutdown
     sim = YamSim(**sim_kwargs)
     while True:
         try:
@@ -29,7 +31,7 @@ def _serve(conn, sim_kwargs: dict) -> None:
         wrist = sim.render_wrist(wr_w, wr_h)
         conn.send({"workspace_rgb": rgb, "workspace_depth": depth, "wrist_rgb": wrist,
                    "workspace_intrinsics": sim.intrinsics(ws_w, ws_h),
-                   "wrist_intrinsics": sim.intrinsics(wr_w, wr_h, camera="wrist")})
+                   "wrist_intrinsics": sim.intrinsics(wr_w, wr_h, wrist=True)})
 
 
 class RenderWorker:

@@ -1,0 +1,74 @@
+"""``skipvla run``: nodes start as processes, SIGINT stops them all, and no process outlives the runner,
+even when the runner is killed with SIGKILL."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+from skipvla_ros import rosenv
+
+
+def descendants(pid: int) -> set[int]:
+    out, todo = set(), [pid]
+    while todo:
+        p = todo.pop()
+        try:
+            with open(f"/proc/{p}/task/{p}/children") as f:
+                kids = [int(k) for k in f.read().split()]
+        except FileNotFoundError:
+            continue
+        out.update(kids)
+        todo.extend(kids)
+    return out
+
+
+def alive(pid: int) -> bool:
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def start_runner(tmp_path):
+    domain = rosenv.free_domain_id()
+    cmd = [sys.executable, "-m", "skipvla_ros.cli", "run", "sim.yaml", "--nodes", "sim_arm",
+           "--domain-id", str(domain), "--log-dir", str(tmp_path)]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    deadline = time.monotonic() + 90
+    lines = []
+    for line in proc.stdout:
+        lines.append(line)
+        if "[skipvla run] up:" in line:
+            break
+        if time.monotonic() > deadline:
+            break
+    assert any("up: sim_arm" in line for line in lines), "".join(lines)
+    time.sleep(2.0)  # the render worker of sim_arm is a grandchild: let it start
+    return proc, domain
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL])
+def test_runner_leaves_no_orphans(tmp_path, sig):
+    proc, domain = start_runner(tmp_path)
+    try:
+        children = descendants(proc.pid)
+        assert len(children) >= 2, "sim_arm and its render worker expected"
+        proc.send_signal(sig)
+        proc.wait(30)
+        if sig == signal.SIGINT:
+            assert proc.returncode == 0
+        deadline = time.monotonic() + 15
+        while time.monotonic() < deadline and any(alive(p) for p in children):
+            time.sleep(0.2)
+        assert not [p for p in children if alive(p)], "processes outlived the runner"
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        rosenv.release_domain_id(domain)
