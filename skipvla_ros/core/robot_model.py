@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from skipvla_ros.core.trajectory import JointLimits
+from skipvla_ros.params import param
 
 ARM_JOINTS = ("joint1", "joint2", "joint3", "joint4", "joint5", "joint6")
 GRIPPER_JOINT = "gripper"
@@ -303,3 +304,23 @@ def motion_limits(overrides: dict | None = None) -> MotionLimits:
     if np.any(acc <= 0) or np.any(jerk <= 0):
         raise ValueError("motion limits: acceleration and jerk must be > 0")
     return MotionLimits(ALL_JOINTS, acc, jerk)
+
+
+@dataclass
+class LimitParams:
+    """Joint limit parameters shared by every node that commands or checks the arm (a params dataclass
+    mixin: ``class SimArmParams(LimitParams)``); positions always come from the model."""
+    arm_velocity_limit: float = param(DEFAULT_VELOCITY["arm"], "velocity limit of each arm joint [rad/s]",
+                                      low=0.01, high=20.0)
+    gripper_velocity_limit: float = param(DEFAULT_VELOCITY["gripper"], "velocity limit of the gripper opening [m/s]",
+                                          low=0.001, high=2.0)
+    arm_acceleration_limit: float = param(DEFAULT_ACCELERATION["arm"], "acceleration limit of each arm joint"
+                                          " [rad/s^2]", low=0.01, high=200.0)
+    arm_jerk_limit: float = param(DEFAULT_JERK["arm"], "jerk limit of each arm joint [rad/s^3]", low=0.01,
+                                  high=5000.0)
+
+    def limit_overrides(self) -> dict:
+        return {"arm": {"velocity": self.arm_velocity_limit, "acceleration": self.arm_acceleration_limit,
+                        "jerk": self.arm_jerk_limit},
+                "gripper": {"velocity": self.gripper_velocity_limit}}
+

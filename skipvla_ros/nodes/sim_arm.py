@@ -37,7 +37,7 @@ from skipvla_ros.standins.yam_sim import YamSim
 
 
 @dataclass
-class SimArmParams:
+class SimArmParams(robot_model.LimitParams):
     task: str = params.param("single", "task of the scene", choices=("single", "multi", "stack"))
     colour: str = params.param("red", "block colour of the `single` task", choices=("red", "green", "blue"))
     seed: int = params.param(0, "layout seed of the first episode; /sim/reset moves to the next", low=0)
@@ -79,7 +79,7 @@ class SimArm(Node):
     def __init__(self):
         super().__init__("sim_arm")
         self.p = params.declare(self, SimArmParams)
-        limits = robot_model.joint_limits()
+        limits = robot_model.joint_limits(self.p.limit_overrides())
         self.arm_limits = limits.subset(robot_model.ARM_JOINTS)
         self.grip_limits = limits.subset((robot_model.GRIPPER_JOINT,))
         camera = {"T_base_camera": transforms.pose_matrix(self.p.workspace_camera_translation,
