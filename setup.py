@@ -7,6 +7,7 @@ PACKAGE = "skipvla_ros"
 # One entry per node: `ros2 run skipvla_ros <name>` on a ROS install, `<name>` on a pip install.
 NODES = {
     "sim_arm": "skipvla_ros.nodes.sim_arm:main",
+    "vla": "skipvla_ros.nodes.vla:main",
 }
 
 setup(

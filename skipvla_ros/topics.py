@@ -24,6 +24,18 @@ SIM_OBJECTS = "/sim/objects"
 SIM_TASK_SUCCESS = "/sim/task_success"
 SIM_RESET = "/sim/reset"
 
+# Synchronised observation (camera_bridge) and the task instruction (operator).
+OBS_WORKSPACE_RGB = "/skipvla/obs/workspace/rgb"
+OBS_WRIST_RGB = "/skipvla/obs/wrist/rgb"
+TASK = "/skipvla/task"
+
+# VLA node: requests (std_msgs/Header, frame_id = request id) and results carrying the same id.
+VLA_REQUEST = "/skipvla/vla/request"
+VLA_FEATURES_REQUEST = "/skipvla/vla/features_request"
+VLA_ACTION_CHUNK = "/skipvla/vla/action_chunk"
+VLA_LATENT = "/skipvla/vla/latent"
+VLA_STATUS = "/skipvla/vla/status"
+
 
 @lru_cache(maxsize=None)
 def qos(kind: str):

@@ -1,0 +1,358 @@
+"""``vla``: the VLA inference node (paper: pi_vla, its action chunk A_s (Eq. 3) and its VL tokens F_vl).
+
+A request on ``/skipvla/vla/request`` (std_msgs/Header, ``frame_id`` = request id) runs the backend on
+the newest synchronised observation (workspace and wrist RGB from camera_bridge, the joint state nearest
+their stamp, the task) and publishes
+
+- ``/skipvla/vla/action_chunk``: trajectory_msgs/JointTrajectory, K points over ``joint1..joint6,
+  gripper``, point k at (k+1)/``control_rate_hz``; ``header.frame_id`` = the request id, ``header.stamp`` =
+  the observation's stamp;
+- ``/skipvla/vla/latent``: std_msgs/Float32MultiArray [T, d], dims ``tokens|<request id>|<stamp ns>`` and
+  ``dim`` (``conversions.latent_arrays`` reads it), from the same forward pass.
+
+A request on ``/skipvla/vla/features_request`` publishes the latent only (a VLM prefix pass, no denoising).
+Every request ends with one diagnostic_msgs/DiagnosticStatus on ``/skipvla/vla/status`` (``hardware_id`` =
+request id; level OK with the timings, WARN when refused because the queue is full, ERROR with the reason
+for a malformed or missing observation or a failed inference). Inference runs in a worker thread; up to
+``queue_size`` requests wait behind the running one, in order; one more is refused. Counts, latencies and
+the queue are on ``/diagnostics`` once a second, and each error at once.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from sensor_msgs.msg import Image, JointState
+from std_msgs.msg import Float32MultiArray, Header, String
+from trajectory_msgs.msg import JointTrajectory
+from visualization_msgs.msg import MarkerArray
+
+from skipvla_ros import conversions, params, topics
+from skipvla_ros.core import robot_model
+from skipvla_ros.vla import backends
+
+CAMERA_TOPICS = {backends.WORKSPACE: topics.OBS_WORKSPACE_RGB, backends.WRIST: topics.OBS_WRIST_RGB}
+CHUNK, FEATURES = "chunk", "features"
+
+
+@dataclass
+class VlaParams:
+    backend: str = params.param("lerobot", "inference backend: lerobot (a checkpoint) or scripted (sim STAND-IN:"
+                                " scripted expert actions, lerobot VL tokens)", choices=tuple(backends.BACKENDS))
+    policy_path: str = params.param("", "lerobot backend: policy checkpoint folder (config.json, model.safetensors,"
+                                    " policy_preprocessor.json, policy_postprocessor.json)")
+    feature_policy_path: str = params.param("", "scripted backend: the lerobot checkpoint whose VL tokens it publishes")
+    feature_map: list = params.param(
+        [f"{k}={v}" for k, v in backends.DEFAULT_FEATURE_MAP.items()],
+        "policy input feature=observation, one entry each; observations: workspace, wrist (cameras), state"
+        " (joint1..joint6, gripper)")
+    vlm_path: str = params.param("", "SmolVLA only: local VLM folder replacing the checkpoint's vlm_model_name")
+    device: str = params.param("cpu", "torch device (cpu, cuda, cuda:1, mps)")
+    torch_threads: int = params.param(0, "torch intra-op threads; 0: torch's default", low=0, high=256)
+    resize_images: bool = params.param(False, "resize camera images to the policy's input size (else a size"
+                                       " mismatch is an error)")
+    task: str = params.param("", "task instruction until one arrives on /skipvla/task")
+    control_rate_hz: float = params.param(30.0, "control rate: chunk point k is at (k+1)/rate [Hz]",
+                                          low=1.0, high=1000.0)
+    chunk_size: int = params.param(0, "K: actions published per chunk; 0: the policy's n_action_steps (scripted:"
+                                   " 50)", low=0, high=1000)
+    latency_s: float = params.param(0.25, "scripted stand-in: emulated chunk latency [s] (a pi0.5-class model on"
+                                    " robot-side compute), slept on top of the real compute", low=0.0, high=10.0)
+    features_latency_frac: float = params.param(
+        0.6, "scripted stand-in: features-only latency as a fraction of latency_s (pi0's prefix share)",
+        low=0.0, high=1.0)
+    expert_speed: float = params.param(1.0, "scripted stand-in: speed factor of the scripted expert",
+                                       low=0.1, high=10.0)
+    queue_size: int = params.param(2, "requests that may wait while one runs; one more is refused (WARN status)",
+                                   low=0, high=100)
+    max_obs_age_s: float = params.param(1.0, "refuse an observation older than this on the node clock [s]; 0: any",
+                                        low=0.0, high=3600.0)
+    max_skew_s: float = params.param(0.02, "largest stamp difference between the two camera images [s]",
+                                     low=0.0, high=1.0)
+    joint_state_buffer: int = params.param(200, "joint states kept to match the image stamp", low=1, high=10000)
+
+
+def parse_feature_map(entries: list[str]) -> dict[str, str]:
+    out = {}
+    for entry in entries:
+        name, sep, key = entry.partition("=")
+        if not sep or not name.strip() or not key.strip():
+            raise ValueError(f"feature_map entry {entry!r}: expected feature=observation")
+        out[name.strip()] = key.strip()
+    return out
+
+
+def _kv(values: dict) -> list[KeyValue]:
+    return [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+
+
+@dataclass
+class Request:
+    kind: str  # CHUNK or FEATURES
+    request_id: str
+    received: float  # time.monotonic()
+
+
+class VlaNode(Node):
+    def __init__(self):
+        super().__init__("vla")
+        self.p = params.declare(self, VlaParams)
+        self.backend = self._make_backend()
+        unknown = set(self.backend.cameras) - set(CAMERA_TOPICS)
+        if unknown:
+            raise ValueError(f"the policy reads cameras {sorted(unknown)}; this node has {sorted(CAMERA_TOPICS)}")
+        if self.backend.action_dim != len(robot_model.ALL_JOINTS):
+            raise ValueError(f"the policy's actions have {self.backend.action_dim} values; the arm takes"
+                             f" {len(robot_model.ALL_JOINTS)} ({', '.join(robot_model.ALL_JOINTS)})")
+        self.k = min(self.p.chunk_size or self.backend.chunk_size, self.backend.chunk_size)
+
+        self.lock = threading.Lock()
+        self.images = {cam: deque(maxlen=8) for cam in self.backend.cameras}
+        self.joint_states: deque[tuple[float, JointState]] = deque(maxlen=self.p.joint_state_buffer)
+        self.task = self.p.task
+        self.objects = None
+        self.counts = {"chunk_queries": 0, "features_queries": 0, "errors": 0, "refused": 0}
+        self.latency = {CHUNK: deque(maxlen=100), FEATURES: deque(maxlen=100)}
+        self.last = {"compute_ms": 0.0, "wait_ms": 0.0, "error": ""}
+        self.pending = 0  # requests accepted and not yet answered (running + queued)
+        self.requests: queue.Queue[Request | None] = queue.Queue()
+
+        self.chunk_pub = self.create_publisher(JointTrajectory, topics.VLA_ACTION_CHUNK, topics.qos("events"))
+        self.latent_pub = self.create_publisher(Float32MultiArray, topics.VLA_LATENT, topics.qos("events"))
+        self.status_pub = self.create_publisher(DiagnosticStatus, topics.VLA_STATUS, topics.qos("events"))
+        self.diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.qos("events"))
+        for cam in self.backend.cameras:
+            self.create_subscription(Image, CAMERA_TOPICS[cam], lambda m, c=cam: self._on_image(c, m),
+                                     topics.qos("sensor"))
+        self.create_subscription(JointState, topics.JOINT_STATES, self._on_joint_state, topics.qos("state"))
+        self.create_subscription(String, topics.TASK, self._on_task, topics.qos("latched"))
+        if self.p.backend == "scripted":
+            self.create_subscription(MarkerArray, topics.SIM_OBJECTS, self._on_objects, topics.qos("latched"))
+        self.create_subscription(Header, topics.VLA_REQUEST, lambda m: self._on_request(CHUNK, m),
+                                 topics.qos("events"))
+        self.create_subscription(Header, topics.VLA_FEATURES_REQUEST, lambda m: self._on_request(FEATURES, m),
+                                 topics.qos("events"))
+        self.create_timer(1.0, self._publish_diagnostics)
+        self.worker = threading.Thread(target=self._work, name="vla_inference", daemon=True)
+        self.worker.start()
+        self.get_logger().info(f"VLA up: {self.backend.describe()}; K={self.k} of {self.backend.chunk_size},"
+                               f" A={self.backend.action_dim}, cameras {list(self.backend.cameras)},"
+                               f" task {self.task!r}")
+
+    def _make_backend(self) -> backends.Backend:
+        p = self.p
+        common = {"feature_map": parse_feature_map(p.feature_map), "device": p.device,
+                  "torch_threads": p.torch_threads, "resize_images": p.resize_images, "vlm_path": p.vlm_path}
+        if p.backend == "lerobot":
+            if not p.policy_path:
+                raise ValueError("parameter policy_path: the lerobot backend needs a checkpoint folder")
+            return backends.make_backend("lerobot", policy_path=p.policy_path, **common)
+        if not p.feature_policy_path:
+            raise ValueError("parameter feature_policy_path: the scripted stand-in reads VL tokens from a lerobot"
+                             " checkpoint (e.g. `skipvla make-tiny-policy DIR`)")
+        return backends.make_backend(
+            "scripted", feature_policy_path=p.feature_policy_path, latency_s=p.latency_s,
+            features_latency_frac=p.features_latency_frac, chunk_size=p.chunk_size or 50,
+            control_rate_hz=p.control_rate_hz, expert_options={"speed": p.expert_speed}, **common)
+
+    # ---- inputs (executor thread) ----
+    def _on_image(self, camera: str, msg: Image) -> None:
+        with self.lock:
+            self.images[camera].append(msg)
+
+    def _on_joint_state(self, msg: JointState) -> None:
+        with self.lock:
+            self.joint_states.append((conversions.from_time(msg.header.stamp), msg))
+
+    def _on_task(self, msg: String) -> None:
+        with self.lock:
+            changed = msg.data != self.task
+            self.task = msg.data
+        if changed:
+            self.get_logger().info(f"task: {msg.data!r}")
+
+    def _on_objects(self, msg: MarkerArray) -> None:
+        with self.lock:
+            self.objects = msg
+
+    def _on_request(self, kind: str, msg: Header) -> None:
+        request = Request(kind, msg.frame_id, time.monotonic())
+        with self.lock:
+            accept = self.pending < self.p.queue_size + 1
+            if accept:
+                self.pending += 1
+            else:
+                self.counts["refused"] += 1
+        if not accept:
+            reason = f"busy: one request running, {self.p.queue_size} queued (queue_size {self.p.queue_size})"
+            self.get_logger().warn(f"{kind} request {msg.frame_id!r} refused: {reason}")
+            self._status(request, DiagnosticStatus.WARN, f"refused: {reason}", {})
+            return
+        self.requests.put(request)
+
+    # ---- observation ----
+    def _observation(self) -> tuple[backends.Observation, str, object]:
+        """The newest synchronised observation, the task and the observation's stamp (as received);
+        ObservationError says what is wrong."""
+        with self.lock:
+            images = {cam: list(buf) for cam, buf in self.images.items()}
+            states = list(self.joint_states)
+            task, objects = self.task, self.objects
+        if not task:
+            raise backends.ObservationError("no task: publish one on /skipvla/task or set the task parameter")
+        ref = self.backend.cameras[0]
+        if not images[ref]:
+            raise backends.ObservationError(f"no {ref} image received on {CAMERA_TOPICS[ref]}")
+        ref_msg = images[ref][-1]
+        stamp = conversions.from_time(ref_msg.header.stamp)
+        if self.p.max_obs_age_s > 0:
+            age = conversions.from_time(self.get_clock().now().to_msg()) - stamp
+            if age > self.p.max_obs_age_s:
+                raise backends.ObservationError(f"stale observation: the newest {ref} image is {age:.2f} s old"
+                                                f" (max_obs_age_s {self.p.max_obs_age_s})")
+        arrays = {}
+        for cam, msgs in images.items():
+            match = min(msgs, key=lambda m: abs(conversions.from_time(m.header.stamp) - stamp), default=None)
+            if match is None or abs(conversions.from_time(match.header.stamp) - stamp) > self.p.max_skew_s:
+                raise backends.ObservationError(f"no {cam} image within {self.p.max_skew_s} s of the {ref} image"
+                                                f" (stamp {stamp:.3f}) on {CAMERA_TOPICS[cam]}")
+            try:
+                arrays[cam] = conversions.msg_to_image(match, "rgb8")
+            except conversions.ConversionError as e:
+                raise backends.ObservationError(f"{cam} image on {CAMERA_TOPICS[cam]}: {e}") from None
+        if not states:
+            raise backends.ObservationError(f"no joint state received on {topics.JOINT_STATES}")
+        _, js = min(states, key=lambda s: abs(s[0] - stamp))
+        try:
+            named = conversions.joint_state_dict(js)
+            state = np.array([named[n] for n in robot_model.ALL_JOINTS], dtype=float)
+        except (conversions.ConversionError, KeyError) as e:
+            raise backends.ObservationError(f"joint state lacks {e} (needs {', '.join(robot_model.ALL_JOINTS)})") \
+                from None
+        sim_objects = None
+        if self.p.backend == "scripted" and objects is not None:
+            from skipvla_ros.standins.expert_driver import objects_from_markers
+
+            sim_objects = objects_from_markers(objects)
+        return backends.Observation(arrays, state, stamp, sim_objects), task, ref_msg.header.stamp
+
+    # ---- inference (worker thread) ----
+    def _work(self) -> None:
+        while True:
+            request = self.requests.get()
+            if request is None:
+                return
+            try:
+                self._serve(request)
+            finally:
+                with self.lock:
+                    self.pending -= 1
+
+    def _serve(self, request: Request) -> None:
+        queued_ms = (time.monotonic() - request.received) * 1e3
+        try:
+            obs, task, stamp_msg = self._observation()
+            if request.kind == CHUNK:
+                result = self.backend.chunk(obs, task)
+                tokens, timing = result.tokens, result.timing
+            else:
+                result = self.backend.features(obs, task)
+                tokens, timing = result.tokens, result.timing
+        except (backends.ObservationError, backends.NoFeaturesError) as e:
+            self._error(request, str(e))
+            return
+        except Exception as e:  # a failed inference must not take the node down
+            self._error(request, f"inference failed: {type(e).__name__}: {e}")
+            return
+        if request.kind == CHUNK:
+            actions = result.actions[: self.k]
+            if actions.shape != (self.k, len(robot_model.ALL_JOINTS)) or not np.all(np.isfinite(actions)):
+                self._error(request, f"backend returned actions of shape {list(actions.shape)} or non-finite values")
+                return
+            times = (np.arange(self.k) + 1) / self.p.control_rate_hz
+            self.chunk_pub.publish(conversions.trajectory_msg(robot_model.ALL_JOINTS, times, actions,
+                                                              stamp=stamp_msg, frame_id=request.request_id))
+        if tokens is not None:
+            stamp_ns = stamp_msg.sec * 1_000_000_000 + stamp_msg.nanosec
+            self.latent_pub.publish(conversions.latent_msg(tokens, request.request_id, stamp_ns))
+        total_ms = (time.monotonic() - request.received) * 1e3
+        with self.lock:
+            self.counts[f"{request.kind}_queries"] += 1
+            self.latency[request.kind].append(total_ms)
+            self.last.update(compute_ms=timing.compute_s * 1e3, wait_ms=timing.wait_s * 1e3)
+        values = {"compute_ms": f"{timing.compute_s * 1e3:.1f}", "emulated_wait_ms": f"{timing.wait_s * 1e3:.1f}",
+                  "queued_ms": f"{queued_ms:.1f}", "total_ms": f"{total_ms:.1f}"}
+        if tokens is not None:
+            values["tokens"] = f"{tokens.shape[0]}x{tokens.shape[1]}"
+        self._status(request, DiagnosticStatus.OK, f"{request.kind} done", values)
+
+    def _error(self, request: Request, reason: str) -> None:
+        self.get_logger().error(f"{request.kind} request {request.request_id!r}: {reason}")
+        with self.lock:
+            self.counts["errors"] += 1
+            self.last["error"] = reason
+        status = self._status(request, DiagnosticStatus.ERROR, reason, {})
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status.append(status)
+        self.diag_pub.publish(array)
+
+    def _status(self, request: Request, level: int, message: str, values: dict) -> DiagnosticStatus:
+        status = DiagnosticStatus(level=level, name="vla: request", message=message,
+                                  hardware_id=request.request_id,
+                                  values=_kv({"request_id": request.request_id, "kind": request.kind, **values}))
+        self.status_pub.publish(status)
+        return status
+
+    # ---- diagnostics (executor thread) ----
+    def _publish_diagnostics(self) -> None:
+        with self.lock:
+            values = {**self.counts, "queue_depth": max(self.pending - 1, 0), "busy": self.pending > 0,
+                      "queue_size": self.p.queue_size, "last_compute_ms": f"{self.last['compute_ms']:.1f}",
+                      "last_emulated_wait_ms": f"{self.last['wait_ms']:.1f}", "last_error": self.last["error"]}
+            for kind, samples in self.latency.items():
+                if samples:
+                    values[f"{kind}_latency_ms_p50"] = f"{np.percentile(samples, 50):.1f}"
+                    values[f"{kind}_latency_ms_max"] = f"{max(samples):.1f}"
+        values.update(backend=self.backend.describe(), K=self.k, A=self.backend.action_dim, task=self.task)
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status.append(DiagnosticStatus(level=DiagnosticStatus.OK, name="vla", message="running",
+                                             hardware_id=self.p.backend, values=_kv(values)))
+        self.diag_pub.publish(array)
+
+    def destroy_node(self):
+        self.requests.put(None)
+        self.worker.join(timeout=5.0)
+        super().destroy_node()
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = VlaNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ValueError, OSError) as e:  # a bad parameter or checkpoint: say why, exit 1
+        rclpy.logging.get_logger("vla").fatal(f"cannot start: {e}")
+        raise SystemExit(1) from None
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+if __name__ == "__main__":
+    main()
