@@ -7,6 +7,8 @@ PACKAGE = "skipvla_ros"
 # One entry per node: `ros2 run skipvla_ros <name>` on a ROS install, `<name>` on a pip install.
 NODES = {
     "sim_arm": "skipvla_ros.nodes.sim_arm:main",
+    "camera_bridge": "skipvla_ros.nodes.camera_bridge:main",
+    "box_detector": "skipvla_ros.nodes.box_detector:main",
     "vla": "skipvla_ros.nodes.vla:main",
 }
 

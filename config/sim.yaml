@@ -19,3 +19,17 @@ sim_arm:
     workspace_camera_translation: [0.58, -0.25, 0.55]
     workspace_camera_quaternion: [0.828215, 0.446501, -0.160713, -0.298107]
     workspace_fov_deg: 55.0
+
+camera_bridge:
+  ros__parameters:
+    # sim_arm stamps the three images of a frame alike; a RealSense pair is within a few ms.
+    max_skew_s: 0.02
+
+box_detector:
+  ros__parameters:
+    mask_source: geometric      # the robot profile uses fastsam with a weights file
+    rate_hz: 2.0
+    stride: 1                   # 320x240 frames: every pixel (2 for 640x480)
+    # The same T_base_camera_optical as sim_arm's workspace camera (calibration).
+    camera_translation: [0.58, -0.25, 0.55]
+    camera_quaternion: [0.828215, 0.446501, -0.160713, -0.298107]

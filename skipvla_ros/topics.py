@@ -26,8 +26,14 @@ SIM_RESET = "/sim/reset"
 
 # Synchronised observation (camera_bridge) and the task instruction (operator).
 OBS_WORKSPACE_RGB = "/skipvla/obs/workspace/rgb"
+OBS_WORKSPACE_DEPTH = "/skipvla/obs/workspace/depth"          # 32FC1 metres, registered to the rgb
+OBS_WORKSPACE_INFO = "/skipvla/obs/workspace/camera_info"
 OBS_WRIST_RGB = "/skipvla/obs/wrist/rgb"
 TASK = "/skipvla/task"
+
+# Box detector: MarkerArray of the object boxes (base frame), and requests for the latest at once.
+BOXES = "/skipvla/boxes"
+BOXES_REQUEST = "/skipvla/boxes/request"
 
 # VLA node: requests (std_msgs/Header, frame_id = request id) and results carrying the same id.
 VLA_REQUEST = "/skipvla/vla/request"

@@ -1,0 +1,279 @@
+"""``box_detector``: the object boxes B = {b_i} of the target pose predictor, from the synchronised
+workspace depth (``skipvla_ros.core.detection``: masks -> points -> DBSCAN -> boxes).
+
+Subscribes to ``/skipvla/obs/workspace/{depth,camera_info}`` (and ``rgb`` for the ``fastsam`` mask
+source), ``/joint_states`` (the arm's links are cut out of the points at the current joint state) and
+``/skipvla/task`` (a new task is a new episode: box ids start over). Publishes a MarkerArray on
+``/skipvla/boxes`` (frame ``base``: a CUBE per box in namespace ``box`` with its track id, a text label
+beside it; see ``conversions.box_markers``; transient local, so a late subscriber gets the last set)
+every ``1 / rate_hz`` s from the newest frame, and at once on a ``/skipvla/boxes/request``
+(std_msgs/Header; the reply is the latest boxes, stamped with their frame's time), so a planner never
+waits for the next frame.
+
+Bad input (a frame the detector cannot use, a missing camera_info, a joint state without the arm's
+joints) is logged with the reason and counted on ``/diagnostics``; the last good boxes stay.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
+from rclpy.node import Node
+from sensor_msgs.msg import CameraInfo, Image, JointState
+from std_msgs.msg import Header, String
+from visualization_msgs.msg import MarkerArray
+
+from skipvla_ros import conversions, params, topics
+from skipvla_ros.core import detection
+
+
+@dataclass
+class BoxDetectorParams:
+    mask_source: str = params.param("fastsam", "where object masks come from: fastsam (weights file) or"
+                                    " geometric (no weights: table plane + clustering)",
+                                    choices=tuple(detection.MASK_SOURCES))
+    fastsam_weights: str = params.param("~/.cache/skipvla_ros/weights/FastSAM-s.pt",
+                                        "FastSAM weights file (nothing is downloaded)")
+    fallback_to_geometric: bool = params.param(
+        False, "with the FastSAM weights missing, use the geometric source instead of exiting")
+    fastsam_imgsz: int = params.param(640, "FastSAM inference size [px]", low=32, high=2048)
+    fastsam_conf: float = params.param(0.4, "FastSAM mask confidence threshold", low=0.0, high=1.0)
+    fastsam_iou: float = params.param(0.9, "FastSAM NMS IoU threshold", low=0.0, high=1.0)
+    fastsam_device: str = params.param("cpu", "torch device of FastSAM (cpu, cuda, cuda:0)")
+    camera_translation: list = params.param(
+        [0.58, -0.25, 0.55], "T_base_camera_optical translation [m] (calibration of the workspace camera)")
+    camera_quaternion: list = params.param(
+        [0.828215, 0.446501, -0.160713, -0.298107], "T_base_camera_optical rotation, quaternion x y z w")
+    base_frame: str = params.param("base", "frame of the boxes (the arm's base link)")
+    rate_hz: float = params.param(2.0, "boxes publish rate [Hz] (each from the newest frame)", low=0.1, high=30.0)
+    stride: int = params.param(2, "pixel stride before back-projection (2 for 640x480, 1 for 320x240)",
+                               low=1, high=16)
+    workspace_min: list = params.param([0.0, -0.5, -0.05], "workspace crop, base frame, min corner [m]")
+    workspace_max: list = params.param([0.65, 0.5, 0.35], "workspace crop, base frame, max corner [m]")
+    voxel_size: float = params.param(0.004, "voxel grid before DBSCAN [m]", low=0.001, high=0.05)
+    dbscan_eps: float = params.param(0.012, "DBSCAN neighbourhood radius [m]", low=0.002, high=0.1)
+    dbscan_min_points: int = params.param(6, "DBSCAN core point neighbours", low=1, high=100)
+    min_cluster_points: int = params.param(20, "smallest cluster that is an object [voxels]", low=1, high=10000)
+    min_height: float = params.param(0.006, "points lower than this above the table are table [m]",
+                                     low=0.0, high=0.05)
+    plane_distance: float = params.param(0.004, "RANSAC table plane inlier threshold [m]", low=0.0005, high=0.05)
+    max_extent: float = params.param(0.45, "largest box side; bigger clusters are dropped [m]", low=0.01, high=2.0)
+    remove_arm: bool = params.param(True, "drop the points inside the arm's link boxes at the current joints")
+    arm_margin: float = params.param(0.02, "growth of each link box [m]", low=0.0, high=0.2)
+    joint_state_timeout_s: float = params.param(
+        0.5, "with no joint state this recent, frames are not used while remove_arm is on [s]", low=0.0, high=10.0)
+    track_distance: float = params.param(0.05, "a box keeps its id if it moved less than this [m]",
+                                         low=0.001, high=1.0)
+    diagnostics_period_s: float = params.param(1.0, "/diagnostics publish period [s]", low=0.1, high=60.0)
+
+
+class BoxDetector(Node):
+    def __init__(self):
+        super().__init__("box_detector")
+        self.p = params.declare(self, BoxDetectorParams)
+        config = detection.DetectorConfig(
+            stride=self.p.stride, workspace_min=tuple(self.p.workspace_min), workspace_max=tuple(self.p.workspace_max),
+            voxel_size=self.p.voxel_size, dbscan_eps=self.p.dbscan_eps, dbscan_min_points=self.p.dbscan_min_points,
+            min_cluster_points=self.p.min_cluster_points, min_height=self.p.min_height,
+            plane_distance=self.p.plane_distance, max_extent=self.p.max_extent)
+        self.T = detection.transform_from_pose(self.p.camera_translation, self.p.camera_quaternion)
+        self.detector = detection.Detector(self._make_source(), config)
+        self.arm = None
+        if self.p.remove_arm:
+            from skipvla_ros.core.arm_boxes import ArmBoxes
+            self.arm = ArmBoxes()
+        self.tracker = detection.BoxTracker(self.p.track_distance)
+
+        self.lock = threading.Lock()
+        self.info: CameraInfo | None = None
+        self.depth: Image | None = None
+        self.rgb: deque[Image] = deque(maxlen=4)
+        self.joints: dict[str, float] | None = None
+        self.joints_time = -np.inf
+        self.markers: MarkerArray | None = None
+        self.done_stamp = None
+        self.errors: Counter = Counter()
+        self.last_error = ""
+        self.frames = 0
+        self.detect_ms = 0.0
+        self.n_boxes = 0
+        self._reported = 0
+
+        sensor = topics.qos("sensor")
+        frames = MutuallyExclusiveCallbackGroup()
+        self.pub = self.create_publisher(MarkerArray, topics.BOXES, topics.qos("latched"))
+        self.diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.qos("events"))
+        self.create_subscription(Image, topics.OBS_WORKSPACE_DEPTH, self._on_depth, sensor, callback_group=frames)
+        self.create_subscription(CameraInfo, topics.OBS_WORKSPACE_INFO, self._on_info, sensor, callback_group=frames)
+        if self.detector.source.needs_rgb:
+            self.create_subscription(Image, topics.OBS_WORKSPACE_RGB, self._on_rgb, sensor, callback_group=frames)
+        self.create_subscription(JointState, topics.JOINT_STATES, self._on_joints, topics.qos("state"),
+                                 callback_group=frames)
+        # Requests and episode resets in their own group: answered while a detection runs.
+        requests = MutuallyExclusiveCallbackGroup()
+        self.create_subscription(Header, topics.BOXES_REQUEST, self._on_request, topics.qos("events"),
+                                 callback_group=requests)
+        self.create_subscription(String, topics.TASK, self._on_task, topics.qos("events"), callback_group=requests)
+        self.create_timer(1.0 / self.p.rate_hz, self._tick, callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_timer(self.p.diagnostics_period_s, self._publish_diagnostics, callback_group=requests)
+        self.get_logger().info(f"mask source {self.detector.source.name}, boxes at {self.p.rate_hz:.1f} Hz on"
+                               f" {topics.BOXES}, arm removal {'on' if self.arm else 'off'}")
+
+    def _make_source(self) -> detection.MaskSource:
+        if self.p.mask_source == "geometric":
+            return detection.make_mask_source("geometric")
+        try:
+            source = detection.make_mask_source(
+                "fastsam", weights=self.p.fastsam_weights, imgsz=self.p.fastsam_imgsz, conf=self.p.fastsam_conf,
+                iou=self.p.fastsam_iou, device=self.p.fastsam_device)
+        except FileNotFoundError as exc:
+            if not self.p.fallback_to_geometric:
+                raise
+            self.get_logger().warn(f"{exc}; falling back to the geometric mask source (fallback_to_geometric)")
+            return detection.make_mask_source("geometric")
+        tic = time.perf_counter()
+        source.warm_up(640, 480)
+        self.get_logger().info(f"FastSAM {self.p.fastsam_weights} loaded and warmed up in"
+                               f" {time.perf_counter() - tic:.1f} s")
+        return source
+
+    # ---- inputs ----
+    def _on_info(self, msg: CameraInfo) -> None:
+        self.info = msg
+
+    def _on_depth(self, msg: Image) -> None:
+        self.depth = msg
+
+    def _on_rgb(self, msg: Image) -> None:
+        self.rgb.append(msg)
+
+    def _on_joints(self, msg: JointState) -> None:
+        try:
+            self.joints = conversions.joint_state_dict(msg)
+            self.joints_time = time.monotonic()
+        except conversions.ConversionError as exc:
+            self._error(f"joint_state: {exc}")
+
+    def _on_task(self, msg: String) -> None:
+        with self.lock:
+            self.tracker.reset()
+        self.get_logger().info(f"new task {msg.data!r}: box ids start over")
+
+    def _on_request(self, _msg: Header) -> None:
+        with self.lock:
+            markers = self.markers
+        if markers is None:
+            self.get_logger().warn("box request before any frame was detected: nothing to send",
+                                   throttle_duration_sec=5.0)
+            return
+        self.pub.publish(markers)
+
+    def _error(self, reason: str) -> None:
+        self.errors[reason.split(":", 1)[0]] += 1
+        self.last_error = reason
+        self.get_logger().warn(f"frame not used: {reason}", throttle_duration_sec=5.0)
+
+    # ---- detection, at the rate ----
+    def _tick(self) -> None:
+        depth = self.depth
+        if depth is not None and depth.header.stamp != self.done_stamp:
+            self.done_stamp = depth.header.stamp
+            self._detect(depth)
+        with self.lock:
+            markers = self.markers
+        if markers is not None:
+            self.pub.publish(markers)
+
+    def _frame(self, depth_msg: Image):
+        info = self.info
+        if info is None:
+            raise detection.DetectionError("no_camera_info: no camera_info received yet")
+        camera = detection.CameraModel.from_k(info.k, info.width, info.height)
+        try:
+            depth = conversions.depth_metres(depth_msg)
+            rgb = None
+            if self.detector.source.needs_rgb:
+                match = [m for m in list(self.rgb) if m.header.stamp == depth_msg.header.stamp]
+                if not match:
+                    raise detection.DetectionError("no_rgb: no rgb frame with the depth frame's stamp")
+                rgb = conversions.msg_to_image(match[-1], "rgb8")
+        except conversions.ConversionError as exc:
+            raise detection.DetectionError(f"conversion: {exc}") from exc
+        exclude = []
+        if self.arm is not None:
+            if self.joints is None or time.monotonic() - self.joints_time > self.p.joint_state_timeout_s:
+                raise detection.DetectionError("no_joint_state: no recent /joint_states to cut the arm out")
+            exclude = self.arm.at(self.joints, self.p.arm_margin)
+        return depth, camera, rgb, exclude
+
+    def _detect(self, depth_msg: Image) -> None:
+        tic = time.perf_counter()
+        try:
+            depth, camera, rgb, exclude = self._frame(depth_msg)
+            boxes = self.detector.detect(depth, camera, self.T, rgb=rgb, exclude_boxes=exclude)
+        except detection.DetectionError as exc:
+            reason = str(exc)
+            self._error(reason if ":" in reason.split(" ", 1)[0] else f"detection: {reason}")
+            return
+        except Exception as exc:  # a detector bug must not take the node down: count it, keep the last boxes
+            self._error(f"internal: {type(exc).__name__}: {exc}")
+            self.get_logger().error(f"detection failed: {exc!r}")
+            return
+        with self.lock:
+            ids = self.tracker.update(boxes)
+            self.markers = conversions.box_markers(boxes, ids, depth_msg.header.stamp, self.p.base_frame)
+        self.frames += 1
+        self.n_boxes = len(boxes)
+        self.detect_ms = 0.8 * self.detect_ms + 0.2 * (time.perf_counter() - tic) * 1e3 if self.frames > 1 else \
+            (time.perf_counter() - tic) * 1e3
+
+    def _publish_diagnostics(self) -> None:
+        total = sum(self.errors.values())
+        level = DiagnosticStatus.WARN if total > self._reported else DiagnosticStatus.OK
+        self._reported = total
+        values = {"frames": self.frames, "boxes": self.n_boxes, "detect_ms": f"{self.detect_ms:.1f}",
+                  "mask_source": self.detector.source.name, "rejected_total": total,
+                  **{f"rejected_{k}": v for k, v in sorted(self.errors.items())}, "last_rejection": self.last_error}
+        status = DiagnosticStatus(level=level, name="box_detector", hardware_id="perception",
+                                  message=f"{self.n_boxes} boxes, {self.detect_ms:.0f} ms per frame, {total} frames not used",
+                                  values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self.diag_pub.publish(array)
+
+    def destroy_node(self):
+        if self.arm is not None:
+            self.arm.close()
+        super().destroy_node()
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = None
+    try:
+        try:
+            node = BoxDetector()
+        except (FileNotFoundError, ValueError) as exc:
+            rclpy.logging.get_logger("box_detector").fatal(f"cannot start: {exc}")
+            raise SystemExit(1) from exc
+        executor = MultiThreadedExecutor(num_threads=2)
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()
