@@ -9,6 +9,7 @@ NODES = {
     "sim_arm": "skipvla_ros.nodes.sim_arm:main",
     "camera_bridge": "skipvla_ros.nodes.camera_bridge:main",
     "box_detector": "skipvla_ros.nodes.box_detector:main",
+    "yam_driver": "skipvla_ros.nodes.yam_driver:main",
     "vla": "skipvla_ros.nodes.vla:main",
 }
 

@@ -6,10 +6,10 @@ import time
 
 import numpy as np
 import pytest
-from diagnostic_msgs.msg import DiagnosticArray
-from sensor_msgs.msg import CameraInfo, Image, JointState
+from arm_driver_helpers import (
+    connect, diagnostic_values, joint_state_rate, move_arm, move_gripper, q_now, send_bad_commands, towards_middle)
+from sensor_msgs.msg import CameraInfo, Image
 from std_srvs.srv import Trigger
-from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
 
 from skipvla_ros import conversions, topics
@@ -17,50 +17,19 @@ from skipvla_ros.core import robot_model
 from skipvla_ros.core.kinematics import Kinematics, top_down_quat
 from skipvla_ros.standins.ground_truth import objects_from_markers
 
-ARM = robot_model.ARM_JOINTS
-
-
 @pytest.fixture(scope="module")
 def sim(module_graph):
     module_graph.start("sim_arm", params={"camera_rate_hz": 5.0, "seed": 3})
     with module_graph.client("test_sim_arm") as ros:
-        ros.js = ros.subscribe(topics.JOINT_STATES, JointState, maxlen=2000)
         ros.objects = ros.subscribe(topics.SIM_OBJECTS, MarkerArray, qos="latched", maxlen=5)
-        ros.diag = ros.subscribe(topics.DIAGNOSTICS, DiagnosticArray, qos="events", maxlen=50)
-        ros.arm = ros.publisher(topics.ARM_COMMAND, JointTrajectory)
-        ros.grip = ros.publisher(topics.GRIPPER_COMMAND, JointTrajectory)
-        ros.wait_for_subscribers(ros.arm)
-        ros.wait_for_subscribers(ros.grip)
-        ros.js.wait(timeout=10)
-        yield ros
-
-
-def q_now(ros) -> np.ndarray:
-    return conversions.joint_positions(ros.js.wait(timeout=2, new=True), robot_model.ALL_JOINTS)
-
-
-def move_arm(ros, q, duration=2.0, settle=1.0):
-    stamp = ros.now().to_msg()
-    ros.arm.publish(conversions.trajectory_msg(ARM, [duration], [q], stamp=stamp))
-    time.sleep(duration + settle)
-
-
-def move_gripper(ros, opening, duration=1.0, settle=0.8):
-    ros.grip.publish(conversions.trajectory_msg((robot_model.GRIPPER_JOINT,), [duration], [[opening]],
-                                                stamp=ros.now().to_msg()))
-    time.sleep(duration + settle)
+        yield connect(ros)
 
 
 def test_joint_states_at_100_hz_with_all_joints(sim):
-    sim.js.clear()
-    time.sleep(3.0)
-    msgs = sim.js.messages
-    stamps = np.array([conversions.from_time(m.header.stamp) for m in msgs])
-    rate = (len(stamps) - 1) / (stamps[-1] - stamps[0])
+    rate, msgs = joint_state_rate(sim, 3.0)
     assert rate >= 90.0, f"joint states at {rate:.1f} Hz"
     assert list(msgs[-1].name) == list(robot_model.ALL_JOINTS)
     assert len(msgs[-1].position) == 7 and len(msgs[-1].velocity) == 7
-    assert np.all(np.diff(stamps) > 0)
 
 
 def test_cameras_publish_realsense_style_images(sim):
@@ -87,10 +56,7 @@ def test_cameras_publish_realsense_style_images(sim):
 
 
 def test_trajectory_reaches_commanded_positions_within_1_mrad(sim):
-    limits = robot_model.joint_limits()
-    q = q_now(sim)[:6]
-    middle = (limits.lower[:6] + limits.upper[:6]) / 2
-    target = q + np.array([0.3, 0.2, 0.2, 0.2, 0.3, 0.4]) * np.sign(middle - q)   # towards the middle
+    target = towards_middle(q_now(sim)[:6], [0.3, 0.2, 0.2, 0.2, 0.3, 0.4])
     move_arm(sim, target, duration=2.0, settle=1.5)
     error = np.abs(q_now(sim)[:6] - target)
     assert error.max() < 1e-3, f"joint errors {error}"
@@ -98,27 +64,11 @@ def test_trajectory_reaches_commanded_positions_within_1_mrad(sim):
 
 def test_bad_commands_are_rejected_and_the_arm_holds(sim):
     held = q_now(sim)
-    before = time.monotonic()
-    lo, hi = robot_model.joint_limits().lower, robot_model.joint_limits().upper
-    bad = [
-        conversions.trajectory_msg(ARM[:5] + ("elbow",), [1.0], [held[:6]]),
-        conversions.trajectory_msg(ARM, [1.0], [[np.nan] * 6]),
-        conversions.trajectory_msg(ARM, [1.0], [[np.inf] * 6]),
-        conversions.trajectory_msg(ARM, [1.0], [np.r_[hi[0] + 0.5, held[1:6]]]),
-        conversions.trajectory_msg(ARM, [0.01], [np.r_[held[0] + 1.0, held[1:6]]]),   # 100 rad/s
-        conversions.trajectory_msg(ARM, [1.0, 0.5], [held[:6], held[:6]]),             # time backwards
-        conversions.trajectory_msg(ARM, [], []),
-    ]
-    for msg in bad:
-        sim.arm.publish(msg)
-    sim.grip.publish(conversions.trajectory_msg((robot_model.GRIPPER_JOINT,), [1.0], [[lo[6] - 0.05]]))
+    sent = send_bad_commands(sim, held)
     time.sleep(1.5)
     after = q_now(sim)
     assert np.abs(after - held).max() < 2e-3
-    diag = sim.diag.wait(lambda m: any(s.name.startswith("sim_arm") and
-                                       int(dict((kv.key, kv.value) for kv in s.values)["rejected_commands"]) >= 8
-                                       for s in m.status), timeout=5)
-    assert diag is not None and time.monotonic() - before < 10
+    diagnostic_values(sim, "sim_arm", lambda kv: int(kv["rejected_commands"]) >= sent)
 
 
 def test_gripper_grasps_a_block(sim):

@@ -65,3 +65,8 @@ def test_hold_stays():
     t = traj.hold(5.0, np.array([0.3, -0.2]))
     for s in (0.0, 5.0, 6.0, 100.0):
         assert np.allclose(t.sample(s), [0.3, -0.2])
+
+
+def test_subset_keeps_the_limits_of_the_named_joints():
+    sub = LIMITS.subset(["b"])
+    assert sub.names == ("b",) and sub.lower[0] == -2.0 and sub.upper[0] == 2.0 and sub.velocity[0] == 2.0

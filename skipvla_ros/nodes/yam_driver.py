@@ -1,0 +1,340 @@
+"""``yam_driver``: the real I2RT YAM arm on the I2RT Python SDK (``dreamscale-i2rt``), with sim_arm's topics.
+
+The graph cannot tell it from the PyBullet stand-in: ``/joint_states`` (``joint1``..``joint6`` [rad] and
+``gripper``, the fingertip opening [m]) at ``rate_hz``; arm commands as ``trajectory_msgs/JointTrajectory``
+on ``/arm_controller/joint_trajectory`` and the gripper's on ``/gripper_controller/joint_trajectory``, with
+JointTrajectoryController semantics (:mod:`skipvla_ros.core.trajectory`: a new command replaces the
+current one, positions are interpolated in time, the joints hold the last point at the end). Conversions
+to the SDK's conventions (gripper 0 = closed .. 1 = open): :mod:`skipvla_ros.core.yam_conventions`.
+
+A control loop thread runs at ``rate_hz``: it samples the current arm and gripper trajectories at the
+loop time, sends the set-point with ``command_joint_pos`` (the SDK's own thread runs the motors' PD loop
+over CAN), reads ``get_joint_state`` and publishes it. ``sim: true`` uses the SDK's MuJoCo ``SimRobot``
+instead of CAN (kinematic: it sets the joints to each set-point; offline, up in about 2 s).
+
+Safety at the driver, whoever sends the commands:
+
+- A command is checked as a whole before it replaces anything (core/trajectory.py): unknown joint names,
+  NaN or Inf, positions outside the joint limits, implied velocities beyond the velocity limits, times
+  that do not increase (run backwards). A rejected command is logged with the reason, counted on
+  /diagnostics, and the joints hold the current set-point.
+- A new trajectory starts from the current set-point (not the measured position, so replacing a
+  trajectory never makes the set-point jump). A header stamp in the past counts as the time of receipt
+  (sim_arm would skip the elapsed part, a jump on a real arm); a stamp in the future holds until then.
+- ``cmd_timeout`` [s], per controller (arm, gripper): when a trajectory is still moving and no new
+  command for that controller has been received for ``cmd_timeout`` seconds, the driver abandons it and
+  holds the set-point it last sent. So a command stream (VLA action chunks, replaced at the control
+  rate) that stops mid-chunk stops the arm within ``cmd_timeout`` instead of finishing the chunk. 0
+  disables it (every accepted trajectory runs to its end). Unlike ros2_controllers' ``cmd_timeout``,
+  which counts from a trajectory's last point (and so never cuts one short), ours counts from the
+  receipt of the last command: a single trajectory longer than ``cmd_timeout`` (a planner transit) is
+  cut short unless its sender re-sends it (the remaining part) before the timeout.
+- When the SDK fails (an exception, or its motor thread is gone), the error is logged and counted, and
+  /joint_states stops (no stale state is published) while /diagnostics reports ERROR.
+- On shutdown (SIGINT, SIGTERM): the control loop stops, the last set-point is held for
+  ``hold_before_close_s``, then the SDK is closed. NOTE: closing the real SDK powers the motors down
+  (I2RT's ``close`` sets zero torque): park the arm first.
+
+/diagnostics (1 Hz): control loop rate, period jitter (p99, max), time spent in SDK calls, rejected
+commands, command timeouts, SDK errors.
+"""
+
+from __future__ import annotations
+
+import collections
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from trajectory_msgs.msg import JointTrajectory
+
+from skipvla_ros import conversions, params, topics
+from skipvla_ros.core import robot_model
+from skipvla_ros.core import trajectory as traj
+from skipvla_ros.core.yam_conventions import YamConventions
+
+
+@dataclass
+class YamDriverParams:
+    sim: bool = params.param(
+        False, "true: the I2RT SDK's MuJoCo SimRobot (no hardware, offline); false: the arm on CAN")
+    channel: str = params.param("can0", "SocketCAN interface of the arm (`ip link`; 1 Mbit/s); ignored with sim")
+    rate_hz: float = params.param(100.0, "control loop and /joint_states rate [Hz]", low=10.0, high=500.0)
+    cmd_timeout: float = params.param(
+        0.0, "hold the last set-point when a trajectory is still moving and no new command for its controller"
+        " came for this long [s], counted from the receipt of the last command; 0: off", low=0.0, high=60.0)
+    velocity_tolerance: float = params.param(
+        0.02, "fraction by which a command's implied velocity may exceed the limit", low=0.0, high=1.0)
+    start_tolerance: float = params.param(
+        0.01, "a point at time 0 may be this far from the current set-point [rad or m] (as JTC)", low=0.0)
+    arm_velocity_limit: float = params.param(
+        float(robot_model.DEFAULT_VELOCITY["arm"]), "velocity limit of each arm joint [rad/s]", low=0.01, high=10.0)
+    gripper_velocity_limit: float = params.param(
+        float(robot_model.DEFAULT_VELOCITY["gripper"]), "velocity limit of the gripper opening [m/s]",
+        low=0.001, high=1.0)
+    gripper_stroke: float = params.param(
+        float(robot_model.GRIPPER_MAX_OPENING),
+        "fingertip opening [m] at the SDK's gripper command 1 (fully open; 0 is closed)", low=0.01, high=0.2)
+    gripper_limits: list = params.param(
+        [0.0, 0.0], "gripper motor positions [rad] (closed, open) from an earlier calibration; [0, 0]: the SDK"
+        " calibrates at start-up (it drives the gripper to both ends). Ignored with sim")
+    sim_initial_positions: list = params.param(
+        [0.0] * 7, "sim only: joint1..joint6 [rad] and gripper opening [m] at start-up (the SDK's SimRobot"
+        " starts at zeros, the YAM's folded rest pose)")
+    hold_before_close_s: float = params.param(
+        0.5, "on shutdown: hold the last set-point this long before closing the SDK [s]", low=0.0, high=10.0)
+    rate_warn_below: float = params.param(
+        0.9, "diagnostics WARN when the loop rate falls below this fraction of rate_hz", low=0.0, high=1.0)
+    jitter_warn_ms: float = params.param(
+        5.0, "diagnostics WARN when the loop period's p99 deviation exceeds this [ms]", low=0.0, high=1000.0)
+
+
+@dataclass
+class _Controller:
+    """One JointTrajectoryController-like command input: the arm or the gripper."""
+    name: str
+    limits: traj.JointLimits
+    index: slice                  # its joints in the ALL_JOINTS vector
+    trajectory: traj.Trajectory
+    last_command: float = float("-inf")   # receipt time of the last accepted command [s]
+
+
+class YamDriver(Node):
+    def __init__(self):
+        super().__init__("yam_driver")
+        self.p = params.declare(self, YamDriverParams)
+        self.conv = YamConventions(gripper_stroke=self.p.gripper_stroke)
+        limits = robot_model.joint_limits({"arm": {"velocity": self.p.arm_velocity_limit},
+                                           "gripper": {"velocity": self.p.gripper_velocity_limit}})
+        self.hardware_id = "yam@mujoco_sim" if self.p.sim else f"yam@{self.p.channel}"
+        tic = time.monotonic()
+        self.robot = self._open_sdk()
+        if self.p.sim:
+            initial = np.asarray(self.p.sim_initial_positions, dtype=float)
+            if initial.size != 7 or np.any(initial < limits.lower - 1e-9) or np.any(initial > limits.upper + 1e-9):
+                raise ValueError(f"sim_initial_positions {initial.tolist()}: 7 values within the joint limits expected")
+            self.robot.command_joint_pos(self.conv.command_to_sdk(initial))
+        self.setpoint = self.conv.positions_from_sdk(self.robot.get_joint_state()["pos"])
+        self.get_logger().info(f"I2RT SDK up in {time.monotonic() - tic:.2f} s ({self.hardware_id}),"
+                               f" joints at {np.round(self.setpoint, 4).tolist()}")
+
+        now = self._now()
+        arm, grip = slice(0, 6), slice(6, 7)
+        self.controllers = {
+            "arm": _Controller("arm", limits.subset(robot_model.ARM_JOINTS), arm, traj.hold(now, self.setpoint[arm])),
+            "gripper": _Controller("gripper", limits.subset((robot_model.GRIPPER_JOINT,)), grip,
+                                   traj.hold(now, self.setpoint[grip])),
+        }
+        self.lock = threading.Lock()
+        self.rejected = 0
+        self.last_rejection = ""
+        self.timeouts = 0
+        self.sdk_errors = 0
+        self.last_sdk_error = ""
+        self.sdk_alive = True
+        self.periods = collections.deque(maxlen=2000)   # loop tick intervals [s]
+        self.work = collections.deque(maxlen=2000)      # time in SDK calls per tick [s]
+        self.ticks = collections.deque(maxlen=2000)     # tick start times (perf_counter)
+        self.overruns = 0
+
+        self.js_pub = self.create_publisher(JointState, topics.JOINT_STATES, topics.qos("state"))
+        self.diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.qos("events"))
+        self.create_subscription(JointTrajectory, topics.ARM_COMMAND,
+                                 lambda msg: self._on_command(msg, "arm"), topics.qos("state"))
+        self.create_subscription(JointTrajectory, topics.GRIPPER_COMMAND,
+                                 lambda msg: self._on_command(msg, "gripper"), topics.qos("state"))
+        self.create_timer(1.0, self._publish_diagnostics)
+        self.running = True
+        self.loop_thread = threading.Thread(target=self._control_loop, name="control_loop", daemon=True)
+        self.loop_thread.start()
+        self.get_logger().info(f"YAM driver up: control loop {self.p.rate_hz:.0f} Hz, cmd_timeout"
+                               f" {self.p.cmd_timeout:g} s" + (" (off)" if self.p.cmd_timeout == 0 else ""))
+
+    def _open_sdk(self):
+        from i2rt.robots.get_robot import get_yam_robot
+        from i2rt.robots.utils import ArmType, GripperType
+
+        limits = np.asarray(self.p.gripper_limits, dtype=float)
+        if limits.size != 2:
+            raise ValueError(f"gripper_limits {limits.tolist()}: two motor positions (closed, open) expected")
+        # zero_gravity_mode=False: the SDK holds the joints where they are from the start (I2RT's advice
+        # when the motors' own timeout is off) instead of a limp gravity-compensated arm.
+        return get_yam_robot(channel=self.p.channel, arm_type=ArmType.YAM, gripper_type=GripperType.LINEAR_4310,
+                             zero_gravity_mode=False, sim=self.p.sim,
+                             gripper_limits_override=None if limits[0] == limits[1] else limits)
+
+    def _now(self) -> float:
+        return self.get_clock().now().nanoseconds * 1e-9
+
+    # ---- commands (JointTrajectoryController semantics, see core/trajectory.py) ----
+    def _on_command(self, msg: JointTrajectory, which: str) -> None:
+        ctrl = self.controllers[which]
+        now = self._now()
+        start = max(conversions.from_time(msg.header.stamp), now)
+        with self.lock:
+            current = self.setpoint[ctrl.index].copy()
+            try:
+                times, positions, velocities = conversions.trajectory_arrays(msg)
+                ctrl.trajectory = traj.build(ctrl.limits, current, start, msg.joint_names, times, positions,
+                                             velocities, velocity_tolerance=self.p.velocity_tolerance,
+                                             start_tolerance=self.p.start_tolerance)
+                ctrl.last_command = now
+            except (traj.TrajectoryRejected, conversions.ConversionError) as exc:
+                self.rejected += 1
+                self.last_rejection = f"{which}: {exc}"
+                ctrl.trajectory = traj.hold(now, current)
+                self.get_logger().error(f"rejected {which} command: {exc}; holding position")
+
+    # ---- the control loop ----
+    def _tick(self, now: float) -> np.ndarray:
+        """The set-point at ``now`` (applying cmd_timeout); call with the lock held."""
+        for ctrl in self.controllers.values():
+            stale = now - ctrl.last_command > self.p.cmd_timeout
+            if self.p.cmd_timeout > 0 and stale and now < ctrl.trajectory.end_time:
+                ctrl.trajectory = traj.hold(now, self.setpoint[ctrl.index])
+                self.timeouts += 1
+                self.get_logger().warning(f"{ctrl.name}: no command for {now - ctrl.last_command:.3f} s"
+                                       f" (cmd_timeout {self.p.cmd_timeout:g} s) mid-trajectory; holding")
+            self.setpoint[ctrl.index] = ctrl.trajectory.sample(now)
+        return self.setpoint.copy()
+
+    def _sdk_healthy(self) -> tuple[bool, str]:
+        """The real SDK runs the motors from its own thread; a dead thread or a stopped motor chain means
+        the joints are no longer controlled (SimRobot has neither and is always healthy)."""
+        server = getattr(self.robot, "_server_thread", None)
+        if server is not None and not server.is_alive():
+            return False, "SDK motor thread stopped"
+        chain = getattr(self.robot, "motor_chain", None)
+        if chain is not None and not getattr(chain, "running", True):
+            return False, "SDK motor chain stopped"
+        return True, ""
+
+    def _sdk_error(self, text: str) -> None:
+        self.sdk_errors += 1
+        self.last_sdk_error = text
+        self.get_logger().error(f"I2RT SDK: {text}", throttle_duration_sec=1.0)
+
+    def _publish_state(self, state: dict) -> None:
+        try:
+            self.js_pub.publish(conversions.joint_state_msg(
+                robot_model.ALL_JOINTS, self.conv.positions_from_sdk(state["pos"]),
+                self.conv.velocities_from_sdk(state["vel"]), self.get_clock().now().to_msg()))
+        except Exception:
+            if self.context.ok():
+                raise
+            # rclpy is shutting down (SIGINT): the loop goes on commanding until close() stops it
+
+    def _control_loop(self) -> None:
+        period = 1.0 / self.p.rate_hz
+        next_tick = time.perf_counter()
+        last = None
+        while self.running:
+            tick = time.perf_counter()
+            if last is not None:
+                self.periods.append(tick - last)
+            last = tick
+            self.ticks.append(tick)
+            with self.lock:
+                q = self._tick(self._now())
+            try:
+                self.robot.command_joint_pos(self.conv.command_to_sdk(q))
+                state = self.robot.get_joint_state()
+                healthy, reason = self._sdk_healthy()
+            except Exception as exc:  # the SDK's failures are many and untyped; none may stop the loop
+                state, healthy, reason = None, False, f"{type(exc).__name__}: {exc}"
+            self.work.append(time.perf_counter() - tick)
+            if not healthy:
+                self._sdk_error(reason)
+            elif state is not None:
+                self._publish_state(state)
+            self.sdk_alive = healthy
+            next_tick += period
+            sleep = next_tick - time.perf_counter()
+            if sleep > 0:
+                time.sleep(sleep)
+            else:
+                self.overruns += 1
+                if -sleep > period:   # more than a period late: start a new schedule, no burst of ticks
+                    next_tick = time.perf_counter()
+
+    # ---- diagnostics ----
+    def loop_stats(self) -> dict:
+        """Control loop rate [Hz] over the last second, period jitter |period - 1/rate_hz| p99 and max [ms]
+        and SDK call time p99 [ms] over the last (up to) 2000 ticks."""
+        now = time.perf_counter()
+        ticks = np.array(tuple(self.ticks))   # tuple(): one C-level copy while the loop appends
+        recent = ticks[ticks > now - 1.0]
+        rate = (len(recent) - 1) / (recent[-1] - recent[0]) if len(recent) > 1 else 0.0
+        jitter = np.abs(np.array(tuple(self.periods)) - 1.0 / self.p.rate_hz) * 1e3
+        work = np.array(tuple(self.work)) * 1e3
+        return {"rate_hz": rate,
+                "jitter_ms_p99": float(np.percentile(jitter, 99)) if jitter.size else 0.0,
+                "jitter_ms_max": float(jitter.max()) if jitter.size else 0.0,
+                "sdk_call_ms_p99": float(np.percentile(work, 99)) if work.size else 0.0}
+
+    def _publish_diagnostics(self) -> None:
+        stats = self.loop_stats()
+        level, message = DiagnosticStatus.OK, "running"
+        if not self.sdk_alive:
+            level, message = DiagnosticStatus.ERROR, f"SDK failing: {self.last_sdk_error}"
+        elif stats["rate_hz"] < self.p.rate_warn_below * self.p.rate_hz:
+            level, message = DiagnosticStatus.WARN, f"control loop at {stats['rate_hz']:.1f} Hz of {self.p.rate_hz:g}"
+        elif stats["jitter_ms_p99"] > self.p.jitter_warn_ms:
+            level, message = DiagnosticStatus.WARN, f"control loop jitter p99 {stats['jitter_ms_p99']:.2f} ms"
+        if level == DiagnosticStatus.WARN:
+            self.get_logger().warning(message, throttle_duration_sec=10.0)
+        values = {"mode": "sim (I2RT MuJoCo SimRobot)" if self.p.sim else f"CAN {self.p.channel}",
+                  "loop_rate_hz": f"{stats['rate_hz']:.2f}", "jitter_ms_p99": f"{stats['jitter_ms_p99']:.3f}",
+                  "jitter_ms_max": f"{stats['jitter_ms_max']:.3f}", "sdk_call_ms_p99": f"{stats['sdk_call_ms_p99']:.3f}",
+                  "overruns": self.overruns, "rejected_commands": self.rejected, "last_rejection": self.last_rejection,
+                  "cmd_timeouts": self.timeouts, "sdk_errors": self.sdk_errors, "last_sdk_error": self.last_sdk_error}
+        status = DiagnosticStatus(level=level, name="yam_driver: I2RT YAM", message=message,
+                                  hardware_id=self.hardware_id,
+                                  values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self.diag_pub.publish(array)
+
+    # ---- shutdown: hold, then close the SDK ----
+    def close(self) -> None:
+        if not self.running:
+            return
+        self.running = False
+        self.loop_thread.join(timeout=2.0)
+        with self.lock:
+            q = self.setpoint.copy()
+        try:
+            self.robot.command_joint_pos(self.conv.command_to_sdk(q))
+            time.sleep(self.p.hold_before_close_s)
+        finally:
+            self.robot.close()
+        # Not the node's logger: rclpy may be shut down already (SIGINT), and its /rosout with it.
+        rclpy.logging.get_logger(f"{self.get_name()}.close").info(
+            f"held {np.round(q, 4).tolist()} for {self.p.hold_before_close_s:g} s; I2RT SDK closed")
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = YamDriver()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.close()
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()
