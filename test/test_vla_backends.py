@@ -166,11 +166,17 @@ def test_scripted_needs_the_sim_objects(tiny_policy, observation):
 
 @pytest.mark.parametrize("text, expected", [
     ("put the red block in the box", ("single", "red")),
-    ("put the green block and the blue block in the box", ("multi", "green")),
+    ("put the green block in the box", ("single", "green")),
+    ("put the red block and the blue block in the box", ("multi", "red")),
     ("stack the blocks into a tower", ("stack", "red")),
 ])
 def test_sim_task_from_text(text, expected):
     assert backends.sim_task(text) == expected
+
+
+def test_sim_task_unknown_text():
+    with pytest.raises(ValueError, match="only the sim's instructions"):
+        backends.sim_task("fold the towel")
 
 
 def test_unknown_backend():

@@ -240,7 +240,7 @@ class VlaNode(Node):
                 from None
         sim_objects = None
         if self.p.backend == "scripted" and objects is not None:
-            from skipvla_ros.standins.expert_driver import objects_from_markers
+            from skipvla_ros.standins.ground_truth import objects_from_markers
 
             sim_objects = objects_from_markers(objects)
         return backends.Observation(arrays, state, stamp, sim_objects), task, ref_msg.header.stamp

@@ -331,15 +331,15 @@ class ScriptedBackend(Backend):
 
 
 def sim_task(text: str) -> tuple[str, str]:
-    """The stand-in sim's task and colour from its instruction text ("put the red block in the box",
-    "put the red block and the blue block in the box", "stack the blocks into a tower")."""
-    words = text.lower().replace(".", " ").split()
-    if "stack" in words:
-        return "stack", "red"
-    colours = [w for w in words if w in ("red", "green", "blue")]
-    if not colours:
-        raise ValueError(f"the scripted stand-in does not know the task {text!r} (sim tasks: single, multi, stack)")
-    return ("multi" if len(colours) > 1 else "single"), colours[0]
+    """The stand-in sim's (task, colour) whose instruction (``yam_sim.task_text``) is ``text``."""
+    from skipvla_ros.standins import yam_sim
+
+    for task in yam_sim.TASKS:
+        for colour in yam_sim.COLOURS:
+            if yam_sim.task_text(task, colour) == text.strip():
+                return task, colour
+    raise ValueError(f"the scripted stand-in knows only the sim's instructions, not {text!r}"
+                     f" (e.g. {yam_sim.task_text('single')!r})")
 
 
 BACKENDS: dict[str, type[Backend]] = {"lerobot": LeRobotBackend, "scripted": ScriptedBackend}
