@@ -7,8 +7,7 @@ import pytest
 from synthetic_scene import CAMERA_POSE, SyntheticScene, camera, colour, look_at, standard_scene
 
 from skipvla_ros.core.detection import (
-    Box, BoxTracker, CameraModel, DetectionError, Detector, DetectorConfig, FastSamSource, make_mask_source,
-    transform_from_pose)
+    Box, BoxTracker, CameraModel, DetectionError, Detector, DetectorConfig, FastSamSource, make_mask_source)
 
 CAM = camera()
 
@@ -93,13 +92,6 @@ def test_bad_extrinsics_and_intrinsics(scene):
             Detector().detect(depth, CAM, T)
     with pytest.raises(DetectionError):
         CameraModel.from_k([0.0] * 9, 640, 480)
-    with pytest.raises(DetectionError, match="unit"):
-        transform_from_pose([0, 0, 0], [0, 0, 0, 2.0])
-
-
-def test_transform_from_pose():
-    T = transform_from_pose([1, 2, 3], [0, 0, np.sqrt(0.5), np.sqrt(0.5)])  # 90 deg about z
-    assert np.allclose(T @ [1, 0, 0, 1], [1, 3, 3, 1])
 
 
 def test_no_table_in_view_is_a_clear_error():

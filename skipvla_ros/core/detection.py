@@ -64,23 +64,6 @@ class CameraModel:
         return cls(int(width), int(height), float(k[0]), float(k[4]), float(k[2]), float(k[5]))
 
 
-def transform_from_pose(translation: Sequence[float], quaternion_xyzw: Sequence[float]) -> np.ndarray:
-    """4x4 homogeneous transform from a translation [m] and a unit quaternion (x, y, z, w), as in ROS."""
-    import open3d as o3d
-
-    t = np.asarray(translation, dtype=float).reshape(-1)
-    q = np.asarray(quaternion_xyzw, dtype=float).reshape(-1)
-    if t.size != 3 or q.size != 4 or not (np.all(np.isfinite(t)) and np.all(np.isfinite(q))):
-        raise DetectionError(f"extrinsics need 3 + 4 finite numbers, got {t.tolist()} and {q.tolist()}")
-    norm = np.linalg.norm(q)
-    if abs(norm - 1.0) > 1e-3:
-        raise DetectionError(f"extrinsics quaternion {q.tolist()} is not unit length (|q| = {norm:.4f})")
-    T = np.eye(4)
-    T[:3, :3] = o3d.geometry.get_rotation_matrix_from_quaternion(np.r_[q[3], q[:3]] / norm)
-    T[:3, 3] = t
-    return T
-
-
 @dataclass(frozen=True)
 class Box:
     """An axis-aligned box in the base frame."""
@@ -99,8 +82,8 @@ class DetectorConfig:
     stride: int = 2                     # take every stride-th pixel in u and v
     min_depth: float = 0.1              # [m] valid depth range
     max_depth: float = 3.0
-    workspace_min: tuple[float, float, float] = (0.05, -0.45, -0.05)  # [m] base frame crop
-    workspace_max: tuple[float, float, float] = (0.75, 0.45, 0.40)
+    workspace_min: tuple[float, float, float] = (0.0, -0.5, -0.05)  # [m] base frame crop
+    workspace_max: tuple[float, float, float] = (0.65, 0.5, 0.35)
     voxel_size: float = 0.004           # [m] voxel grid before DBSCAN
     table_voxel_size: float = 0.01      # [m] coarser grid for the RANSAC table fit
     plane_distance: float = 0.004       # [m] RANSAC inlier threshold
@@ -235,20 +218,32 @@ def sample_pixels(camera: CameraModel, T_base_cam: np.ndarray, config: DetectorC
     return slice(v0, v1, s), slice(u0, u1, s)
 
 
-def back_project(depth: np.ndarray, rows: slice, cols: slice, camera: CameraModel, T_base_cam: np.ndarray,
+@dataclass(frozen=True)
+class PixelGrid:
+    """The sampled pixels of a camera and crop, with their viewing rays in the base frame (scaled so
+    that depth along the optical axis times the ray is the point's offset from the camera centre)."""
+    rows: slice
+    cols: slice
+    pixels: np.ndarray   # (K, 2) int (v, u), row-major over the crop
+    rays: np.ndarray     # (K, 3) float32, base frame
+
+    @classmethod
+    def make(cls, camera: CameraModel, T_base_cam: np.ndarray, config: DetectorConfig) -> "PixelGrid":
+        rows, cols = sample_pixels(camera, T_base_cam, config)
+        v, u = np.meshgrid(np.arange(camera.height)[rows], np.arange(camera.width)[cols], indexing="ij")
+        rays = np.stack([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, np.ones(u.shape)], -1)
+        rays = rays.reshape(-1, 3) @ T_base_cam[:3, :3].T
+        return cls(rows, cols, np.stack([v.ravel(), u.ravel()], 1), rays.astype(np.float32))
+
+
+def back_project(depth: np.ndarray, grid: PixelGrid, T_base_cam: np.ndarray,
                  config: DetectorConfig) -> tuple[np.ndarray, np.ndarray]:
     """Points (N, 3) in the base frame and their pixels (N, 2) (v, u), valid depth only."""
-    sub = depth[rows, cols]
-    v = np.arange(depth.shape[0])[rows]
-    u = np.arange(depth.shape[1])[cols]
+    z = depth[grid.rows, grid.cols].reshape(-1)
     with np.errstate(invalid="ignore"):
-        valid = np.isfinite(sub) & (sub > config.min_depth) & (sub < config.max_depth)
-    vi, ui = np.nonzero(valid)
-    z = sub[vi, ui].astype(np.float64)
-    vv, uu = v[vi], u[ui]
-    pc = np.stack([(uu - camera.cx) / camera.fx * z, (vv - camera.cy) / camera.fy * z, z], axis=1)
-    points = pc @ T_base_cam[:3, :3].T + T_base_cam[:3, 3]
-    return points, np.stack([vv, uu], axis=1)
+        valid = np.flatnonzero(np.isfinite(z) & (z > config.min_depth) & (z < config.max_depth))
+    points = z[valid, None].astype(np.float32) * grid.rays[valid] + T_base_cam[:3, 3].astype(np.float32)
+    return points, grid.pixels[valid]
 
 
 def _cloud(points: np.ndarray):
@@ -364,6 +359,7 @@ class Detector:
     """Depth frame -> boxes. ``source`` is a mask source from ``make_mask_source``."""
     source: MaskSource = field(default_factory=GeometricSource)
     config: DetectorConfig = field(default_factory=DetectorConfig)
+    _grid: tuple | None = field(default=None, init=False, repr=False)
 
     def detect(self, depth: np.ndarray, camera: CameraModel, T_base_camera_optical: np.ndarray,
                rgb: np.ndarray | None = None,
@@ -393,18 +389,20 @@ class Detector:
         if exclude_mask is not None and np.asarray(exclude_mask).shape != depth.shape:
             raise DetectionError(f"exclude_mask has shape {np.asarray(exclude_mask).shape}, depth {depth.shape}")
 
-        rows, cols = sample_pixels(camera, T, cfg)
-        points, pixels = back_project(depth, rows, cols, camera, T, cfg)
+        key = (camera, T.tobytes())
+        if self._grid is None or self._grid[0] != key:  # the rays of a camera and crop, computed once
+            self._grid = (key, PixelGrid.make(camera, T, cfg))
+        points, pixels = back_project(depth, self._grid[1], T, cfg)
         if len(points) == 0:
             raise DetectionError(f"no valid depth in the workspace's image region (0, NaN or outside"
                                  f" [{cfg.min_depth}, {cfg.max_depth}] m)")
         keep = np.all((points >= cfg.workspace_min) & (points <= cfg.workspace_max), axis=1)
-        keep &= _outside_boxes(points, exclude_boxes)
         if exclude_mask is not None:
             keep &= ~np.asarray(exclude_mask, dtype=bool)[pixels[:, 0], pixels[:, 1]]
         points, pixels = points[keep], pixels[keep]
-        plane = fit_table(points, cfg)
-        above = points @ plane[:3] + plane[3] > cfg.min_height
+        plane = fit_table(points, cfg)  # the arm is still in: small against the table, and above it
+        above = np.flatnonzero(points @ plane[:3] + plane[3] > cfg.min_height)
+        above = above[_outside_boxes(points[above], exclude_boxes)]
         scene = Scene(points[above], pixels[above], rgb, plane)
         boxes = []
         for idx in self.source.segments(scene):

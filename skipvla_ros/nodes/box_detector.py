@@ -32,7 +32,9 @@ from std_msgs.msg import Header, String
 from visualization_msgs.msg import MarkerArray
 
 from skipvla_ros import conversions, params, topics
-from skipvla_ros.core import detection
+from skipvla_ros.core import detection, transforms
+
+_D = detection.DetectorConfig()  # the geometry's defaults
 
 
 @dataclass
@@ -54,18 +56,21 @@ class BoxDetectorParams:
         [0.828215, 0.446501, -0.160713, -0.298107], "T_base_camera_optical rotation, quaternion x y z w")
     base_frame: str = params.param("base", "frame of the boxes (the arm's base link)")
     rate_hz: float = params.param(2.0, "boxes publish rate [Hz] (each from the newest frame)", low=0.1, high=30.0)
-    stride: int = params.param(2, "pixel stride before back-projection (2 for 640x480, 1 for 320x240)",
+    stride: int = params.param(_D.stride, "pixel stride before back-projection (2 for 640x480, 1 for 320x240)",
                                low=1, high=16)
-    workspace_min: list = params.param([0.0, -0.5, -0.05], "workspace crop, base frame, min corner [m]")
-    workspace_max: list = params.param([0.65, 0.5, 0.35], "workspace crop, base frame, max corner [m]")
-    voxel_size: float = params.param(0.004, "voxel grid before DBSCAN [m]", low=0.001, high=0.05)
-    dbscan_eps: float = params.param(0.012, "DBSCAN neighbourhood radius [m]", low=0.002, high=0.1)
-    dbscan_min_points: int = params.param(6, "DBSCAN core point neighbours", low=1, high=100)
-    min_cluster_points: int = params.param(20, "smallest cluster that is an object [voxels]", low=1, high=10000)
-    min_height: float = params.param(0.006, "points lower than this above the table are table [m]",
+    workspace_min: list = params.param(list(_D.workspace_min), "workspace crop, base frame, min corner [m]")
+    workspace_max: list = params.param(list(_D.workspace_max), "workspace crop, base frame, max corner [m]")
+    voxel_size: float = params.param(_D.voxel_size, "voxel grid before DBSCAN [m]", low=0.001, high=0.05)
+    dbscan_eps: float = params.param(_D.dbscan_eps, "DBSCAN neighbourhood radius [m]", low=0.002, high=0.1)
+    dbscan_min_points: int = params.param(_D.dbscan_min_points, "DBSCAN core point neighbours", low=1, high=100)
+    min_cluster_points: int = params.param(_D.min_cluster_points, "smallest cluster that is an object [voxels]",
+                                           low=1, high=10000)
+    min_height: float = params.param(_D.min_height, "points lower than this above the table are table [m]",
                                      low=0.0, high=0.05)
-    plane_distance: float = params.param(0.004, "RANSAC table plane inlier threshold [m]", low=0.0005, high=0.05)
-    max_extent: float = params.param(0.45, "largest box side; bigger clusters are dropped [m]", low=0.01, high=2.0)
+    plane_distance: float = params.param(_D.plane_distance, "RANSAC table plane inlier threshold [m]",
+                                         low=0.0005, high=0.05)
+    max_extent: float = params.param(_D.max_extent, "largest box side; bigger clusters are dropped [m]",
+                                     low=0.01, high=2.0)
     remove_arm: bool = params.param(True, "drop the points inside the arm's link boxes at the current joints")
     arm_margin: float = params.param(0.02, "growth of each link box [m]", low=0.0, high=0.2)
     joint_state_timeout_s: float = params.param(
@@ -84,7 +89,7 @@ class BoxDetector(Node):
             voxel_size=self.p.voxel_size, dbscan_eps=self.p.dbscan_eps, dbscan_min_points=self.p.dbscan_min_points,
             min_cluster_points=self.p.min_cluster_points, min_height=self.p.min_height,
             plane_distance=self.p.plane_distance, max_extent=self.p.max_extent)
-        self.T = detection.transform_from_pose(self.p.camera_translation, self.p.camera_quaternion)
+        self.T = transforms.pose_matrix(self.p.camera_translation, self.p.camera_quaternion)
         self.detector = detection.Detector(self._make_source(), config)
         self.arm = None
         if self.p.remove_arm:
