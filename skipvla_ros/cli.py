@@ -18,6 +18,8 @@ import sys
 # command -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("skipvla_ros.demo", "run the graph on the PyBullet stand-in and print what happened (make demo)"),
+    # VLA (issue 4)
+    "make-tiny-policy": ("skipvla_ros.vla.cli", "build a tiny SmolVLA checkpoint offline (test asset, random weights)"),
 }
 
 import skipvla_ros.bench as _bench_pkg  # noqa: E402  (a namespace of benchmark modules)

@@ -17,10 +17,13 @@ TASK = "put the red block in the box"
 
 @pytest.fixture(scope="session")
 def tiny_policy(tmp_path_factory) -> str:
-    """Checkpoint folder of a tiny SmolVLA (random weights, default TinySpec)."""
-    from skipvla_ros.vla.tiny_policy import build_tiny_smolvla
+    """Checkpoint folder of a tiny SmolVLA (random weights, default TinySpec), built by the command
+    ``skipvla make-tiny-policy DIR`` (which also runs one chunk on it)."""
+    from skipvla_ros import cli
 
-    return str(build_tiny_smolvla(tmp_path_factory.mktemp("tiny_smolvla")))
+    out = tmp_path_factory.mktemp("tiny_smolvla")
+    assert cli.main(["make-tiny-policy", str(out)]) == 0
+    return str(out / "policy")
 
 
 def make_observation(seed: int = 0, workspace=(240, 320), wrist=(120, 160)):
