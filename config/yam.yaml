@@ -26,3 +26,46 @@ yam_driver:
     hold_before_close_s: 0.5
     rate_warn_below: 0.9
     jitter_warn_ms: 5.0
+
+# Two realsense2_camera instances beside the graph (README, "On the robot"):
+#   ros2 launch realsense2_camera rs_launch.py camera_namespace:=camera camera_name:=camera \
+#        serial_no:="'<workspace serial>'" align_depth.enable:=true \
+#        rgb_camera.color_profile:=640x480x30 depth_module.depth_profile:=640x480x30
+#   ros2 launch realsense2_camera rs_launch.py camera_namespace:=camera camera_name:=wrist \
+#        serial_no:="'<wrist serial>'" enable_depth:=false rgb_camera.color_profile:=640x480x30
+# (realsense-ros 4.54 and later; older releases call the profiles rgb_camera.profile, depth_module.profile.)
+# Colour rgb8, aligned depth 16UC1 millimetres: what camera_bridge takes.
+camera_bridge:
+  ros__parameters:
+    workspace_color_topic: /camera/camera/color/image_raw
+    workspace_color_info_topic: /camera/camera/color/camera_info
+    workspace_depth_topic: /camera/camera/aligned_depth_to_color/image_raw
+    workspace_depth_info_topic: /camera/camera/aligned_depth_to_color/camera_info
+    wrist_color_topic: /camera/wrist/color/image_raw
+    wrist_color_info_topic: /camera/wrist/color/camera_info
+    use_wrist: true
+    # Colour and aligned depth of one RealSense share a stamp; the two cameras are not synchronised, and
+    # at 30 fps the nearest wrist frame is at most 17 ms from a workspace frame.
+    max_skew_s: 0.02
+
+box_detector:
+  ros__parameters:
+    mask_source: fastsam
+    fastsam_weights: "~/.cache/skipvla_ros/weights/FastSAM-s.pt"   # put the file there: nothing is downloaded
+    fastsam_device: cpu           # cuda on a robot PC with a GPU
+    rate_hz: 2.0
+    stride: 2                     # 640x480 frames
+    # Workspace camera extrinsics T_base_camera_optical (base = the arm's base link, optical = the colour
+    # camera's optical frame): the nominal mount, the same as the stand-in's. CALIBRATE on your set-up and
+    # replace both (README, "On the robot": hand-eye calibration of the workspace camera).
+    camera_translation: [0.58, -0.25, 0.55]
+    camera_quaternion: [0.828215, 0.446501, -0.160713, -0.298107]
+
+vla:
+  ros__parameters:
+    backend: lerobot
+    # A lerobot checkpoint folder fine-tuned on YAM demonstrations (lerobot-train writes it as
+    # outputs/train/<job>/checkpoints/last/pretrained_model): copy or link it here. An absolute path.
+    policy_path: /opt/skipvla/policy/pretrained_model
+    device: cuda                  # cpu without a GPU (slow: seconds per chunk)
+    control_rate_hz: 30.0

@@ -3,18 +3,18 @@ SimRobot), as the rest of the graph sees it: the same topics and semantics as ``
 
 from __future__ import annotations
 
-import dataclasses
 import time
 
 import numpy as np
 import pytest
-import yaml
 from arm_driver_helpers import (
     ARM, connect, diagnostic_values, joint_state_rate, move_arm, move_gripper, q_now, send_bad_commands,
     towards_middle)
+from sensor_msgs.msg import JointState
 
-from skipvla_ros import conversions, params, rosenv
+from skipvla_ros import conversions, rosenv, topics
 from skipvla_ros.core import robot_model
+from skipvla_ros.runner import Graph
 
 CMD_TIMEOUT = 1.0   # [s]; moves below are shorter, the stopped stream longer
 READY = [0.0, 1.0, 1.0, -1.5, 0.0, -1.5, 0.05]
@@ -103,13 +103,13 @@ def test_shutdown_holds_then_closes_the_sdk(arm):
     assert "I2RT SDK closed" in text and "Traceback" not in text, text[-2000:]
 
 
-def test_the_robot_profile_configures_the_driver():
-    """config/yam.yaml's yam_driver section: known parameters, valid values, the real arm on CAN."""
-    from skipvla_ros.nodes.yam_driver import YamDriverParams
 
-    section = yaml.safe_load(open(rosenv.config_path("yam.yaml")))["yam_driver"]["ros__parameters"]
-    fields = {f.name for f in dataclasses.fields(YamDriverParams)}
-    assert set(section) <= fields, f"unknown parameters {set(section) - fields}"
-    values = YamDriverParams(**section)
-    params.validate(values)
-    assert values.sim is False and values.channel
+def test_the_robot_profile_starts_the_driver(tmp_path):
+    """config/yam.yaml as the node reads it (parameter types included), with only sim switched on."""
+    with Graph("yam.yaml", domain_id=rosenv.free_domain_id(), log_dir=tmp_path,
+               overrides={"yam_driver": {"sim": True}}) as graph:
+        graph.start("yam_driver")
+        with graph.client("test_yam_profile") as ros:
+            state = ros.subscribe(topics.JOINT_STATES, JointState).wait(timeout=10)
+        assert list(state.name) == list(robot_model.ALL_JOINTS)
+        assert graph.stop("yam_driver") == 0

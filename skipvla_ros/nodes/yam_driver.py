@@ -61,7 +61,7 @@ from skipvla_ros.core.yam_conventions import YamConventions
 
 
 @dataclass
-class YamDriverParams:
+class YamDriverParams(robot_model.LimitParams):
     sim: bool = params.param(
         False, "true: the I2RT SDK's MuJoCo SimRobot (no hardware, offline); false: the arm on CAN")
     channel: str = params.param("can0", "SocketCAN interface of the arm (`ip link`; 1 Mbit/s); ignored with sim")
@@ -73,11 +73,6 @@ class YamDriverParams:
         0.02, "fraction by which a command's implied velocity may exceed the limit", low=0.0, high=1.0)
     start_tolerance: float = params.param(
         0.01, "a point at time 0 may be this far from the current set-point [rad or m] (as JTC)", low=0.0)
-    arm_velocity_limit: float = params.param(
-        float(robot_model.DEFAULT_VELOCITY["arm"]), "velocity limit of each arm joint [rad/s]", low=0.01, high=10.0)
-    gripper_velocity_limit: float = params.param(
-        float(robot_model.DEFAULT_VELOCITY["gripper"]), "velocity limit of the gripper opening [m/s]",
-        low=0.001, high=1.0)
     gripper_stroke: float = params.param(
         float(robot_model.GRIPPER_MAX_OPENING),
         "fingertip opening [m] at the SDK's gripper command 1 (fully open; 0 is closed)", low=0.01, high=0.2)
@@ -110,8 +105,7 @@ class YamDriver(Node):
         super().__init__("yam_driver")
         self.p = params.declare(self, YamDriverParams)
         self.conv = YamConventions(gripper_stroke=self.p.gripper_stroke)
-        limits = robot_model.joint_limits({"arm": {"velocity": self.p.arm_velocity_limit},
-                                           "gripper": {"velocity": self.p.gripper_velocity_limit}})
+        limits = robot_model.joint_limits(self.p.limit_overrides())
         self.hardware_id = "yam@mujoco_sim" if self.p.sim else f"yam@{self.p.channel}"
         tic = time.monotonic()
         self.robot = self._open_sdk()
@@ -176,7 +170,7 @@ class YamDriver(Node):
     def _on_command(self, msg: JointTrajectory, which: str) -> None:
         ctrl = self.controllers[which]
         now = self._now()
-        start = max(conversions.from_time(msg.header.stamp), now)
+        start = traj.start_time(conversions.from_time(msg.header.stamp), now)
         with self.lock:
             current = self.setpoint[ctrl.index].copy()
             try:
