@@ -83,6 +83,11 @@ class Trajectory:
         return h00 * q0 + h10 * v0 + h01 * q1 + h11 * v1
 
 
+def start_time(stamp: float, now: float) -> float:
+    """When a command starts, as JTC reads ``header.stamp``: at the stamp, or on receipt when it is zero."""
+    return stamp if stamp > 0.0 else now
+
+
 def hold(start_time: float, q: np.ndarray) -> Trajectory:
     """A trajectory that stays at ``q``."""
     q = np.asarray(q, dtype=float)

@@ -139,11 +139,12 @@ class SimArm(Node):
     # ---- commands (JointTrajectoryController semantics, see core/trajectory.py) ----
     def _command(self, msg: JointTrajectory, limits: traj.JointLimits, which: str) -> None:
         now = self._now()
-        stamp = conversions.from_time(msg.header.stamp)
-        start = stamp if stamp > 0 else now
+        start = traj.start_time(conversions.from_time(msg.header.stamp), now)
         with self.lock:
-            q = self.sim.joint_positions()
-            current = q[:6] if which == "arm" else q[6:]
+            # A new command continues from the current set-point (where the controller is commanding now),
+            # so that a gripper squeezing a block or an arm lagging its command moves on without a jump.
+            active = self.arm_traj if which == "arm" else self.grip_traj
+            current = active.sample(now)
             try:
                 times, positions, velocities = conversions.trajectory_arrays(msg)
                 new = traj.build(limits, current, start, msg.joint_names, times, positions, velocities,
