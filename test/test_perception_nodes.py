@@ -169,3 +169,14 @@ def test_box_detector_without_fastsam_weights_exits_or_falls_back(graph, tmp_pat
     graph.start("box_detector", executable="box_detector",
                 params={"fallback_to_geometric": True}, timeout=30)
     assert graph.crashed() == {}
+
+
+def test_sim_yaml_box_detector_extrinsics_agree_with_sim_arm():
+    import yaml
+
+    from skipvla_ros import rosenv
+
+    cfg = yaml.safe_load(rosenv.config_path("sim.yaml").read_text())
+    arm, det = cfg["sim_arm"]["ros__parameters"], cfg["box_detector"]["ros__parameters"]
+    np.testing.assert_allclose(det["camera_translation"], arm["workspace_camera_translation"])
+    np.testing.assert_allclose(det["camera_quaternion"], arm["workspace_camera_quaternion"])

@@ -99,6 +99,8 @@ def draw(rgb: np.ndarray, boxes, camera, T_base_cam: np.ndarray, path: Path, tru
     for c in truth if truth is not None else []:
         u, v = project(np.asarray(c)[None])[0].round().astype(int)
         cv2.drawMarker(img, (u, v), (0, 0, 255), cv2.MARKER_CROSS, 8, 1)
+    cv2.putText(img, "detected boxes (axis-aligned, base frame); red +: ground-truth centres (PyBullet stand-in)",
+                (6, img.shape[0] - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.38, (40, 40, 40), 1, cv2.LINE_AA)
     path.parent.mkdir(parents=True, exist_ok=True)
     cv2.imwrite(str(path), img, [cv2.IMWRITE_PNG_COMPRESSION, 9])
 
