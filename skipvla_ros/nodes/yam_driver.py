@@ -42,6 +42,7 @@ commands, command timeouts, SDK errors.
 from __future__ import annotations
 
 import collections
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -90,6 +91,10 @@ class YamDriverParams(robot_model.LimitParams):
         5.0, "diagnostics WARN when the loop period's p99 deviation exceeds this [ms]", low=0.0, high=1000.0)
 
 
+class SdkStartError(RuntimeError):
+    """The SDK did not come up; ``str()`` says why."""
+
+
 @dataclass
 class _Controller:
     """One JointTrajectoryController-like command input: the arm or the gripper."""
@@ -108,7 +113,11 @@ class YamDriver(Node):
         limits = robot_model.joint_limits(self.p.limit_overrides())
         self.hardware_id = "yam@mujoco_sim" if self.p.sim else f"yam@{self.p.channel}"
         tic = time.monotonic()
-        self.robot = self._open_sdk()
+        try:
+            self.robot = self._open_sdk()
+        except Exception as exc:   # CAN down, motors off or out of their limits, a bad calibration...
+            raise SdkStartError(f"could not start the I2RT SDK ({self.hardware_id}): {type(exc).__name__}: {exc}"
+                                " (README, On the robot: CAN set-up)") from exc
         if self.p.sim:
             initial = np.asarray(self.p.sim_initial_positions, dtype=float)
             if initial.size != 7 or np.any(initial < limits.lower - 1e-9) or np.any(initial > limits.upper + 1e-9):
@@ -313,9 +322,10 @@ class YamDriver(Node):
             f"held {np.round(q, 4).tolist()} for {self.p.hold_before_close_s:g} s; I2RT SDK closed")
 
 
-def main(args=None):
+def main(args=None) -> int:
     rclpy.init(args=args)
     node = None
+    code = 0
     try:
         node = YamDriver()
         executor = SingleThreadedExecutor()
@@ -323,12 +333,16 @@ def main(args=None):
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except SdkStartError as exc:
+        rclpy.logging.get_logger("yam_driver").fatal(str(exc))
+        code = 1
     finally:
         if node is not None:
             node.close()
             node.destroy_node()
         rclpy.try_shutdown()
+    return code
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
