@@ -180,3 +180,20 @@ def test_sim_yaml_box_detector_extrinsics_agree_with_sim_arm():
     arm, det = cfg["sim_arm"]["ros__parameters"], cfg["box_detector"]["ros__parameters"]
     np.testing.assert_allclose(det["camera_translation"], arm["workspace_camera_translation"])
     np.testing.assert_allclose(det["camera_quaternion"], arm["workspace_camera_quaternion"])
+
+
+def test_sim_camera_bridge_box_detector_find_the_objects(graph):
+    """The sim graph's perception chain: sim_arm cameras -> camera_bridge -> box_detector, against /sim/objects."""
+    from skipvla_ros.standins.ground_truth import objects_from_markers
+
+    for name in ("sim_arm", "camera_bridge", "box_detector"):
+        graph.start(name)
+    with graph.client("test_perception_chain") as ros:
+        boxes = ros.subscribe(topics.BOXES, MarkerArray, qos="state")
+        truth = objects_from_markers(ros.subscribe(topics.SIM_OBJECTS, MarkerArray, qos="latched").wait(timeout=10))
+        msg = boxes.wait(lambda m: len(conversions.boxes_from_markers(m)) >= len(truth), timeout=40)
+        found = conversions.boxes_from_markers(msg)
+        assert len(found) == len(truth)
+        for obj in truth:
+            assert min(np.linalg.norm(c - obj.position) for _, c, _ in found) < 0.006, obj.name
+        assert graph.crashed() == {}

@@ -108,7 +108,7 @@ class BoxDetector(Node):
         self.errors: Counter = Counter()
         self.last_error = ""
         self.frames = 0
-        self.detect_ms = 0.0
+        self.detect_ms: deque[float] = deque(maxlen=20)  # the last frames' times [ms] (median reported)
         self.n_boxes = 0
         self._reported = 0
 
@@ -237,18 +237,18 @@ class BoxDetector(Node):
             self.markers = conversions.box_markers(boxes, ids, depth_msg.header.stamp, self.p.base_frame)
         self.frames += 1
         self.n_boxes = len(boxes)
-        self.detect_ms = 0.8 * self.detect_ms + 0.2 * (time.perf_counter() - tic) * 1e3 if self.frames > 1 else \
-            (time.perf_counter() - tic) * 1e3
+        self.detect_ms.append((time.perf_counter() - tic) * 1e3)
 
     def _publish_diagnostics(self) -> None:
         total = sum(self.errors.values())
         level = DiagnosticStatus.WARN if total > self._reported else DiagnosticStatus.OK
         self._reported = total
-        values = {"frames": self.frames, "boxes": self.n_boxes, "detect_ms": f"{self.detect_ms:.1f}",
+        ms = float(np.median(self.detect_ms)) if self.detect_ms else float("nan")
+        values = {"frames": self.frames, "boxes": self.n_boxes, "detect_ms_p50": f"{ms:.1f}",
                   "mask_source": self.detector.source.name, "rejected_total": total,
                   **{f"rejected_{k}": v for k, v in sorted(self.errors.items())}, "last_rejection": self.last_error}
         status = DiagnosticStatus(level=level, name="box_detector", hardware_id="perception",
-                                  message=f"{self.n_boxes} boxes, {self.detect_ms:.0f} ms per frame, {total} frames not used",
+                                  message=f"{self.n_boxes} boxes, {ms:.0f} ms per frame, {total} frames not used",
                                   values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()
