@@ -23,6 +23,10 @@ yam_driver:
     # Gripper motor positions (closed, open) [rad] from a calibration; [0, 0]: the SDK calibrates at start-up
     # by driving the gripper to both ends (keep the fingers clear). Its log prints the limits it found.
     gripper_limits: [0.0, 0.0]
+    # SCHED_FIFO for the control loop: period jitter p99 0.2-0.3 ms instead of 4.5-5 ms on a loaded 2-core
+    # machine (skipvla bench driver). Needs root or an rtprio limit (/etc/security/limits.conf); without
+    # either the driver warns and runs at normal priority.
+    realtime_priority: 20
     hold_before_close_s: 0.5
     rate_warn_below: 0.9
     jitter_warn_ms: 5.0

@@ -29,7 +29,7 @@ STEP = 0.01          # [rad] joint1 per latency trial
 STEP_TIME = 0.02     # [s] (0.5 rad/s)
 
 
-def measure(seconds: float, trials: int, rate_hz: float, log_dir: str) -> dict:
+def measure(seconds: float, trials: int, rate_hz: float, log_dir: str, realtime_priority: int = 0) -> dict:
     from diagnostic_msgs.msg import DiagnosticArray
     from sensor_msgs.msg import JointState
     from trajectory_msgs.msg import JointTrajectory
@@ -39,7 +39,8 @@ def measure(seconds: float, trials: int, rate_hz: float, log_dir: str) -> dict:
     from skipvla_ros.runner import Graph
 
     rosenv.apply_to_this_process()
-    overrides = {"yam_driver": {"sim": True, "sim_initial_positions": READY, "rate_hz": rate_hz}}
+    overrides = {"yam_driver": {"sim": True, "sim_initial_positions": READY, "rate_hz": rate_hz,
+                                "realtime_priority": realtime_priority}}
     with Graph("sim.yaml", log_dir=log_dir, overrides=overrides) as graph:
         tic = time.monotonic()
         graph.start("yam_driver")
@@ -88,7 +89,7 @@ def measure(seconds: float, trials: int, rate_hz: float, log_dir: str) -> dict:
         "latency_trials": f"{lat.size}/{trials}",
         "driver_loop_rate_hz": float(own["loop_rate_hz"]), "driver_jitter_ms_p99": float(own["jitter_ms_p99"]),
         "sdk_call_ms_p99": float(own["sdk_call_ms_p99"]), "startup_s": round(startup_s, 2),
-        "rate_setting_hz": rate_hz, "seconds": seconds,
+        "rate_setting_hz": rate_hz, "realtime_priority": realtime_priority, "seconds": seconds,
         "mode": "I2RT SDK sim (MuJoCo SimRobot); the real arm's motors add their response",
     }
 
@@ -99,10 +100,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seconds", type=float, default=None, help="joint states to collect for rate and jitter")
     parser.add_argument("--trials", type=int, default=None, help="command-to-motion latency trials")
     parser.add_argument("--rate", type=float, default=100.0, help="the driver's rate_hz")
+    parser.add_argument("--realtime-priority", type=int, default=0,
+                        help="the driver's realtime_priority (SCHED_FIFO of its control loop; 0: off)")
     args = parser.parse_args(argv)
     seconds = args.seconds or (5.0 if args.quick else 30.0)
     trials = args.trials or (20 if args.quick else 200)
-    result = measure(seconds, trials, args.rate, tempfile.mkdtemp(prefix="skipvla_bench_driver_"))
+    result = measure(seconds, trials, args.rate, tempfile.mkdtemp(prefix="skipvla_bench_driver_"),
+                     args.realtime_priority)
     print(json.dumps(result), flush=True)
     return 0
 

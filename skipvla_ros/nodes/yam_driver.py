@@ -42,6 +42,7 @@ commands, command timeouts, SDK errors.
 from __future__ import annotations
 
 import collections
+import os
 import sys
 import threading
 import time
@@ -83,6 +84,9 @@ class YamDriverParams(robot_model.LimitParams):
     sim_initial_positions: list = params.param(
         [0.0] * 7, "sim only: joint1..joint6 [rad] and gripper opening [m] at start-up (the SDK's SimRobot"
         " starts at zeros, the YAM's folded rest pose)")
+    realtime_priority: int = params.param(
+        0, "SCHED_FIFO priority of the control loop thread (1-99; needs root or an rtprio limit); 0: normal"
+        " scheduling", low=0, high=99)
     hold_before_close_s: float = params.param(
         0.5, "on shutdown: hold the last set-point this long before closing the SDK [s]", low=0.0, high=10.0)
     rate_warn_below: float = params.param(
@@ -233,7 +237,18 @@ class YamDriver(Node):
                 raise
             # rclpy is shutting down (SIGINT): the loop goes on commanding until close() stops it
 
+    def _set_realtime(self) -> None:
+        """SCHED_FIFO for the calling thread (Linux applies it per thread), when asked for."""
+        if self.p.realtime_priority == 0:
+            return
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.p.realtime_priority))
+            self.get_logger().info(f"control loop at SCHED_FIFO priority {self.p.realtime_priority}")
+        except (OSError, AttributeError) as exc:
+            self.get_logger().warning(f"no real-time scheduling for the control loop ({exc}); running without it")
+
     def _control_loop(self) -> None:
+        self._set_realtime()
         period = 1.0 / self.p.rate_hz
         next_tick = time.perf_counter()
         last = None
