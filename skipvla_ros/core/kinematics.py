@@ -71,8 +71,7 @@ class Kinematics:
             pass
 
     def _set(self, q_arm) -> None:
-        for j, q in zip(self._arm, q_arm):
-            p.resetJointState(self._robot, j, float(q), physicsClientId=self._client)
+        p.resetJointStatesMultiDof(self._robot, self._arm, [[float(q)] for q in q_arm], physicsClientId=self._client)
 
     def fk(self, q_arm) -> tuple[np.ndarray, np.ndarray]:
         """TCP position [3] and quaternion xyzw [4] in the base frame for the 6 arm joint positions."""
@@ -80,17 +79,19 @@ class Kinematics:
         state = p.getLinkState(self._robot, self._tcp, computeForwardKinematics=True, physicsClientId=self._client)
         return np.array(state[4]), np.array(state[5])
 
-    def _solve(self, pos, quat, seed, iterations: int) -> np.ndarray:
+    def _solve(self, pos, quat, seed, iterations: int, pos_tol: float, rot_tol: float) -> np.ndarray:
+        """PyBullet IK restarted from its own result until the FK is within the tolerances (or
+        ``iterations`` restarts)."""
         q = np.asarray(seed, float)
         for _ in range(iterations):
             self._set(q)
             sol = p.calculateInverseKinematics(self._robot, self._tcp, list(pos), list(quat),
                                                maxNumIterations=100, residualThreshold=1e-6,
                                                physicsClientId=self._client)
-            q_new = np.array(sol[:6])
-            if np.max(np.abs(q_new - q)) < 1e-7:
-                return q_new
-            q = q_new
+            q = np.array(sol[:6])
+            got_pos, got_quat = self.fk(q)
+            if np.linalg.norm(got_pos - pos) <= pos_tol and quat_angle(got_quat, quat) <= rot_tol:
+                break
         return q
 
     def ik(self, pos, quat, seeds=None, n_seeds: int = 8, pos_tol: float = 5e-4,
@@ -106,7 +107,7 @@ class Kinematics:
         while len(candidates) < n_seeds:
             candidates.append(self._rng.uniform(self.lower, self.upper))
         for seed in candidates[: max(n_seeds, len(tried))]:
-            q = self._solve(pos, quat, np.clip(seed, self.lower, self.upper), iterations=20)
+            q = self._solve(pos, quat, np.clip(seed, self.lower, self.upper), 20, pos_tol / 4, rot_tol / 4)
             q = _wrap_into(q, self.lower, self.upper)
             if q is None:
                 continue

@@ -1,0 +1,425 @@
+"""STAND-IN: a scripted sim expert (a demonstrator for recorded datasets, and the actions behind the VLA
+node's ``scripted`` backend), no rclpy.
+
+It reads privileged state only (the stand-in's ground-truth objects and the 7 joint positions) and
+returns joint-position action chunks ``[k, 7]`` (6 arm joints [rad] + gripper opening [m]) at the control
+rate. Internally a phase machine per job (a block to a place):
+
+    to_block (transit to the hover pose, top-down, ``clearance`` above the block's top face; the
+    gripper opens on the way) -> descend -> close -> lift -> to_place (transit above the box slot or
+    the tower top) -> lower -> open -> retreat
+
+Each phase is a smooth (minimum-jerk) reference at the control rate, in joint space for transits and
+along a vertical TCP line (IK per sample) for descend / lift / lower / retreat. The plan of all the
+jobs left is one sequence of samples; each call finds where the real arm is on it (the nearest sample
+ahead of the last one, preferring the latest of equals, so a gripper blocked by the block does not stall
+it) and returns the next ``k`` samples, so it can be called chunk by chunk with the real (lagging) joint
+state, with any part of each chunk executed. It replans from the state when the arm is off the plan
+(e.g. another controller moved it), when the block moved before the grasp, slipped out of the grasp,
+or did not end up at its place, and when the gripper closed on nothing.
+
+Speed: teleoperation-like, one pick-and-place in about 8 s at ``speed=1`` (the paper's pi0.5 baseline
+takes 8.3 s on LIBERO-object); ``speed`` scales every velocity.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from skipvla_ros.core import robot_model
+from skipvla_ros.core.kinematics import Kinematics
+from skipvla_ros.standins.yam_sim import BLOCK_SIZE, BOX_WALL, MULTI_COLOURS, TASKS, SimObject
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class _Job:
+    block: str                 # name of the block to move, e.g. "red_block"
+    place: str                 # "box" or "stack"
+    level: int = 0             # stack: how many blocks are below it
+
+
+def _yaw(quat) -> float:
+    x = Rotation.from_quat(quat).as_matrix()[:, 0]
+    return float(np.arctan2(x[1], x[0]))
+
+
+def _min_jerk(n: int) -> np.ndarray:
+    """n samples of the minimum-jerk time law s(tau) in (0, 1], ending at 1."""
+    tau = np.arange(1, n + 1) / n
+    return 10 * tau**3 - 15 * tau**4 + 6 * tau**5
+
+
+class ScriptedExpert:
+    """STAND-IN scripted expert; see the module docstring.
+
+    ``task``: ``single`` | ``multi`` | ``stack``; ``colour``: the block of ``single``;
+    ``control_rate_hz``: rate of the chunk samples; ``speed``: scales all velocities (1 = about 8 s per
+    pick-and-place); ``clearance``: hover height of the TCP above the target's top face [m] (>= 0.08);
+    ``transit_speed``, ``vertical_speed``: peak TCP speeds [m/s] at ``speed=1``; ``gripper_speed``:
+    opening rate [m/s]; ``pregrasp_opening``: opening before the grasp [m].
+    """
+
+    def __init__(self, task: str, colour: str = "red", control_rate_hz: float = 30.0, speed: float = 1.0,
+                 clearance: float = 0.08, transit_speed: float = 0.35, vertical_speed: float = 0.14,
+                 gripper_speed: float = 0.1, pregrasp_opening: float = 0.075, seed: int = 0):
+        if task not in TASKS:
+            raise ValueError(f"unknown task {task!r}; one of {TASKS}")
+        if clearance < 0.08:
+            raise ValueError("clearance must be >= 0.08 m above the target's top face")
+        if speed <= 0 or control_rate_hz <= 0:
+            raise ValueError("speed and control_rate_hz must be > 0")
+        self.task, self.colour = task, colour
+        self.rate, self.speed, self.clearance = float(control_rate_hz), float(speed), float(clearance)
+        self.transit_speed, self.vertical_speed = transit_speed * speed, vertical_speed * speed
+        limits = robot_model.joint_limits()
+        self.joint_speed = 0.45 * limits.velocity[:6]                  # peak joint speed of a reference
+        self.max_velocity = 0.9 * limits.velocity                      # bound of any action from the state
+        self.gripper_speed = min(gripper_speed * speed, 0.45 * limits.velocity[6])
+        self.pregrasp_opening = pregrasp_opening
+        self.kin = Kinematics(seed=seed)
+        self._stack_order: list[str] | None = None
+        self._plan: np.ndarray | None = None      # [N, 7] samples
+        self._tags: list[tuple[int, str]] = []    # (job index, phase) per sample
+        self._jobs: list[_Job] = []
+        self._planned_block_pos: dict[int, np.ndarray] = {}
+        self._i = 0
+        self._done = False
+        self.replans = 0
+        self.last_replan_reason = ""
+        self.plan_time_s = 0.0
+
+    # ----------------------------------------------------------------- public
+    @property
+    def done(self) -> bool:
+        """True once every job is satisfied (from the objects of the last call) and the arm retreated."""
+        return self._done
+
+    def close(self) -> None:
+        self.kin.close()
+
+    def chunk(self, joint_positions, objects: list[SimObject], k: int) -> np.ndarray:
+        """The next ``k`` actions [k, 7] at the control rate from the real joint state [7] and objects."""
+        q = np.asarray(joint_positions, float).reshape(7)
+        objs = {o.name: o for o in objects}
+        if self._plan is None:
+            if not (self._done and all(self._satisfied(j, objs) for j in self._all_jobs(objs))):
+                self.last_replan_reason = "a job came undone" if self._done else "no plan"
+                self._replan(q, objs)
+        elif self._needs_replan(q, objs):
+            self._replan(q, objs)
+        if self._plan is None:                 # nothing left to do, or out of reach: hold
+            return np.repeat(q[None, :], k, axis=0)
+        start = self._i + 1
+        out = self._plan[start:start + k]
+        if len(out) < k:
+            out = np.concatenate([out, np.repeat(self._plan[-1:], k - len(out), axis=0)])
+        # reachable from the real state within the velocity limits (a blocked gripper lags its reference)
+        reach = self.max_velocity[None, :] * (np.arange(1, k + 1)[:, None] / self.rate)
+        return np.clip(out, q - reach, q + reach)
+
+    # ----------------------------------------------------------------- jobs and predicates
+    def _all_jobs(self, objs) -> list[_Job]:
+        if self.task == "single":
+            return [_Job(f"{self.colour}_block", "box")]
+        if self.task == "multi":
+            return [_Job(f"{c}_block", "box") for c in MULTI_COLOURS]
+        if self._stack_order is None:
+            blocks = [n for n, o in objs.items() if o.kind == "block"]
+            pos = {n: objs[n].position[:2] for n in blocks}
+            base = min(blocks, key=lambda n: sum(np.linalg.norm(pos[n] - pos[m]) for m in blocks))
+            rest = sorted((n for n in blocks if n != base), key=lambda n: np.linalg.norm(pos[n] - pos[base]))
+            self._stack_order = [base] + rest
+        return [_Job(name, "stack", level) for level, name in enumerate(self._stack_order) if level > 0]
+
+    @staticmethod
+    def _in_box(block: SimObject, box: SimObject) -> bool:
+        local = Rotation.from_quat(box.quat_xyzw).inv().apply(block.position - box.position)
+        inner = box.size[:2] / 2 - BOX_WALL
+        return bool(np.all(np.abs(local[:2]) < inner) and local[2] < box.size[2] / 2)
+
+    def _on_stack(self, job: _Job, objs) -> bool:
+        base = objs[self._stack_order[0]].position
+        if abs(base[2] - BLOCK_SIZE / 2) > 0.01:
+            return False
+        pos = objs[job.block].position
+        return bool(np.linalg.norm(pos[:2] - base[:2]) < BLOCK_SIZE / 2
+                    and abs(pos[2] - base[2] - job.level * BLOCK_SIZE) < 0.01)
+
+    def _satisfied(self, job: _Job, objs) -> bool:
+        if job.place == "box":
+            return self._in_box(objs[job.block], objs["box"])
+        return self._on_stack(job, objs)
+
+    def _held(self, block: SimObject, q: np.ndarray) -> bool:
+        tcp, _ = self.kin.fk(q[:6])
+        return bool(np.linalg.norm(block.position - tcp) < 0.03 and q[6] < BLOCK_SIZE + 0.015)
+
+    # ----------------------------------------------------------------- progress and replanning
+    def _match(self, q: np.ndarray, window: int) -> tuple[int, float]:
+        """Index of the plan sample where the real arm is (searched ahead of the last one; the latest of
+        near-equal ones) and the distance to it: joint distance plus the opening error, which counts only
+        one way where the reference squeezes (a block between the fingers stops them short of it)."""
+        ref = self._plan[self._i:min(len(self._plan), self._i + window)]
+        d = np.linalg.norm(ref[:, :6] - q[:6], axis=1)
+        contact = BLOCK_SIZE + 0.008           # a squeezing reference is reached once the fingers are this close
+        g = np.where(ref[:, 6] < contact, np.maximum(0.0, q[6] - contact), np.abs(ref[:, 6] - q[6]))
+        d = d + 10.0 * g                       # 1 cm of opening weighs like 0.1 rad
+        best = float(d.min())
+        j = int(np.nonzero(d <= best + 0.004)[0].max())
+        return self._i + j, best
+
+    def _needs_replan(self, q: np.ndarray, objs) -> bool:
+        reason = self._replan_reason(q, objs)
+        if reason:
+            self.last_replan_reason = reason
+        return bool(reason)
+
+    def _replan_reason(self, q: np.ndarray, objs) -> str:
+        """Why the plan must be made again from the state ("" if it need not)."""
+        i, dist = self._match(q, window=int(3 * self.rate))
+        if dist > 0.08:
+            return f"off the plan by {dist:.3f} (another controller moved the arm?)"
+        self._i = i
+        job_index, phase = self._tags[i]
+        if job_index < 0:                      # releasing after the last job
+            self._done = i >= len(self._plan) - 1
+            return ""
+        job = self._jobs[job_index]
+        block = objs[job.block]
+        for earlier in self._jobs[:job_index]:
+            if not self._satisfied(earlier, objs):
+                return f"{earlier.block} is no longer at its place"
+        if phase in ("to_block", "descend"):
+            if np.linalg.norm(block.position - self._planned_block_pos[job_index]) > 0.01:
+                return f"{job.block} moved before the grasp"
+        elif phase in ("lift", "to_place", "lower"):
+            if not self._held(block, q):
+                tcp, _ = self.kin.fk(q[:6])
+                return (f"{job.block} is not in the grasp ({phase}, {np.linalg.norm(block.position - tcp):.3f} m"
+                        f" from the TCP, opening {q[6]:.3f})")
+        if i >= len(self._plan) - 1:
+            if all(self._satisfied(j, objs) for j in self._jobs):
+                self._done = True
+                return ""
+            return "the plan ended with a job not done"
+        return ""
+
+    def _replan(self, q: np.ndarray, objs) -> None:
+        t0 = time.perf_counter()
+        self.replans += 1
+        log.debug("replan: %s", self.last_replan_reason)
+        self._jobs = [j for j in self._all_jobs(objs) if not self._satisfied(j, objs)]
+        self._i = 0
+        self._plan, self._tags, self._planned_block_pos = None, [], {}
+        segments = self._jobs_plan(q, objs) if self._jobs else self._release_plan(q)
+        if segments:
+            self._plan = np.concatenate([q[None, :]] + [seg for _, _, seg in segments])
+            self._tags = [(segments[0][0], "start")] + [(i, ph) for i, ph, seg in segments for _ in range(len(seg))]
+        # nothing left to do and the gripper open: done; a first job out of reach: hold (not done)
+        self._done = not self._jobs and self._plan is None
+        self.plan_time_s += time.perf_counter() - t0
+
+    def _jobs_plan(self, q: np.ndarray, objs) -> list[tuple[int, str, np.ndarray]]:
+        """(job index, phase, samples) of every job left, each planned from where the one before ends
+        (the blocks moved so far assumed at their places); stops at the first job out of reach."""
+        out = []
+        state = q.copy()
+        virtual = {n: SimObject(o.name, o.kind, o.colour, o.position.copy(), o.quat_xyzw.copy(), o.size.copy())
+                   for n, o in objs.items()}
+        for index, job in enumerate(self._jobs):
+            self._planned_block_pos[index] = virtual[job.block].position.copy()
+            held = index == 0 and self._held(virtual[job.block], state)
+            try:
+                segments, block_goal = self._job_plan(state, job, virtual, held)
+            except _Unreachable as e:
+                log.debug("job %s -> %s out of reach: %s", job.block, job.place, e)
+                break
+            out.extend((index, phase, seg) for phase, seg in segments)
+            state = segments[-1][1][-1].copy()
+            virtual[job.block].position = block_goal
+        return out
+
+    def _release_plan(self, q: np.ndarray) -> list[tuple[int, str, np.ndarray]]:
+        """All jobs done but the gripper still closed (e.g. replanned while placing): open, move up."""
+        release = min(BLOCK_SIZE + 0.025, robot_model.GRIPPER_MAX_OPENING)
+        if q[6] >= release - 0.005:
+            return []
+        tcp, quat = self.kin.fk(q[:6])
+        opened = self._hold(q, release, 0.1)
+        segments = [(-1, "release", opened)]
+        try:
+            segments.append((-1, "release", self._vertical(opened[-1], tcp[2] + 0.06, _yaw(quat))))
+        except _Unreachable:
+            pass
+        return segments
+
+    # ----------------------------------------------------------------- references
+    def _n(self, seconds: float) -> int:
+        return max(2, int(np.ceil(seconds * self.rate)))
+
+    def _joint_move(self, q0: np.ndarray, q_goal6: np.ndarray, g_goal: float, tcp_dist: float, peak: float):
+        """Minimum-jerk joint-space move of the arm (and a gripper ramp at its speed alongside)."""
+        dq = np.abs(q_goal6 - q0[:6])
+        seconds = max(1.875 * tcp_dist / peak, float(np.max(1.875 * dq / self.joint_speed)),
+                      abs(g_goal - q0[6]) / self.gripper_speed, 0.2)
+        n = self._n(seconds)
+        s = _min_jerk(n)[:, None]
+        arm = q0[:6] + s * (q_goal6 - q0[:6])
+        steps = np.arange(1, n + 1) * self.gripper_speed / self.rate
+        grip = q0[6] + np.sign(g_goal - q0[6]) * np.minimum(steps, abs(g_goal - q0[6]))
+        return np.column_stack([arm, grip])
+
+    def _vertical(self, q0: np.ndarray, z_goal: float, yaw: float):
+        """Minimum-jerk vertical TCP line from the pose of ``q0`` to height ``z_goal``: IK every
+        centimetre or so, joint positions interpolated between."""
+        start, _ = self.kin.fk(q0[:6])
+        dist = abs(z_goal - start[2])
+        n_ik = max(1, int(np.ceil(dist / 0.012)))
+        knots = [q0[:6]]
+        for u in np.arange(1, n_ik + 1) / n_ik:
+            target = np.array([start[0], start[1], start[2] + u * (z_goal - start[2])])
+            found = self.kin.ik_top_down(target, yaw, seeds=[knots[-1]], symmetry=1, n_seeds=4)
+            if found is None:
+                raise _Unreachable(f"vertical line to {target}")
+            knots.append(found[0])
+        knots = np.array(knots)
+        n = self._n(max(1.875 * dist / self.vertical_speed, 0.2))
+        u = _min_jerk(n) * n_ik
+        out = np.repeat(q0[None, :], n, axis=0)
+        for j in range(6):
+            out[:, j] = np.interp(u, np.arange(n_ik + 1), knots[:, j])
+        return out
+
+    def _hold(self, q0: np.ndarray, g_goal: float, settle: float):
+        """Arm still while the gripper ramps to ``g_goal``, then ``settle`` seconds more."""
+        n_ramp = int(np.ceil(abs(g_goal - q0[6]) / self.gripper_speed * self.rate))
+        n = max(1, n_ramp) + self._n(settle)
+        steps = np.arange(1, n + 1) * self.gripper_speed / self.rate
+        out = np.repeat(q0[None, :], n, axis=0)
+        out[:, 6] = q0[6] + np.sign(g_goal - q0[6]) * np.minimum(steps, abs(g_goal - q0[6]))
+        return out
+
+    def _top_down(self, pos, yaw, seed, symmetry):
+        found = self.kin.ik_top_down(pos, yaw, seeds=[seed], symmetry=symmetry)
+        if found is None:
+            raise _Unreachable(f"top-down pose at {pos}")
+        return found
+
+    def _place_target(self, job: _Job, objs, q: np.ndarray):
+        """(TCP xy of the block's goal, block-centre z at release, hover z, yaw and symmetry of the grasp)."""
+        if job.place == "stack":
+            base = objs[self._stack_order[0]]
+            z_block = base.position[2] + job.level * BLOCK_SIZE + 0.004
+            hover = base.position[2] - BLOCK_SIZE / 2 + job.level * BLOCK_SIZE + self.clearance   # tower top + clearance
+            return base.position[:2].copy(), z_block, hover, _yaw(base.quat_xyzw), 4
+        box = objs["box"]
+        box_yaw = _yaw(box.quat_xyzw)
+        floor = box.position[2] - box.size[2] / 2 + BOX_WALL
+        z_block = floor + 0.008 + BLOCK_SIZE / 2
+        hover = box.position[2] + box.size[2] / 2 + self.clearance
+        if self.task == "single":
+            return box.position[:2].copy(), z_block, hover, box_yaw, 4
+        # two slots side by side: offset along one box axis, the fingers closing along the other
+        axes = Rotation.from_quat(box.quat_xyzw).as_matrix()[:2, :2]
+        others = [o.position[:2] for n, o in objs.items() if o.kind == "block" and n != job.block
+                  and self._in_box(o, box)]
+        options = []
+        for a in (0, 1):
+            for sign in (1, -1):
+                slot = box.position[:2] + sign * 0.035 * axes[:, a]
+                room = min([np.linalg.norm(slot - o) for o in others], default=1.0)
+                options.append((room, slot, box_yaw + (np.pi / 2 if a == 0 else 0.0)))
+        options.sort(key=lambda o: -o[0])
+        return options[0][1], z_block, hover, options[0][2], 2
+
+    def _job_plan(self, q: np.ndarray, job: _Job, objs, held: bool):
+        """Segments [(phase, samples [n, 7])] of one job from state ``q``, and where the block ends."""
+        segs = []
+        block = objs[job.block]
+        top = block.position[2] + BLOCK_SIZE / 2
+        tcp, tcp_quat = self.kin.fk(q[:6])
+        place_xy, z_block, place_hover, place_yaw, place_sym = self._place_target(job, objs, q)
+        carry = max(place_hover, top + self.clearance)
+        if not held:
+            hover_z = top + self.clearance
+            if tcp[2] < hover_z - 0.01:           # low (e.g. after a failed grasp): open and go up first
+                if q[6] < self.pregrasp_opening - 1e-3:
+                    segs.append(("to_block", self._hold(q, self.pregrasp_opening, 0.1)))
+                segs.append(("to_block", self._vertical(segs[-1][1][-1] if segs else q, hover_z, _yaw(tcp_quat))))
+            q_now = segs[-1][1][-1] if segs else q
+            hover_pos = np.array([*block.position[:2], hover_z])
+            q_hover, yaw = self._top_down(hover_pos, _yaw(block.quat_xyzw), q_now[:6], 4)
+            tcp_now, _ = self.kin.fk(q_now[:6])
+            segs.append(("to_block", self._joint_move(q_now, q_hover, self.pregrasp_opening,
+                                                      float(np.linalg.norm(hover_pos - tcp_now)), self.transit_speed)))
+            segs.append(("descend", self._vertical(segs[-1][1][-1], block.position[2] + 0.004, yaw)))
+            segs.append(("close", self._hold(segs[-1][1][-1], 0.0, 0.25)))
+            grasp_offset = np.array([0.0, 0.0, -0.004])     # block centre relative to the TCP
+            segs.append(("lift", self._vertical(segs[-1][1][-1], carry, yaw)))
+        else:
+            grasp_offset = block.position - tcp
+            grasp_offset[2] = min(grasp_offset[2], 0.0)
+            if tcp[2] < carry - 0.01:
+                segs.append(("lift", self._vertical(q, carry, _yaw(tcp_quat))))
+        q_now = segs[-1][1][-1] if segs else q
+        tcp_now, _ = self.kin.fk(q_now[:6])
+        place_tcp_xy = place_xy - grasp_offset[:2]
+        place_pos = np.array([*place_tcp_xy, place_hover])
+        q_place, yaw = self._top_down(place_pos, place_yaw, q_now[:6], place_sym)
+        segs.append(("to_place", self._joint_move(q_now, q_place, q_now[6],
+                                                  float(np.linalg.norm(place_pos - tcp_now)), self.transit_speed)))
+        segs.append(("lower", self._vertical(segs[-1][1][-1], z_block - grasp_offset[2], yaw)))
+        release = min(BLOCK_SIZE + 0.025, robot_model.GRIPPER_MAX_OPENING)
+        segs.append(("open", self._hold(segs[-1][1][-1], release, 0.1)))
+        segs.append(("retreat", self._vertical(segs[-1][1][-1], place_hover, yaw)))
+        goal = np.array([*place_xy, z_block - 0.004])
+        return segs, goal
+
+
+class _Unreachable(RuntimeError):
+    pass
+
+
+def run_episode(sim, expert: ScriptedExpert, timeout_s: float = 60.0, chunk_size: int = 50,
+                n_action_steps: int = 25) -> dict:
+    """Drive ``sim`` (a :class:`~skipvla_ros.standins.yam_sim.YamSim`) with ``expert`` in-process: each
+    chunk's first ``n_action_steps`` actions are executed, each for 1 / control rate of physics, the
+    targets interpolated linearly between actions (as a JointTrajectoryController does). Stops at the
+    first physics state where the task succeeds, or at ``timeout_s`` of sim time.
+
+    Returns ``success``, ``sim_time_s`` (sim time to success or the timeout), ``chunks``, ``replans``,
+    ``expert_done``, ``wall_s`` and ``expert_s`` (wall time spent in the expert)."""
+    steps_per_action = max(1, int(round(1.0 / (expert.rate * sim.time_step))))
+    t_start, wall0 = sim.time, time.perf_counter()
+    chunks, expert_s, success = 0, 0.0, False
+    while sim.time - t_start < timeout_s and not success:
+        t0 = time.perf_counter()
+        q = sim.joint_positions()
+        actions = expert.chunk(q, sim.objects(), chunk_size)[:n_action_steps]
+        expert_s += time.perf_counter() - t0
+        chunks += 1
+        previous = q
+        for action in actions:
+            for s in range(1, steps_per_action + 1):
+                target = previous + (action - previous) * s / steps_per_action
+                sim.set_arm_target(target[:6])
+                sim.set_gripper_target(float(target[6]))
+                sim.step()
+            previous = action
+            if sim.task_success():
+                success = True
+                break
+        if expert.done and not success:
+            sim.step(int(0.5 / sim.time_step))     # let things settle, then judge
+            success = sim.task_success()
+            break
+    return {"success": bool(success), "sim_time_s": sim.time - t_start, "chunks": chunks,
+            "replans": expert.replans, "expert_done": expert.done, "wall_s": time.perf_counter() - wall0,
+            "expert_s": expert_s}

@@ -1,0 +1,100 @@
+"""The scripted sim expert (stand-in) completes the tasks in-process, chunk by chunk, and recovers."""
+
+import numpy as np
+import pytest
+
+from skipvla_ros.core import robot_model
+from skipvla_ros.standins.expert import ScriptedExpert, run_episode
+from skipvla_ros.standins.yam_sim import YamSim
+
+
+@pytest.fixture
+def make():
+    made = []
+
+    def _make(task, seed, **kwargs):
+        sim, expert = YamSim(task=task, seed=seed), ScriptedExpert(task, **kwargs)
+        made.append((sim, expert))
+        return sim, expert
+
+    yield _make
+    for sim, expert in made:
+        sim.close()
+        expert.close()
+
+
+@pytest.mark.parametrize("task,seed", [("single", 0), ("single", 1), ("multi", 2), ("stack", 3)])
+def test_expert_completes_task(make, task, seed):
+    sim, expert = make(task, seed)
+    result = run_episode(sim, expert, timeout_s=40.0)
+    assert result["success"], result
+    per_place = result["sim_time_s"] / {"single": 1, "multi": 2, "stack": 2}[task]
+    assert 4.0 < per_place < 12.0      # teleoperation-like: about 8 s per pick-and-place
+
+
+def test_chunks_respect_limits_and_rate(make):
+    sim, expert = make("single", 4)
+    limits = robot_model.joint_limits()
+    q = sim.joint_positions()
+    for _ in range(6):
+        actions = expert.chunk(q, sim.objects(), 50)
+        assert actions.shape == (50, 7) and np.all(np.isfinite(actions))
+        assert np.all(actions >= limits.lower - 1e-9) and np.all(actions <= limits.upper + 1e-9)
+        steps = np.abs(np.diff(np.vstack([q, actions]), axis=0)) * 30.0
+        assert np.all(steps <= limits.velocity * 1.02)
+        for a in actions[:25]:          # execute half of it, like the topic driver
+            sim.set_arm_target(a[:6])
+            sim.set_gripper_target(a[6])
+            sim.step(8)
+        q = sim.joint_positions()
+
+
+def test_short_executions_and_whole_chunks(make):
+    """Any part of each chunk may be executed: a few actions, or all of them."""
+    for n, seed in ((6, 5), (50, 6)):
+        sim, expert = make("single", seed)
+        assert run_episode(sim, expert, timeout_s=30.0, n_action_steps=n)["success"]
+
+
+def test_replans_when_block_slips_and_when_moved_elsewhere(make):
+    sim, expert = make("single", 7)
+    dropped = moved = False
+    for _ in range(200):
+        q = sim.joint_positions()
+        objs = {o.name: o for o in sim.objects()}
+        tcp, _ = sim.tcp_pose()
+        if not dropped and objs["red_block"].position[2] > 0.08:     # lifted: make it slip out
+            sim.set_object_pose("red_block", objs["red_block"].position * [1.0, 1.0, 0.0] + [0.03, 0.0, 0.02])
+            dropped = True
+        elif dropped and not moved and expert._tags and expert._tags[expert._i][1] == "descend":
+            # another controller takes the arm back home mid-approach (as the planner would)
+            for _ in range(120):
+                sim.set_arm_target(np.array([0.0, 1.0, 1.0, -np.pi / 2, 0.0, -np.pi / 2]))
+                sim.step()
+            moved = True
+            continue
+        actions = expert.chunk(sim.joint_positions(), sim.objects(), 50)[:10]
+        for a in actions:
+            sim.set_arm_target(a[:6])
+            sim.set_gripper_target(a[6])
+            sim.step(8)
+        if sim.task_success():
+            break
+    assert dropped and moved and sim.task_success()
+    assert expert.replans >= 3
+
+
+def test_done_after_success(make):
+    sim, expert = make("single", 8)
+    assert not expert.done
+    result = run_episode(sim, expert, timeout_s=30.0)
+    assert result["success"]
+    for _ in range(3):
+        actions = expert.chunk(sim.joint_positions(), sim.objects(), 30)
+        for a in actions:
+            sim.set_arm_target(a[:6])
+            sim.set_gripper_target(a[6])
+            sim.step(8)
+    assert expert.done and sim.task_success()
+    held = expert.chunk(sim.joint_positions(), sim.objects(), 5)
+    assert np.allclose(held, held[0])
