@@ -57,7 +57,8 @@ class VlaParams:
         " (joint1..joint6, gripper)")
     vlm_path: str = params.param("", "SmolVLA only: local VLM folder replacing the checkpoint's vlm_model_name")
     device: str = params.param("cpu", "torch device (cpu, cuda, cuda:1, mps)")
-    torch_threads: int = params.param(0, "torch intra-op threads; 0: torch's default", low=0, high=256)
+    torch_threads: int = params.param(0, "torch intra-op threads; 0: torch's default (one per core; on a loaded"
+                                      " machine that oversubscribes: 1 was 5x faster on 2 busy cores)", low=0, high=256)
     resize_images: bool = params.param(False, "resize camera images to the policy's input size (else a size"
                                        " mismatch is an error)")
     task: str = params.param("", "task instruction until one arrives on /skipvla/task")

@@ -200,7 +200,9 @@ class LeRobotBackend(Backend):
             if config.type in VL_BACKBONES else None
 
     def describe(self) -> str:
-        return f"lerobot {self.policy_type} {self.policy_path}"
+        import torch
+
+        return f"lerobot {self.policy_type} {self.policy_path} ({self.device}, {torch.get_num_threads()} torch threads)"
 
     @property
     def n_parameters(self) -> int:
