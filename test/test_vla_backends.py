@@ -128,6 +128,15 @@ def test_act_loads_through_the_same_path_and_has_no_vl_tokens(tmp_path):
         backend.features(make_observation(), TASK)
 
 
+def test_pi05_says_it_needs_the_patched_transformers(tmp_path):
+    """Documented, not faked: lerobot's pi0/pi05 need a transformers fork that cannot be installed here."""
+    from lerobot.policies.pi05.configuration_pi05 import PI05Config
+
+    PI05Config(device="cpu", push_to_hub=False)._save_pretrained(tmp_path)
+    with pytest.raises(RuntimeError, match="patched transformers"):
+        backends.make_backend("lerobot", policy_path=str(tmp_path))
+
+
 class _StubExpert:
     """Stands in for standins.expert.ScriptedExpert in a timing test: a constant chunk."""
 

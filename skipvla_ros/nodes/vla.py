@@ -347,7 +347,7 @@ def main(args=None):
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (ValueError, OSError) as e:  # a bad parameter or checkpoint: say why, exit 1
+    except (ValueError, OSError, RuntimeError) as e:  # a bad parameter, checkpoint or environment: say why
         rclpy.logging.get_logger("vla").fatal(f"cannot start: {e}")
         raise SystemExit(1) from None
     finally:

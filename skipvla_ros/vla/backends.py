@@ -48,6 +48,30 @@ VL_BACKBONES = {
 }
 
 
+# lerobot 0.4.4's pi0 / pi05 / pi0_fast refuse to build without lerobot's patched transformers (the
+# `fix/lerobot_openpi` branch that ``pip install "lerobot[pi]==0.4.4"`` installs from git, so it is not in
+# the PyPI wheel's extras); checked before a multi-GB model is allocated.
+NEEDS_PATCHED_TRANSFORMERS = ("pi0", "pi05", "pi0_fast")
+
+
+def check_patched_transformers(policy_type: str) -> None:
+    """Raise RuntimeError, with the fix, when ``policy_type`` needs the patched transformers and it is absent."""
+    if policy_type not in NEEDS_PATCHED_TRANSFORMERS:
+        return
+    try:
+        from transformers.models.siglip import check
+
+        ok = check.check_whether_transformers_replace_is_installed_correctly()
+    except ImportError:
+        ok = False
+    if not ok:
+        import transformers
+
+        raise RuntimeError(f"{policy_type} checkpoints need lerobot's patched transformers (branch"
+                           f" fix/lerobot_openpi: pip install 'lerobot[pi]==0.4.4' from a checkout or git);"
+                           f" this environment has transformers {transformers.__version__} from PyPI")
+
+
 class ObservationError(ValueError):
     """An observation the backend cannot use (missing camera, wrong size or dtype); ``str()`` says why."""
 
@@ -177,6 +201,7 @@ class LeRobotBackend(Backend):
             config.vlm_model_name = vlm_path
             pre_overrides["tokenizer_processor"] = {"tokenizer_name": vlm_path}
         self.policy_type = config.type
+        check_patched_transformers(config.type)
         self.policy = get_policy_class(config.type).from_pretrained(self.policy_path, config=config)
         self.policy.eval()
         self.preprocessor, self.postprocessor = make_pre_post_processors(
