@@ -11,6 +11,7 @@ NODES = {
     "box_detector": "skipvla_ros.nodes.box_detector:main",
     "yam_driver": "skipvla_ros.nodes.yam_driver:main",
     "vla": "skipvla_ros.nodes.vla:main",
+    "arbiter": "skipvla_ros.nodes.arbiter:main",
 }
 
 setup(

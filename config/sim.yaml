@@ -33,3 +33,25 @@ box_detector:
     # The same T_base_camera_optical as sim_arm's workspace camera (calibration).
     camera_translation: [0.58, -0.25, 0.55]
     camera_quaternion: [0.828215, 0.446501, -0.160713, -0.298107]
+
+arbiter:
+  ros__parameters:
+    mode: skipvla               # skipvla | vla_only | height
+    eps_d: 0.02
+    control_rate_hz: 30.0
+    n_action_steps: 25
+    timeout_s: 90.0
+    height_source: sim_objects  # the ablation reads the stand-in's object heights
+
+vla:
+  ros__parameters:
+    # The sim STAND-IN for a VLA: scripted expert actions charged an emulated pi0.5-class latency, VL tokens
+    # from a real lerobot checkpoint. Build the tiny SmolVLA once: skipvla make-tiny-policy ~/.cache/skipvla_ros/tiny_smolvla
+    # A real policy instead: backend: lerobot, policy_path: <checkpoint folder> (README: the VLA node).
+    backend: scripted
+    feature_policy_path: ~/.cache/skipvla_ros/tiny_smolvla/policy
+    latency_s: 0.25
+    features_latency_frac: 0.6
+    control_rate_hz: 30.0
+    chunk_size: 50
+    torch_threads: 1

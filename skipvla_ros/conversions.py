@@ -7,7 +7,6 @@ Images: ``Image.data`` is filled from ``bytes`` (59 ms for a numpy array against
 from __future__ import annotations
 
 import array
-import math
 
 import numpy as np
 from builtin_interfaces.msg import Duration, Time
@@ -28,9 +27,14 @@ class ConversionError(ValueError):
     """A message that cannot be converted; ``str()`` is the reason."""
 
 
+def _sec_nanosec(seconds: float) -> tuple[int, int]:
+    total = int(round(seconds * 1e9))
+    return total // 1_000_000_000, total % 1_000_000_000
+
+
 def to_time(seconds: float) -> Time:
-    sec = math.floor(seconds)
-    return Time(sec=int(sec), nanosec=int(round((seconds - sec) * 1e9)) % 1_000_000_000)
+    sec, nanosec = _sec_nanosec(seconds)
+    return Time(sec=sec, nanosec=nanosec)
 
 
 def from_time(stamp) -> float:
@@ -38,8 +42,8 @@ def from_time(stamp) -> float:
 
 
 def to_duration(seconds: float) -> Duration:
-    sec = math.floor(seconds)
-    return Duration(sec=int(sec), nanosec=int(round((seconds - sec) * 1e9)) % 1_000_000_000)
+    sec, nanosec = _sec_nanosec(seconds)
+    return Duration(sec=sec, nanosec=nanosec)
 
 
 from_duration = from_time

@@ -42,6 +42,20 @@ VLA_ACTION_CHUNK = "/skipvla/vla/action_chunk"
 VLA_LATENT = "/skipvla/vla/latent"
 VLA_STATUS = "/skipvla/vla/status"
 
+# Planner: requests (std_msgs/Header, frame_id = request id), its trajectory (same id) and a status per request.
+PLANNER_REQUEST = "/skipvla/planner/request"
+PLANNER_TRAJECTORY = "/skipvla/planner/trajectory"
+PLANNER_STATUS = "/skipvla/planner/status"
+TARGET_POSE = "/skipvla/target_pose"
+TARGET_BOX = "/skipvla/target_box"
+
+# Arbiter: the indicator's mode, the episode metrics, episode control, the e-stop.
+MODE = "/skipvla/mode"
+METRICS = "/skipvla/metrics"
+EPISODE_START = "/skipvla/episode/start"
+EPISODE_END = "/skipvla/episode/end"
+ESTOP = "/skipvla/estop"
+
 
 @lru_cache(maxsize=None)
 def qos(kind: str):

@@ -70,3 +70,8 @@ def test_hold_stays():
 def test_subset_keeps_the_limits_of_the_named_joints():
     sub = LIMITS.subset(["b"])
     assert sub.names == ("b",) and sub.lower[0] == -2.0 and sub.upper[0] == 2.0 and sub.velocity[0] == 2.0
+
+
+def test_a_hair_outside_the_limits_is_clipped_not_rejected():
+    t = traj.build(LIMITS, np.zeros(2), 0.0, ["a", "b"], [1.0], [[1.0 + 5e-4, 0.0]])
+    assert t.sample(1.0)[0] == 1.0

@@ -96,13 +96,14 @@ def hold(start_time: float, q: np.ndarray) -> Trajectory:
 
 def build(limits: JointLimits, current: np.ndarray, start_time: float, joint_names, times, positions,
           velocities=None, *, velocity_tolerance: float = 0.02, start_tolerance: float = 1e-3,
-          max_points: int = 100_000) -> Trajectory:
+          position_tolerance: float = 1e-3, max_points: int = 100_000) -> Trajectory:
     """Check a command and turn it into a :class:`Trajectory` starting from ``current`` at ``start_time``.
 
     ``joint_names``: a subset of the controller's joints; ``times``: [P] time_from_start [s];
     ``positions``: [P, len(joint_names)]; ``velocities``: same shape, or None / empty.
     A first point at time 0 must be within ``start_tolerance`` of the current position (as JTC).
-    ``velocity_tolerance``: the fraction by which an implied velocity may exceed its limit.
+    ``velocity_tolerance``: the fraction by which an implied velocity may exceed its limit;
+    ``position_tolerance``: how far [rad or m] a point may lie outside its limits (it is clipped to them).
     Raises :class:`TrajectoryRejected` with the reason.
     """
     index = limits.index(list(joint_names))
@@ -130,11 +131,12 @@ def build(limits: JointLimits, current: np.ndarray, start_time: float, joint_nam
     if times[0] < 0 or np.any(np.diff(times) <= 0):
         raise TrajectoryRejected("time_from_start must be >= 0 and strictly increasing (time runs backwards)")
     lo, hi = limits.lower[index], limits.upper[index]
-    bad = np.argwhere((pos < lo - 1e-9) | (pos > hi + 1e-9))
+    bad = np.argwhere((pos < lo - position_tolerance) | (pos > hi + position_tolerance))
     if bad.size:
         p, j = bad[0]
         raise TrajectoryRejected(
             f"point {p}: {joint_names[j]}={pos[p, j]:.4f} outside its limits [{lo[j]:.4f}, {hi[j]:.4f}]")
+    pos = np.clip(pos, lo, hi)  # within the tolerance: a reading a hair outside, as joint states give them
     current = np.asarray(current, dtype=float).reshape(len(limits.names))
     full = np.repeat(current[None, :], times.size + 1, axis=0)
     full[1:, index] = pos

@@ -1,0 +1,66 @@
+"""Run episodes of a live graph from outside, the way an operator or a benchmark does: reset the stand-in
+(``/sim/reset``), give the arbiter a task on ``/skipvla/task`` (which starts an episode), watch
+``/skipvla/mode`` until ``done`` or ``fault``, and read the episode's final ``/skipvla/metrics``."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+from diagnostic_msgs.msg import DiagnosticArray
+from std_msgs.msg import String
+from std_srvs.srv import Trigger
+
+from skipvla_ros import topics
+from skipvla_ros.client import RosClient
+
+FINAL = ("done", "fault")
+
+
+@dataclass
+class EpisodeRecord:
+    success: bool
+    result: str
+    metrics: dict
+    modes: list[str] = field(default_factory=list)   # /skipvla/mode as seen on the wire, in order
+    layout: str = ""
+
+    @property
+    def wall_s(self) -> float:
+        return float(self.metrics.get("wall_time_s", "nan"))
+
+    @property
+    def vla_queries(self) -> int:
+        return int(self.metrics.get("vla_queries", 0))
+
+
+def metrics_values(msg: DiagnosticArray) -> dict | None:
+    for status in msg.status:
+        if status.name == "skipvla: episode":
+            return {kv.key: kv.value for kv in status.values}
+    return None
+
+
+class EpisodeRunner:
+    def __init__(self, ros: RosClient):
+        self.ros = ros
+        self.modes = ros.subscribe(topics.MODE, String, qos="latched", maxlen=1000)
+        self.metrics = ros.subscribe(topics.METRICS, DiagnosticArray, qos="events", maxlen=100)
+        self.task_pub = ros.publisher(topics.TASK, String, qos="latched")
+
+    def run(self, task: str, timeout_s: float = 120.0, reset: bool = True) -> EpisodeRecord:
+        layout = self.ros.call(topics.SIM_RESET, Trigger).message if reset else ""
+        time.sleep(0.5)  # let the detector and the cameras see the new layout
+        last = self.metrics.last()
+        previous = int(metrics_values(last)["episode"]) if last is not None and metrics_values(last) else 0
+        self.modes.clear()
+        self.ros.wait_for_subscribers(self.task_pub)
+        self.task_pub.publish(String(data=task))
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            msg = self.metrics.wait(timeout=max(0.1, deadline - time.monotonic()), new=True)
+            values = metrics_values(msg)
+            if values and int(values["episode"]) > previous and values["mode"] in FINAL:
+                modes = [m.data for m in self.modes.messages]
+                return EpisodeRecord(values["result"] == "success", values["result"], values, modes, layout)
+        raise TimeoutError(f"episode of {task!r} not finished within {timeout_s:.0f} s")

@@ -1,0 +1,123 @@
+"""Topic level: the arbiter (Eq. 10) against sim_arm, with this test playing the planner and the VLA so that
+each switch is provoked on purpose and observed on the wire."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Header, String
+from trajectory_msgs.msg import JointTrajectory
+
+from skipvla_ros import conversions, topics
+from skipvla_ros.core import robot_model
+from skipvla_ros.core.kinematics import Kinematics, top_down_quat
+from skipvla_ros.episodes import metrics_values
+
+ARM, ALL = robot_model.ARM_JOINTS, robot_model.ALL_JOINTS
+
+
+@pytest.fixture
+def wired(graph):
+    graph.start("sim_arm", params={"camera_rate_hz": 0.0, "seed": 4})
+    graph.start("arbiter", params={"mode": "skipvla", "timeout_s": 60.0})
+    with graph.client("test_arbiter") as ros:
+        ros.js = ros.subscribe(topics.JOINT_STATES, JointState, maxlen=50)
+        ros.modes = ros.subscribe(topics.MODE, String, qos="latched")
+        ros.metrics = ros.subscribe(topics.METRICS, DiagnosticArray, qos="events")
+        ros.plan_requests = ros.subscribe(topics.PLANNER_REQUEST, Header, qos="events")
+        ros.vla_requests = ros.subscribe(topics.VLA_REQUEST, Header, qos="events")
+        ros.arm_commands = ros.subscribe(topics.ARM_COMMAND, JointTrajectory)
+        ros.plan_pub = ros.publisher(topics.PLANNER_TRAJECTORY, JointTrajectory, qos="events")
+        ros.status_pub = ros.publisher(topics.PLANNER_STATUS, DiagnosticStatus, qos="events")
+        ros.chunk_pub = ros.publisher(topics.VLA_ACTION_CHUNK, JointTrajectory, qos="events")
+        ros.task_pub = ros.publisher(topics.TASK, String, qos="latched")
+        for pub in (ros.plan_pub, ros.status_pub, ros.chunk_pub, ros.task_pub):
+            ros.wait_for_subscribers(pub)
+        ros.js.wait(timeout=10)
+        ros.modes.wait(lambda m: m.data == "idle", timeout=10)
+        yield ros
+
+
+def q_now(ros):
+    return conversions.joint_positions(ros.js.wait(timeout=2, new=True), ALL)
+
+
+def status(request_id, result, message="", level=DiagnosticStatus.OK):
+    return DiagnosticStatus(name=request_id, level=level, message=message,
+                            values=[KeyValue(key="result", value=result), KeyValue(key="total_ms", value="5.0")])
+
+
+def test_planner_then_vla_then_planner_on_a_gripper_toggle(wired):
+    ros = wired
+    ros.task_pub.publish(String(data="put the red block in the box"))
+    request = ros.plan_requests.wait(timeout=5)
+    assert ros.modes.wait(lambda m: m.data == "planner", timeout=5)
+    # Play the planner: a 1.5 s trajectory to a hover pose.
+    q0 = q_now(ros)
+    goal = Kinematics().ik(np.array([0.3, 0.05, 0.15]), top_down_quat(0.0), seeds=[q0[:6]])
+    times = np.linspace(0.1, 1.5, 15)
+    path = q0[:6] + (goal - q0[:6]) * (times / times[-1])[:, None]
+    ros.status_pub.publish(status(request.frame_id, "success"))
+    ros.plan_pub.publish(conversions.trajectory_msg(ARM, times, path, frame_id=request.frame_id))
+    forwarded = ros.arm_commands.wait(lambda m: len(m.points) == 15, timeout=5)
+    assert np.allclose(forwarded.points[-1].positions, goal)
+    # Arrival within eps_d switches to the VLA, which is asked for a chunk.
+    ros.modes.wait(lambda m: m.data == "vla", timeout=6)
+    chunk_request = ros.vla_requests.wait(timeout=5)
+    # Play the VLA: a chunk that closes the gripper in place.
+    q = q_now(ros)
+    actions = np.repeat(q[None, :], 30, axis=0)
+    actions[:, 6] = np.linspace(q[6], 0.0, 30)
+    ros.chunk_pub.publish(conversions.trajectory_msg(ALL, (np.arange(30) + 1) / 30.0, actions,
+                                                     frame_id=chunk_request.frame_id))
+    # The gripper closing is a toggle: back to the planner, with a new plan request.
+    ros.modes.wait(lambda m: m.data == "planner" and ros.modes.count > 3, timeout=6)
+    second = ros.plan_requests.wait(lambda m: m.frame_id != request.frame_id, timeout=5)
+    assert second.frame_id
+    modes = [m.data for m in ros.modes.messages]
+    assert modes[-3:] == ["planner", "vla", "planner"], modes
+    values = metrics_values(ros.metrics.wait(timeout=3, new=True))
+    assert int(values["vla_chunk_queries"]) >= 1 and int(values["planner_calls"]) == 2
+    assert float(values["time_planner_s"]) > 0 and float(values["time_vla_s"]) > 0
+
+
+def test_planner_failure_falls_back_to_the_vla(wired):
+    ros = wired
+    ros.task_pub.publish(String(data="put the red block in the box"))
+    request = ros.plan_requests.wait(timeout=5)
+    ros.status_pub.publish(status(request.frame_id, "ik_failure", "no IK solution for the hover pose",
+                                  DiagnosticStatus.ERROR))
+    ros.modes.wait(lambda m: m.data == "vla", timeout=5)
+    ros.vla_requests.wait(timeout=5)
+    values = metrics_values(ros.metrics.wait(timeout=3, new=True))
+    assert int(values["planner_fallbacks"]) == 1
+    assert "ik_failure" in values["last_switch"]
+
+
+def test_bad_chunk_is_never_forwarded(wired):
+    ros = wired
+    ros.task_pub.publish(String(data="put the red block in the box"))
+    request = ros.plan_requests.wait(timeout=5)
+    ros.status_pub.publish(status(request.frame_id, "no_target", "no boxes", DiagnosticStatus.ERROR))
+    chunk_request = ros.vla_requests.wait(timeout=5)
+    q = q_now(ros)
+    ros.arm_commands.clear()
+    actions = np.repeat(q[None, :], 10, axis=0)
+    actions[5, 0] = np.nan
+    ros.chunk_pub.publish(conversions.trajectory_msg(ALL, (np.arange(10) + 1) / 30.0, actions,
+                                                     frame_id=chunk_request.frame_id))
+    hi = robot_model.joint_limits().upper
+    over = np.repeat(q[None, :], 10, axis=0)
+    over[:, 1] = hi[1] + 0.3
+    time.sleep(0.3)
+    retry = ros.vla_requests.wait(lambda m: m.frame_id != chunk_request.frame_id, timeout=5)
+    ros.chunk_pub.publish(conversions.trajectory_msg(ALL, (np.arange(10) + 1) / 30.0, over, frame_id=retry.frame_id))
+    time.sleep(1.0)
+    for cmd in ros.arm_commands.messages:
+        for point in cmd.points:
+            assert np.all(np.isfinite(point.positions))
+            assert point.positions[1] <= hi[1] + 1e-9

@@ -1,0 +1,67 @@
+"""The indicator of Eq. 10 and its ablation (core/indicator.py)."""
+
+import pytest
+
+from skipvla_ros.core.indicator import GripperState, Indicator, Source
+
+OPEN, HELD, CLOSED = 0.094, 0.040, 0.0
+
+
+def test_gripper_state_has_hysteresis():
+    g = GripperState(close_below=0.05, open_above=0.07)
+    assert g.update(OPEN) is False
+    assert g.update(0.055) is False      # between the thresholds: unchanged
+    assert g.update(HELD) is True        # closed on a 4 cm block
+    assert g.update(0.065) is True       # noise while holding does not toggle
+    assert g.update(OPEN) is False
+
+
+def test_eq10_planner_until_arrival_then_vla_until_a_toggle():
+    i = Indicator("skipvla", eps_d=0.02)
+    assert i.source == Source.PLANNER                                     # I_0 = 1
+    assert i.update([0, 0, 0.3], [0.3, 0, 0.15], OPEN) is None            # far away, gripper steady
+    assert i.update([0.3, 0, 0.17], None, OPEN) is None                   # no target yet: stays
+    s = i.update([0.29, 0.0, 0.152], [0.3, 0, 0.15], OPEN)                # within eps_d
+    assert s.source == Source.VLA and "mm from the target" in s.reason
+    assert i.update([0.3, 0, 0.05], [0.3, 0, 0.15], OPEN) is None         # VLA mode ignores the target
+    s = i.update([0.3, 0, 0.05], None, HELD)                              # grasp: g_s != g_{s-1}
+    assert s.source == Source.PLANNER and "closed" in s.reason
+    assert i.update([0.3, 0, 0.05], None, HELD) is None
+
+
+def test_a_toggle_in_planner_mode_does_not_switch():
+    i = Indicator("skipvla")
+    i.update([0, 0, 0.3], [1, 1, 1], OPEN)
+    assert i.update([0, 0, 0.3], [1, 1, 1], CLOSED) is None
+    assert i.source == Source.PLANNER
+
+
+def test_vla_only_never_switches():
+    i = Indicator("vla_only")
+    assert i.source == Source.VLA
+    for opening in (OPEN, CLOSED, OPEN):
+        assert i.update([0.3, 0, 0.15], [0.3, 0, 0.15], opening) is None
+
+
+def test_height_ablation_ends_a_skill_on_an_object_height_change():
+    i = Indicator("height", eps_d=0.02, height_threshold=0.03)
+    assert i.update([0.3, 0, 0.15], [0.3, 0, 0.15], OPEN).source == Source.VLA
+    assert i.update([0.3, 0, 0.02], None, HELD, object_height=0.02) is None    # toggles do not count here
+    assert i.update([0.3, 0, 0.04], None, HELD, object_height=0.04) is None
+    s = i.update([0.3, 0, 0.07], None, HELD, object_height=0.06)
+    assert s.source == Source.PLANNER and "+40 mm" in s.reason
+
+
+def test_force_is_the_fallback():
+    i = Indicator("skipvla")
+    i.force(Source.VLA)
+    assert i.source == Source.VLA
+    assert i.update([0, 0, 0], None, OPEN) is None
+    assert i.update([0, 0, 0], None, CLOSED).source == Source.PLANNER
+
+
+def test_bad_configuration():
+    with pytest.raises(ValueError, match="kind"):
+        Indicator("learned")
+    with pytest.raises(ValueError, match="hysteresis"):
+        GripperState(0.07, 0.05)
