@@ -1,8 +1,8 @@
 # The robot profile: the graph on the physical I2RT YAM (CAN) with a RealSense workspace camera and the
 # wrist camera (ROS 2 params file, as config/sim.yaml). Top-level keys are node names, which are also the
-# executable names: `skipvla run yam.yaml` and `ros2 launch skipvla_ros skipvla.launch.py
-# params_file:=<this file>` start each. Every parameter is documented in its node's params dataclass
-# (`ros2 param describe <node> <name>`). The RealSense driver itself (realsense2_camera) is started
+# executable names: `skipvla run yam.yaml` and `ros2 launch skipvla_ros skipvla.launch.py config:=yam.yaml`
+# start each. Every parameter is documented in its node's params dataclass (`ros2 param describe <node>
+# <name>`). The RealSense driver itself (realsense2_camera) is started
 # beside the graph, not by it: see README, "On the robot".
 
 yam_driver:
