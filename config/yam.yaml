@@ -73,3 +73,12 @@ vla:
     policy_path: /opt/skipvla/policy/pretrained_model
     device: cuda                  # cpu without a GPU (slow: seconds per chunk)
     control_rate_hz: 30.0
+
+arbiter:
+  ros__parameters:
+    mode: skipvla                 # skipvla | vla_only | height
+    eps_d: 0.02
+    control_rate_hz: 30.0         # the policy's training rate
+    n_action_steps: 25
+    timeout_s: 90.0               # the paper's real-world single-object timeout
+    height_source: boxes          # no ground truth on the robot: the ablation reads the detector's boxes

@@ -19,8 +19,10 @@ Safety at the driver, whoever sends the commands:
   that do not increase (run backwards). A rejected command is logged with the reason, counted on
   /diagnostics, and the joints hold the current set-point.
 - A new trajectory starts from the current set-point (not the measured position, so replacing a
-  trajectory never makes the set-point jump). A header stamp in the past counts as the time of receipt
-  (sim_arm would skip the elapsed part, a jump on a real arm); a stamp in the future holds until then.
+  trajectory never makes the set-point jump). Start time: the package's one rule for both drivers
+  (``core.trajectory.start_time``: the header stamp, or the receipt when it is zero; a stamp in the
+  future holds until then). NOTE: a stamp in the past skips the elapsed part of the command, a set-point
+  jump on the real arm; the graph's senders stamp zero (the arbiter) or now (the expert driver).
 - ``cmd_timeout`` [s], per controller (arm, gripper): when a trajectory is still moving and no new
   command for that controller has been received for ``cmd_timeout`` seconds, the driver abandons it and
   holds the set-point it last sent. So a command stream (VLA action chunks, replaced at the control
