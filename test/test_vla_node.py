@@ -73,7 +73,8 @@ def latent_of(inbox, request_id: str, timeout: float = 10.0):
 
 @pytest.fixture(scope="module")
 def vla(module_graph, tiny_policy):
-    module_graph.start("vla", params={"policy_path": tiny_policy, "control_rate_hz": RATE, "queue_size": 2})
+    module_graph.start("vla", params={"backend": "lerobot", "policy_path": tiny_policy, "control_rate_hz": RATE,
+                                      "queue_size": 2})
     with module_graph.client("test_vla") as ros:
         client = VlaClient(ros)
         client.task.publish(String(data=TASK))

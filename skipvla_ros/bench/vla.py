@@ -66,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     label = f"tiny SmolVLA (random weights, {raw.n_parameters} parameters)" if not args.policy else raw.describe()
     obs = _observation(raw)
 
-    node_params = {"policy_path": policy, "device": args.device, "torch_threads": args.torch_threads,
+    node_params = {"backend": "lerobot", "policy_path": policy, "device": args.device, "torch_threads": args.torch_threads,
                    "max_obs_age_s": 0.0, "task": TASK}
     times = {"raw": [], "node": [], "raw_features": [], "node_features": [], "in_node": [], "in_node_features": []}
     with Graph("sim.yaml", log_dir=os.path.join(work, "logs"), overrides={"vla": node_params}) as graph:

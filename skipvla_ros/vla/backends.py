@@ -17,6 +17,7 @@ on top of the compute, never instead of it). No rclpy here.
 
 from __future__ import annotations
 
+import os
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
@@ -189,13 +190,17 @@ class LeRobotBackend(Backend):
 
         if torch_threads > 0:
             torch.set_num_threads(torch_threads)
-        self.policy_path = str(policy_path)
+        self.policy_path = os.path.expanduser(str(policy_path))
+        if self.policy_path.startswith((os.sep, ".")) and not os.path.isdir(self.policy_path):
+            raise FileNotFoundError(f"policy checkpoint folder {self.policy_path} not found (the tiny test policy:"
+                                    f" `skipvla make-tiny-policy DIR` writes DIR/policy)")
         self.device = device
         self.resize_images = resize_images
         config = PreTrainedConfig.from_pretrained(self.policy_path)
         config.device = device
         pre_overrides = {"device_processor": {"device": device}}
         if vlm_path:
+            vlm_path = os.path.expanduser(vlm_path)
             if config.type != "smolvla":
                 raise ValueError(f"vlm_path applies to smolvla checkpoints only, not {config.type!r}")
             config.vlm_model_name = vlm_path
@@ -335,6 +340,8 @@ class ScriptedBackend(Backend):
             from skipvla_ros.standins.expert import ScriptedExpert
 
             kind, colour = sim_task(task)
+            if self._expert is not None:
+                self._expert.close()
             self._expert = ScriptedExpert(kind, colour=colour, control_rate_hz=self.control_rate_hz,
                                           **self.expert_options)
             self._expert_task = task
