@@ -75,3 +75,12 @@ def test_subset_keeps_the_limits_of_the_named_joints():
 def test_a_hair_outside_the_limits_is_clipped_not_rejected():
     t = traj.build(LIMITS, np.zeros(2), 0.0, ["a", "b"], [1.0], [[1.0 + 5e-4, 0.0]])
     assert t.sample(1.0)[0] == 1.0
+
+
+def test_first_segment_checked_from_the_measured_position_when_given():
+    grip = traj.JointLimits.make(("g",), [0.0], [0.09], [0.2])
+    # Squeezing a 4 cm block: set-point 0, fingers at 0.04; a command to 0.04 moves nothing physically.
+    with pytest.raises(traj.TrajectoryRejected, match="velocity"):
+        traj.build(grip, np.zeros(1), 0.0, ["g"], [1 / 30], [[0.04]])
+    t = traj.build(grip, np.zeros(1), 0.0, ["g"], [1 / 30], [[0.04]], measured=np.array([0.04]))
+    assert t.sample(0.0)[0] == 0.0 and t.sample(1.0)[0] == 0.04

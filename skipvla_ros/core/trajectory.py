@@ -96,7 +96,8 @@ def hold(start_time: float, q: np.ndarray) -> Trajectory:
 
 def build(limits: JointLimits, current: np.ndarray, start_time: float, joint_names, times, positions,
           velocities=None, *, velocity_tolerance: float = 0.02, start_tolerance: float = 1e-3,
-          position_tolerance: float = 1e-3, max_points: int = 100_000) -> Trajectory:
+          position_tolerance: float = 1e-3, max_points: int = 100_000,
+          measured: np.ndarray | None = None) -> Trajectory:
     """Check a command and turn it into a :class:`Trajectory` starting from ``current`` at ``start_time``.
 
     ``joint_names``: a subset of the controller's joints; ``times``: [P] time_from_start [s];
@@ -104,6 +105,9 @@ def build(limits: JointLimits, current: np.ndarray, start_time: float, joint_nam
     A first point at time 0 must be within ``start_tolerance`` of the current position (as JTC).
     ``velocity_tolerance``: the fraction by which an implied velocity may exceed its limit;
     ``position_tolerance``: how far [rad or m] a point may lie outside its limits (it is clipped to them).
+    ``measured``: where the joints physically are, if that is not ``current`` (the set-point); the first
+    segment's velocity is then checked from it. A gripper squeezing a block has its set-point at 0 but its
+    fingers at the block's width: a command from there moves the fingers from where they are.
     Raises :class:`TrajectoryRejected` with the reason.
     """
     index = limits.index(list(joint_names))
@@ -151,7 +155,10 @@ def build(limits: JointLimits, current: np.ndarray, start_time: float, joint_nam
         times = times.copy()
         times[0] = min(1e-3, times[1] / 2) if times.size > 1 else 1e-3
     vmax = limits.velocity * (1.0 + velocity_tolerance)
-    implied = np.abs(np.diff(full, axis=0)) / np.diff(np.concatenate([[0.0], times]))[:, None]
+    moves = np.diff(full, axis=0)
+    if measured is not None:
+        moves[0] = full[1] - np.asarray(measured, dtype=float).reshape(len(limits.names))
+    implied = np.abs(moves) / np.diff(np.concatenate([[0.0], times]))[:, None]
     over = np.argwhere(implied > vmax[None, :])
     if over.size:
         p, j = over[0]

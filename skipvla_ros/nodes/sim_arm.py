@@ -145,11 +145,12 @@ class SimArm(Node):
             # so that a gripper squeezing a block or an arm lagging its command moves on without a jump.
             active = self.arm_traj if which == "arm" else self.grip_traj
             current = active.sample(now)
+            measured = self.sim.joint_positions()[6:] if which == "gripper" else None
             try:
                 times, positions, velocities = conversions.trajectory_arrays(msg)
                 new = traj.build(limits, current, start, msg.joint_names, times, positions, velocities,
                                  velocity_tolerance=self.p.velocity_tolerance,
-                                 start_tolerance=self.p.start_tolerance)
+                                 start_tolerance=self.p.start_tolerance, measured=measured)
             except (traj.TrajectoryRejected, conversions.ConversionError) as exc:
                 self.rejected += 1
                 self.last_rejection = f"{which}: {exc}"

@@ -130,6 +130,7 @@ class YamDriver(Node):
                 raise ValueError(f"sim_initial_positions {initial.tolist()}: 7 values within the joint limits expected")
             self.robot.command_joint_pos(self.conv.command_to_sdk(initial))
         self.setpoint = self.conv.positions_from_sdk(self.robot.get_joint_state()["pos"])
+        self.measured = self.setpoint.copy()
         self.get_logger().info(f"I2RT SDK up in {time.monotonic() - tic:.2f} s ({self.hardware_id}),"
                                f" joints at {np.round(self.setpoint, 4).tolist()}")
 
@@ -188,11 +189,13 @@ class YamDriver(Node):
         start = traj.start_time(conversions.from_time(msg.header.stamp), now)
         with self.lock:
             current = self.setpoint[ctrl.index].copy()
+            # The gripper's first segment is checked from where the fingers are (see core/trajectory.build).
+            measured = self.measured[ctrl.index].copy() if which == "gripper" else None
             try:
                 times, positions, velocities = conversions.trajectory_arrays(msg)
                 ctrl.trajectory = traj.build(ctrl.limits, current, start, msg.joint_names, times, positions,
                                              velocities, velocity_tolerance=self.p.velocity_tolerance,
-                                             start_tolerance=self.p.start_tolerance)
+                                             start_tolerance=self.p.start_tolerance, measured=measured)
                 ctrl.last_command = now
             except (traj.TrajectoryRejected, conversions.ConversionError) as exc:
                 self.rejected += 1
@@ -230,9 +233,12 @@ class YamDriver(Node):
         self.get_logger().error(f"I2RT SDK: {text}", throttle_duration_sec=1.0)
 
     def _publish_state(self, state: dict) -> None:
+        positions = self.conv.positions_from_sdk(state["pos"])
+        with self.lock:
+            self.measured = positions
         try:
             self.js_pub.publish(conversions.joint_state_msg(
-                robot_model.ALL_JOINTS, self.conv.positions_from_sdk(state["pos"]),
+                robot_model.ALL_JOINTS, positions,
                 self.conv.velocities_from_sdk(state["vel"]), self.get_clock().now().to_msg()))
         except Exception:
             if self.context.ok():
