@@ -1,0 +1,262 @@
+"""The motion planner core (skipvla_ros.core.planning): each pipeline stage alone, then whole plans."""
+
+import numpy as np
+import pytest
+
+from skipvla_ros.core import planning as pl
+from skipvla_ros.core import robot_model
+from skipvla_ros.core.kinematics import quat_angle, top_down_quat
+from skipvla_ros.standins.yam_sim import HOME_Q
+
+OPEN = robot_model.GRIPPER_MAX_OPENING
+BLOCK = [0.30, -0.15, 0.02, 0.04, 0.04, 0.04]
+TRAY = [0.30, 0.10, 0.025, 0.16, 0.16, 0.05]
+
+
+@pytest.fixture(scope="module")
+def planner():
+    planner = pl.Planner()
+    yield planner
+    planner.close()
+
+
+def home(opening=OPEN):
+    return np.array(list(HOME_Q) + [opening])
+
+
+def top_down_at(planner, pos, yaw=0.0):
+    q = planner.kin.ik(pos, top_down_quat(yaw), seeds=[np.array(HOME_Q)])
+    assert q is not None
+    return q
+
+
+def context(planner, q_start, boxes, target, stages=()):
+    """A context after running ``stages`` (names from PIPELINE) in order."""
+    ctx = pl.PlanningContext(pl.PlanRequest(np.asarray(q_start, float), np.asarray(boxes, float), target),
+                             planner.config, planner)
+    for name, stage in pl.PIPELINE:
+        if name in stages:
+            stage(ctx)
+    return ctx
+
+
+def failure(stage, ctx) -> pl.PlanningError:
+    with pytest.raises(pl.PlanningError) as info:
+        stage(ctx)
+    return info.value
+
+
+# ---- hover pose ----
+def test_hover_pose_is_top_down_at_the_clearance():
+    pos, quat = pl.hover_pose(BLOCK, 0.08, yaw=0.3)
+    assert np.allclose(pos, [0.30, -0.15, 0.04 + 0.08])
+    z_axis = np.array(robot_model_matrix(quat))[:, 2]
+    assert np.allclose(z_axis, [0, 0, -1], atol=1e-9)
+    assert pl.tcp_yaw(quat) == pytest.approx(0.3)
+    with pytest.raises(ValueError, match="0.08"):
+        pl.PlannerConfig(clearance=0.05)
+
+
+def robot_model_matrix(quat):
+    from scipy.spatial.transform import Rotation
+    return Rotation.from_quat(quat).as_matrix()
+
+
+def test_hover_yaws_follow_the_box_axes_nearest_the_wrist_first():
+    square = pl.hover_yaws([0, 0, 0, 0.04, 0.045, 0.04], current_yaw=1.4)
+    assert len(square) == 4 and square[0] == pytest.approx(np.pi / 2)
+    long_in_y = pl.hover_yaws([0, 0, 0, 0.04, 0.12, 0.04], current_yaw=3.0)   # close across x
+    assert [round(abs(y), 6) for y in long_in_y] == [round(np.pi, 6), 0.0]
+
+
+def test_nan_boxes_are_dropped():
+    boxes = np.array([BLOCK, [np.nan] * 6, TRAY, [0.3, 0, 0.02, 0.04, 0.0, 0.04]])
+    kept, index = pl.finite_boxes(boxes)
+    assert index.tolist() == [0, 2] and np.allclose(kept, [BLOCK, TRAY])
+
+
+# ---- request checks ----
+def test_check_request(planner):
+    ctx = context(planner, home(), [BLOCK], 0)
+    pl.check_request(ctx)
+    assert ctx.q_start.shape == (6,) and ctx.opening == pytest.approx(OPEN)
+    over = home()
+    over[1] = planner.limits.lower[1] - 0.005            # within the tolerance: clipped
+    ctx = context(planner, over, [BLOCK], 0)
+    pl.check_request(ctx)
+    assert ctx.q_start[1] == pytest.approx(planner.limits.lower[1])
+    over[1] = planner.limits.lower[1] - 0.2
+    assert failure(pl.check_request, context(planner, over, [BLOCK], 0)).result is pl.Result.INVALID_START
+    nan = home()
+    nan[3] = np.nan
+    assert failure(pl.check_request, context(planner, nan, [BLOCK], 0)).result is pl.Result.INVALID_START
+    e = failure(pl.check_request, context(planner, home(), np.zeros((0, 6)), 0))
+    assert e.result is pl.Result.NO_TARGET and "no boxes" in str(e)
+    assert failure(pl.check_request, context(planner, home(), [BLOCK], None)).result is pl.Result.NO_TARGET
+    assert failure(pl.check_request, context(planner, home(), [BLOCK], 3)).result is pl.Result.NO_TARGET
+
+
+def test_load_scene_attaches_a_held_block_and_keeps_the_target_free_above(planner):
+    q = top_down_at(planner, [0.30, -0.15, 0.024])          # closed on the block, as after a grasp
+    ctx = context(planner, np.append(q, 0.04), [BLOCK, TRAY], 1, ("check_request", "load_scene"))
+    assert ctx.held == [0] and ctx.attached is not None and ctx.attached.source == "box 0"
+    ctx = context(planner, np.append(q, 0.04), [TRAY], 0, ("check_request", "load_scene"))
+    assert ctx.attached.source == "opening" and np.allclose(ctx.attached.extents, 0.04)  # not seen: a cube
+    e = failure(pl.load_scene, context(planner, np.append(q, 0.04), [BLOCK, TRAY], 0, ("check_request",)))
+    assert e.result is pl.Result.NO_TARGET and "held" in str(e)
+    # the target's margin is on its sides, not above its top: a TCP pose just above it is free
+    ctx = context(planner, home(), [BLOCK], 0, ("check_request", "load_scene"))
+    assert not ctx.held and ctx.attached is None
+    just_above = top_down_at(planner, [0.30, -0.15, 0.04 + robot_model.FINGERTIP_LENGTH + 0.005 + 0.01])
+    assert planner.world.valid(just_above)
+    beside = top_down_at(planner, [0.30, -0.15 + 0.02 + 0.01, 0.04])   # 1 cm beside it: in the margin
+    assert not planner.world.valid(beside)
+
+
+def test_check_start_retreats_out_of_the_tray_after_a_release(planner):
+    q = top_down_at(planner, [0.30, 0.10, 0.038])           # open fingers inside the tray
+    ctx = context(planner, np.append(q, 0.07), [TRAY, BLOCK], 1, ("check_request", "load_scene"))
+    pl.check_start(ctx)
+    assert ctx.q_retreat is not None and ctx.retreat_allowed
+    assert planner.kin.fk(ctx.q_retreat)[0][2] > 0.038 + 0.03
+    assert planner.world.valid(ctx.q_retreat)
+
+
+def test_check_start_refuses_self_collision_and_an_inescapable_start(planner):
+    folded = home()
+    folded[:6] = [-1.7, 1.61, 0.42, -1.69, 0.17, -1.15]     # the gripper folded back onto link2
+    ctx = context(planner, folded, [BLOCK], 0, ("check_request", "load_scene"))
+    assert planner.world.contacts(ctx.q_start), "this pose must be in self-collision for the test"
+    e = failure(pl.check_start, ctx)
+    assert e.result is pl.Result.INVALID_START and "self-collision" in str(e)
+    buried = [0.25, 0.0, 0.3, 0.6, 0.6, 0.6]                # a box around the whole gripper
+    ctx = context(planner, home(), [BLOCK, buried], 0, ("check_request", "load_scene"))
+    e = failure(pl.check_start, ctx)
+    assert e.result is pl.Result.INVALID_START and "box 1" in str(e)
+
+
+# ---- goal ----
+def test_target_pose_and_goal_ik(planner):
+    ctx = context(planner, home(), [BLOCK, TRAY], 0, ("check_request", "load_scene", "check_start", "target_pose"))
+    assert len(ctx.hover_poses) == 4
+    pl.goal_ik(ctx)
+    pos, quat = planner.kin.fk(ctx.q_goal)
+    assert np.linalg.norm(pos - ctx.hover[0]) < 2e-3 and quat_angle(quat, ctx.hover[1]) < 0.02
+    assert np.all(ctx.q_goal >= planner.kin.lower) and np.all(ctx.q_goal <= planner.kin.upper)
+
+
+def test_goal_ik_unreachable_and_blocked(planner):
+    far = [[1.5, 0.0, 0.02, 0.04, 0.04, 0.04]]
+    ctx = context(planner, home(), far, 0, ("check_request", "load_scene", "check_start", "target_pose"))
+    e = failure(pl.goal_ik, ctx)
+    assert e.result is pl.Result.IK_FAILURE and "unreachable" in str(e)
+    lid = [0.30, -0.15, 0.14, 0.10, 0.10, 0.04]              # something where the hover pose would be
+    ctx = context(planner, home(), [BLOCK, lid], 0, ("check_request", "load_scene", "check_start", "target_pose"))
+    e = failure(pl.goal_ik, ctx)
+    assert e.result is pl.Result.IK_FAILURE and "blocked" in str(e) and "box 1" in str(e)
+
+
+# ---- planner and response steps ----
+WALL = [0.30, 0.0, 0.14, 0.30, 0.03, 0.28]
+
+
+def wall_context(planner, stages):
+    q = top_down_at(planner, [0.28, 0.22, 0.12])
+    return context(planner, np.append(q, OPEN), [[0.28, -0.22, 0.02, 0.04, 0.04, 0.04], WALL], 0, stages)
+
+
+def test_plan_direct_when_free_rrtconnect_around_a_wall(planner):
+    ctx = context(planner, home(), [BLOCK], 0, ("check_request", "load_scene", "check_start", "target_pose",
+                                                "goal_ik", "plan"))
+    assert ctx.planner_used == "direct" and len(ctx.path) == 2
+    ctx = wall_context(planner, ("check_request", "load_scene", "check_start", "target_pose", "goal_ik", "plan"))
+    assert ctx.planner_used == "rrtconnect" and len(ctx.path) >= 3
+    for a, b in zip(ctx.path[:-1], ctx.path[1:]):
+        assert planner.world.segment_valid(a, b, 0.02)
+
+
+def test_simplify_keeps_a_valid_shorter_path(planner):
+    ctx = wall_context(planner, ("check_request", "load_scene", "check_start", "target_pose", "goal_ik", "plan"))
+    dense = [ctx.path[0]]
+    for a, b in zip(ctx.path[:-1], ctx.path[1:]):       # the same path with many redundant waypoints
+        dense += [a + u * (b - a) for u in np.linspace(0, 1, 8)[1:]]
+    ctx.path = np.array(dense)
+    pl.simplify(ctx)
+    assert len(ctx.path) < len(dense) and np.allclose(ctx.path[0], dense[0]) and np.allclose(ctx.path[-1], dense[-1])
+    for a, b in zip(ctx.path[:-1], ctx.path[1:]):
+        assert planner.world.segment_valid(a, b, 0.02)
+
+
+def test_time_parameterize_rests_at_waypoints_within_limits(planner):
+    path = np.array([HOME_Q, [0.5, 1.2, 0.8, -1.2, 0.3, -0.5], [-0.4, 1.0, 1.1, -1.5, 0.0, 0.2]])
+    traj = pl.time_parameterize_path(path, planner.vmax, planner.amax, planner.jmax, 0.02)
+    assert traj.times[0] == 0 and np.all(np.diff(traj.times) > 0) and np.max(np.diff(traj.times)) <= 0.02 + 1e-9
+    assert np.allclose(traj.positions[0], path[0]) and np.allclose(traj.positions[-1], path[-1])
+    for t, q in zip(traj.waypoint_times, path):
+        pos, vel, acc = traj.at(t)
+        assert np.allclose(pos, q, atol=1e-6) and np.allclose(vel, 0, atol=1e-6)
+    assert np.all(np.abs(traj.velocities) <= planner.vmax + 1e-6)
+    assert np.all(np.abs(traj.accelerations) <= planner.amax + 1e-6)
+    assert np.max(np.abs(traj.velocities)) > 0.9 * np.min(planner.vmax)   # it does use the limits
+
+
+def test_validate_catches_a_trajectory_through_an_obstacle(planner):
+    ctx = context(planner, home(), [BLOCK, TRAY], 0, ("check_request", "load_scene", "check_start", "target_pose",
+                                                      "goal_ik"))
+    into_tray = top_down_at(planner, [0.30, 0.10, 0.03])
+    ctx.path = np.array([ctx.q_start, into_tray, ctx.q_goal])      # a path that was never checked
+    pl.time_parameterize(ctx)
+    e = failure(pl.validate, ctx)
+    assert e.result is pl.Result.PLANNING_FAILURE and "box 1" in str(e)
+    ctx.path = np.array([ctx.q_start, ctx.q_goal])
+    pl.time_parameterize(ctx)
+    ctx.trajectory.velocities[3, 2] = 2 * planner.vmax[2]          # a tampered sample
+    e = failure(pl.validate, ctx)
+    assert "velocity" in str(e)
+
+
+# ---- whole plans ----
+def dense_check(planner, response, period=0.005):
+    """Independent re-check: positions every ``period`` s collision-free and within the limits, velocities
+    and accelerations within the scaled limits, the end at the hover pose."""
+    traj = response.trajectory
+    lo, hi = planner.limits.lower[:6], planner.limits.upper[:6]
+    for t in np.arange(0.0, traj.duration + period, period):
+        q, v, a = traj.at(t)
+        assert np.all(q >= lo - 1e-9) and np.all(q <= hi + 1e-9)
+        assert np.all(np.abs(v) <= planner.vmax * (1 + 1e-6)) and np.all(np.abs(a) <= planner.amax * (1 + 1e-6))
+        allowed = response.context.retreat_allowed if t <= traj.waypoint_times[1] else frozenset()
+        assert planner.world.valid(q, allowed), f"collision at t={t:.3f}: {planner.world.describe(q)}"
+    pos, quat = planner.kin.fk(traj.positions[-1])
+    assert np.linalg.norm(pos - response.hover[0]) < 2e-3 and quat_angle(quat, response.hover[1]) < 0.02
+
+
+@pytest.mark.parametrize("case", ["free", "wall", "after_grasp", "after_release"])
+def test_plan_success_is_collision_free_and_within_limits(planner, case):
+    if case == "free":
+        request = pl.PlanRequest(home(), np.array([BLOCK, TRAY]), 0)
+    elif case == "wall":
+        ctx = wall_context(planner, ())
+        request = ctx.request
+    elif case == "after_grasp":
+        q = top_down_at(planner, [0.30, -0.15, 0.024])
+        request = pl.PlanRequest(np.append(q, 0.04), np.array([BLOCK, TRAY]), 1)
+    else:
+        q = top_down_at(planner, [0.30, 0.10, 0.038])
+        request = pl.PlanRequest(np.append(q, 0.07), np.array([TRAY, BLOCK]), 1)
+    response = planner.plan(request)
+    assert response.success, response.message
+    assert list(response.stage_ms) == [name for name, _ in pl.PIPELINE]
+    if case.startswith("after"):
+        assert "retreat" in response.message
+    dense_check(planner, response)
+
+
+def test_plan_failures_have_a_clear_status(planner):
+    far = planner.plan(pl.PlanRequest(home(), np.array([[1.5, 0.0, 0.02, 0.04, 0.04, 0.04]]), 0))
+    assert far.result is pl.Result.IK_FAILURE and "unreachable" in far.message and far.trajectory is None
+    blocked = planner.plan(pl.PlanRequest(home(), np.array([BLOCK, [0.30, -0.15, 0.14, 0.10, 0.10, 0.04]]), 0))
+    assert blocked.result is pl.Result.IK_FAILURE and "blocked" in blocked.message
+    assert list(blocked.stage_ms)[-1] == "goal_ik"
+    none = planner.plan(pl.PlanRequest(home(), np.zeros((0, 6)), None))
+    assert none.result is pl.Result.NO_TARGET
