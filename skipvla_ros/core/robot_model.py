@@ -57,8 +57,8 @@ DEFAULT_VELOCITY = {"arm": np.pi, "gripper": 0.2}          # [rad/s], [m/s] of t
 DEFAULT_ACCELERATION = {"arm": 8.0, "gripper": 2.0}        # [rad/s^2], [m/s^2]
 DEFAULT_JERK = {"arm": 80.0, "gripper": 20.0}              # [rad/s^3], [m/s^3]
 
-GENERATOR_VERSION = "3"
-VISUAL_TRIANGLES = 4000     # target triangle count of each decimated visual mesh
+GENERATOR_VERSION = "4"
+VISUAL_TRIANGLES = 1000     # triangles of each decimated visual mesh (TinyRenderer: 4000 takes 2x as long)
 _DECOMPOSED_LINKS = ("tip_left", "tip_right")
 
 

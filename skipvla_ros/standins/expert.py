@@ -68,7 +68,7 @@ class ScriptedExpert:
 
     def __init__(self, task: str, colour: str = "red", control_rate_hz: float = 30.0, speed: float = 1.0,
                  clearance: float = 0.08, transit_speed: float = 0.35, vertical_speed: float = 0.14,
-                 gripper_speed: float = 0.1, pregrasp_opening: float = 0.075, seed: int = 0):
+                 gripper_speed: float = 0.15, pregrasp_opening: float = 0.075, seed: int = 0):
         if task not in TASKS:
             raise ValueError(f"unknown task {task!r}; one of {TASKS}")
         if clearance < 0.08:
@@ -312,7 +312,7 @@ class ScriptedExpert:
             raise _Unreachable(f"top-down pose at {pos}")
         return found
 
-    def _place_target(self, job: _Job, objs, q: np.ndarray):
+    def _place_target(self, job: _Job, objs):
         """(TCP xy of the block's goal, block-centre z at release, hover z, yaw and symmetry of the grasp)."""
         if job.place == "stack":
             base = objs[self._stack_order[0]]
@@ -345,8 +345,8 @@ class ScriptedExpert:
         block = objs[job.block]
         top = block.position[2] + BLOCK_SIZE / 2
         tcp, tcp_quat = self.kin.fk(q[:6])
-        place_xy, z_block, place_hover, place_yaw, place_sym = self._place_target(job, objs, q)
-        carry = max(place_hover, top + self.clearance)
+        place_xy, z_block, place_hover, place_yaw, place_sym = self._place_target(job, objs)
+        carry = place_hover if held else max(place_hover, top + self.clearance)
         if not held:
             hover_z = top + self.clearance
             if tcp[2] < hover_z - 0.01:           # low (e.g. after a failed grasp): open and go up first
@@ -360,7 +360,7 @@ class ScriptedExpert:
             segs.append(("to_block", self._joint_move(q_now, q_hover, self.pregrasp_opening,
                                                       float(np.linalg.norm(hover_pos - tcp_now)), self.transit_speed)))
             segs.append(("descend", self._vertical(segs[-1][1][-1], block.position[2] + 0.004, yaw)))
-            segs.append(("close", self._hold(segs[-1][1][-1], 0.0, 0.25)))
+            segs.append(("close", self._hold(segs[-1][1][-1], 0.0, 0.2)))
             grasp_offset = np.array([0.0, 0.0, -0.004])     # block centre relative to the TCP
             segs.append(("lift", self._vertical(segs[-1][1][-1], carry, yaw)))
         else:
@@ -388,18 +388,22 @@ class _Unreachable(RuntimeError):
 
 
 def run_episode(sim, expert: ScriptedExpert, timeout_s: float = 60.0, chunk_size: int = 50,
-                n_action_steps: int = 25) -> dict:
+                n_action_steps: int = 25, on_action=None, stop_at_success: bool = True) -> dict:
     """Drive ``sim`` (a :class:`~skipvla_ros.standins.yam_sim.YamSim`) with ``expert`` in-process: each
     chunk's first ``n_action_steps`` actions are executed, each for 1 / control rate of physics, the
     targets interpolated linearly between actions (as a JointTrajectoryController does). Stops at the
-    first physics state where the task succeeds, or at ``timeout_s`` of sim time.
+    first physics state where the task succeeds, or at ``timeout_s`` of sim time; with
+    ``stop_at_success`` False, once the expert is done instead (a demonstration: the last release and
+    the retreat included), judged then. ``on_action(action)``, if given, is called with each action [7]
+    just before it is executed (the sim in the state it starts from: a recorder reads its observation
+    there).
 
     Returns ``success``, ``sim_time_s`` (sim time to success or the timeout), ``chunks``, ``replans``,
     ``expert_done``, ``wall_s`` and ``expert_s`` (wall time spent in the expert)."""
     steps_per_action = max(1, int(round(1.0 / (expert.rate * sim.time_step))))
     t_start, wall0 = sim.time, time.perf_counter()
     chunks, expert_s, success = 0, 0.0, False
-    while sim.time - t_start < timeout_s and not success:
+    while sim.time - t_start < timeout_s and not (success and stop_at_success):
         t0 = time.perf_counter()
         q = sim.joint_positions()
         actions = expert.chunk(q, sim.objects(), chunk_size)[:n_action_steps]
@@ -407,13 +411,15 @@ def run_episode(sim, expert: ScriptedExpert, timeout_s: float = 60.0, chunk_size
         chunks += 1
         previous = q
         for action in actions:
+            if on_action is not None:
+                on_action(action)
             for s in range(1, steps_per_action + 1):
                 target = previous + (action - previous) * s / steps_per_action
                 sim.set_arm_target(target[:6])
                 sim.set_gripper_target(float(target[6]))
                 sim.step()
             previous = action
-            if sim.task_success():
+            if stop_at_success and sim.task_success():
                 success = True
                 break
         if expert.done and not success:

@@ -42,6 +42,7 @@ TABLE_COLOUR = (0.72, 0.72, 0.70, 1.0)
 TABLE_EXTENTS = (1.2, 1.4, 0.05)   # [m] table top, its top face at z = 0
 TABLE_CENTRE_X = 0.3
 FRICTION = 1.0
+SPINNING_FRICTION = 0.02   # [m] torsional friction of the finger pads and the blocks (keeps a grasped block from pivoting)
 HOME_Q = (0.0, 1.0, 1.0, -np.pi / 2, 0.0, -np.pi / 2)  # arm ready pose: TCP top-down at (0.12, 0, 0.15)
 
 # Layout region (polar about the base z axis, in front of the arm): within top-down reach up to the
@@ -153,7 +154,13 @@ class YamSim:
         self._gripper_link = links[robot_model.GRIPPER_LINK]
         self._tcp_link = links[robot_model.TCP_LINK]
         for j in self._fingers:
-            p.changeDynamics(self._robot, j, lateralFriction=FRICTION, spinningFriction=0.002, physicsClientId=c)
+            p.changeDynamics(self._robot, j, lateralFriction=FRICTION, spinningFriction=SPINNING_FRICTION,
+                             physicsClientId=c)
+        # The fingers are one mechanism: a gear constraint keeps joint8 = joint7, otherwise two
+        # force-saturated fingers squeezing a block let it drift sideways between them.
+        gear = p.createConstraint(self._robot, self._fingers[0], self._robot, self._fingers[1], p.JOINT_GEAR,
+                                  [0, 1, 0], [0, 0, 0], [0, 0, 0], physicsClientId=c)
+        p.changeConstraint(gear, gearRatio=-1, maxForce=10 * robot_model.FINGER_FORCE, erp=0.2, physicsClientId=c)
         self._limits = robot_model.joint_limits()
         half = BLOCK_SIZE / 2
         self._blocks = {}
@@ -162,7 +169,7 @@ class YamSim:
                 BLOCK_MASS, p.createCollisionShape(p.GEOM_BOX, halfExtents=[half] * 3, physicsClientId=c),
                 p.createVisualShape(p.GEOM_BOX, halfExtents=[half] * 3, rgbaColor=rgba, physicsClientId=c),
                 basePosition=[0, 0, half], physicsClientId=c)
-            p.changeDynamics(body, -1, lateralFriction=FRICTION, spinningFriction=0.002, physicsClientId=c)
+            p.changeDynamics(body, -1, lateralFriction=FRICTION, spinningFriction=SPINNING_FRICTION, physicsClientId=c)
             self._blocks[name] = body
         self._box = self._make_box()
 
