@@ -1,6 +1,7 @@
 """Run episodes of a live graph from outside, the way an operator or a benchmark does: reset the stand-in
 (``/sim/reset``), give the arbiter a task on ``/skipvla/task`` (which starts an episode), watch
-``/skipvla/mode`` until ``done`` or ``fault``, and read the episode's final ``/skipvla/metrics``."""
+``/skipvla/metrics`` until the episode has a result (``result`` other than ``running``: success, failure,
+timeout, fault, estop, aborted; a fault the arbiter recovers from is no end), and keep its final metrics."""
 
 from __future__ import annotations
 
@@ -14,7 +15,7 @@ from std_srvs.srv import Trigger
 from skipvla_ros import topics
 from skipvla_ros.client import RosClient
 
-FINAL = ("done", "fault")
+RUNNING = "running"
 
 
 @dataclass
@@ -60,7 +61,7 @@ class EpisodeRunner:
         while time.monotonic() < deadline:
             msg = self.metrics.wait(timeout=max(0.1, deadline - time.monotonic()), new=True)
             values = metrics_values(msg)
-            if values and int(values["episode"]) > previous and values["mode"] in FINAL:
+            if values and int(values["episode"]) > previous and values["result"] != RUNNING:
                 modes = [m.data for m in self.modes.messages]
                 return EpisodeRecord(values["result"] == "success", values["result"], values, modes, layout)
         raise TimeoutError(f"episode of {task!r} not finished within {timeout_s:.0f} s")

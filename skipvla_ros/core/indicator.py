@@ -74,6 +74,10 @@ class Indicator:
         self.source = source
         self._height_at_skill_start = None
 
+    def resync(self) -> None:
+        """Forget the last gripper reading (after a fault: a gripper that moved meanwhile is no toggle)."""
+        self.gripper.closed = None
+
     def update(self, ee_position, target_position, gripper_opening: float,
                object_height: float | None = None) -> Switch | None:
         """One step s of Eq. 10. ``target_position`` is p^tgt (None while no target is set);

@@ -11,19 +11,41 @@ time hands that transit to the VLA, which is counted; the arbiter never stalls.
 
 Episodes start on a task (``/skipvla/task``, or the ``task`` parameter with ``/skipvla/episode/start``) and
 end with ``/sim/task_success`` (where it exists), the operator's ``/skipvla/episode/end`` (SetBool: the
-success), or the timeout. ``/skipvla/mode`` (latched) says idle | planner | vla | done | fault; every switch
-is logged with its reason; ``/skipvla/metrics`` carries the episode's counts and times, units in the keys.
+success), the timeout, a fault that does not clear, or the e-stop. ``/skipvla/mode`` (latched) says
+idle | planner | vla | fault | estop | done; every switch is logged with its reason; ``/skipvla/metrics``
+carries the episode's counts and times, units in the keys (``result`` is ``running`` until the episode ends).
+
+Safety (JTC- and MoveIt-style execution monitoring; nothing here stops a healthy episode):
+
+- Watchdogs, each a hold (the measured position, zero velocity) and mode ``fault`` with the reason:
+  ``/joint_states`` older than ``joint_state_timeout_s``; a VLA chunk that does not come (``chunk_timeout_s``,
+  an error status or a rejected chunk) after ``chunk_retries`` further requests. A fault clears on its own:
+  fresh joint states again, or a valid chunk answering a probe request (one each ``fault_probe_period_s``);
+  the arbiter then resumes the activity it was in (a new plan, or the chunk), from where the arm is, with the
+  gripper state read afresh. A fault that has not cleared after ``fault_timeout_s`` ends the episode
+  (result ``fault``). A planner that does not answer within ``planner_timeout_s`` hands the transit to the
+  VLA (no fault). A planner trajectory still short of its target after its duration times
+  ``duration_scale`` is stopped (hold) and the transit handed to the VLA.
+- Nothing is forwarded that a driver must reject (``_validate``: names, NaN/Inf, joint and velocity limits).
+- E-stop: ``/skipvla/estop`` (std_msgs/Bool) ``true`` holds the arm at once (in the callback, well within a
+  control period), drops every outstanding request, ends a running episode (result ``estop``) and puts the
+  mode to ``estop``; tasks are refused while it lasts. ``false`` does not clear it: only the
+  ``/skipvla/estop/reset`` service (std_srvs/Trigger) does, back to ``idle``.
+- Bad input (malformed joint states, plans, chunks, statuses, tasks) is logged with the reason and counted
+  per reason on ``/diagnostics``; it never moves the arm.
 """
 
 from __future__ import annotations
 
 import itertools
 import threading
+from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
@@ -38,8 +60,9 @@ from skipvla_ros.core import robot_model
 from skipvla_ros.core import trajectory as traj
 from skipvla_ros.core.kinematics import Kinematics
 
-IDLE, PLANNER, VLA, DONE, FAULT = "idle", "planner", "vla", "done", "fault"
+IDLE, PLANNER, VLA, DONE, FAULT, ESTOP = "idle", "planner", "vla", "done", "fault", "estop"
 PLANNER_FAILURES = ("no_target", "ik_failure", "planning_failure", "invalid_start")
+HOLD_S = 0.1  # a hold command reaches the held position after this [s]
 
 
 @dataclass
@@ -62,6 +85,12 @@ class ArbiterParams(robot_model.LimitParams):
     chunk_timeout_s: float = params.param(5.0, "a chunk that has not arrived by then is requested again [s]",
                                           low=0.1, high=120.0)
     chunk_retries: int = params.param(2, "requests again before the mode goes to fault", low=0, high=100)
+    joint_state_timeout_s: float = params.param(0.1, "/joint_states older than this: hold, mode fault [s]",
+                                                low=0.01, high=10.0)
+    fault_probe_period_s: float = params.param(1.0, "in a VLA fault, a probe chunk request this long after the"
+                                               " last failed one [s]", low=0.05, high=60.0)
+    fault_timeout_s: float = params.param(30.0, "a fault not cleared within this ends the episode (result"
+                                          " fault) [s]", low=0.1, high=3600.0)
     planner_timeout_s: float = params.param(5.0, "a plan that has not arrived by then falls back to the VLA [s]",
                                             low=0.1, high=120.0)
     duration_scale: float = params.param(1.2, "a planner trajectory still short of the target after its duration"
@@ -75,6 +104,7 @@ class ArbiterParams(robot_model.LimitParams):
                                            low=0.0, high=10.0)
     metrics_rate_hz: float = params.param(1.0, "/skipvla/metrics publish rate during an episode [Hz]",
                                           low=0.1, high=50.0)
+    diagnostics_period_s: float = params.param(1.0, "/diagnostics publish period [s]", low=0.1, high=60.0)
 
 
 @dataclass
@@ -83,7 +113,7 @@ class Episode:
     task: str
     start: float
     mode_since: float
-    time_in: dict = field(default_factory=lambda: {PLANNER: 0.0, VLA: 0.0})
+    time_in: dict = field(default_factory=lambda: {PLANNER: 0.0, VLA: 0.0, FAULT: 0.0})
     chunk_queries: int = 0
     feature_queries: int = 0
     planner_calls: int = 0
@@ -93,7 +123,11 @@ class Episode:
     vla_wait_s: float = 0.0
     planner_compute_ms: float = 0.0
     last_switch: str = ""
+    faults: int = 0
+    recoveries: int = 0
+    last_fault: str = ""
     result: str = "running"
+    reason: str = ""
     end: float | None = None
 
 
@@ -134,7 +168,18 @@ class Arbiter(Node):
         self.chunk_sent = 0.0
         self.chunk_retry = 0
         self.next_chunk_at = 0.0
+        self.chunk_error: str | None = None  # why the outstanding request failed (the VLA's error status)
         self.vla_latency_s = 0.0
+        # safety
+        self.js_stamp = 0.0                    # header stamp of the last accepted joint state
+        self.fault_cause: str | None = None    # "joint_states" | "vla" while the mode is fault
+        self.fault_from = PLANNER              # the activity a cleared fault resumes
+        self.fault_since = 0.0
+        self.estopped = False
+        self.estops = 0
+        self.rejected: Counter = Counter()
+        self.last_rejection = ""
+        self._reported = 0
 
         self.mode_pub = self.create_publisher(String, topics.MODE, topics.qos("latched"))
         self.metrics_pub = self.create_publisher(DiagnosticArray, topics.METRICS, topics.qos("events"))
@@ -150,13 +195,19 @@ class Arbiter(Node):
         self.create_subscription(DiagnosticStatus, topics.VLA_STATUS, self._on_vla_status, topics.qos("events"))
         self.create_subscription(String, topics.TASK, self._on_task, topics.qos("latched"))
         self.create_subscription(Bool, topics.SIM_TASK_SUCCESS, self._on_success, topics.qos("latched"))
+        # Its own callback group: an e-stop never waits behind another callback in the executor's queue.
+        self.create_subscription(Bool, topics.ESTOP, self._on_estop, topics.qos("events"),
+                                 callback_group=MutuallyExclusiveCallbackGroup())
         if self.p.mode == "height":
             source = topics.SIM_OBJECTS if self.p.height_source == "sim_objects" else topics.BOXES
             self.create_subscription(MarkerArray, source, self._on_objects, topics.qos("latched"))
         self.create_service(Trigger, topics.EPISODE_START, self._on_start)
         self.create_service(SetBool, topics.EPISODE_END, self._on_end)
+        self.create_service(Trigger, topics.ESTOP_RESET, self._on_estop_reset)
+        self.diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.qos("events"))
         self.create_timer(1.0 / self.p.control_rate_hz, self._tick)
         self.create_timer(1.0 / self.p.metrics_rate_hz, self._publish_metrics)
+        self.create_timer(self.p.diagnostics_period_s, self._publish_diagnostics)
         self._set_mode(IDLE, "started")
         self.get_logger().info(f"arbiter up: mode {self.p.mode!r}, eps_d {self.p.eps_d * 1000:.0f} mm, control"
                                f" {self.p.control_rate_hz:.0f} Hz, {self.p.n_action_steps} actions per chunk")
@@ -165,14 +216,26 @@ class Arbiter(Node):
         return self.get_clock().now().nanoseconds * 1e-9
 
     # ---- inputs ----
+    def _reject(self, kind: str, reason: str) -> None:
+        """Bad input: logged with the reason, counted per kind on /diagnostics; nothing else happens."""
+        with self.lock:
+            self.rejected[kind] += 1
+            self.last_rejection = f"{kind}: {reason}"
+        self.get_logger().warn(f"ignored {kind}: {reason}", throttle_duration_sec=1.0)
+
     def _on_joint_state(self, msg: JointState) -> None:
         try:
             q = conversions.joint_positions(msg, robot_model.ALL_JOINTS)
         except conversions.ConversionError as exc:
-            self.get_logger().error(f"ignored joint state: {exc}", throttle_duration_sec=5.0)
+            self._reject("joint_state", str(exc))
             return
+        stamp = conversions.from_time(msg.header.stamp)
         with self.lock:
-            self.q, self.q_stamp = q, self._now()
+            # Older than the last one: out of order (a jump back of more than a second is a restarted source).
+            if 0.0 < stamp < self.js_stamp and self.js_stamp - stamp < 1.0:
+                self._reject("joint_state_out_of_order", f"stamp {stamp:.3f} before the last {self.js_stamp:.3f}")
+                return
+            self.q, self.q_stamp, self.js_stamp = q, self._now(), stamp
 
     def _on_success(self, msg: Bool) -> None:
         with self.lock:
@@ -184,15 +247,50 @@ class Arbiter(Node):
             self.objects = msg
 
     def _on_task(self, msg: String) -> None:
-        if msg.data:
-            self._start_episode(msg.data)
+        if not msg.data.strip():
+            self._reject("task", "empty task")
+            return
+        self._start_episode(msg.data)
 
     def _on_start(self, _request, response):
         if not self.p.task:
             response.success, response.message = False, "no task: set the task parameter or publish /skipvla/task"
             return response
         number = self._start_episode(self.p.task)
-        response.success, response.message = True, f"episode {number}: {self.p.task}"
+        if number is None:
+            response.success, response.message = False, "e-stopped: call /skipvla/estop/reset first"
+        else:
+            response.success, response.message = True, f"episode {number}: {self.p.task}"
+        return response
+
+    # ---- e-stop ----
+    def _on_estop(self, msg: Bool) -> None:
+        with self.lock:
+            if not msg.data:
+                if self.estopped:
+                    self.get_logger().info("e-stop released; it stays on until /skipvla/estop/reset")
+                return
+            self._hold()  # first of all
+            if self.estopped:
+                return
+            self.estopped = True
+            self.estops += 1
+            self.plan_id = self.chunk_id = None
+            self.fault_cause = None
+            reason = "e-stop on /skipvla/estop: holding; call /skipvla/estop/reset to clear"
+            if self.episode is not None and self.episode.end is None:
+                self._finish("estop", reason, mode=ESTOP)
+            else:
+                self._set_mode(ESTOP, reason)
+
+    def _on_estop_reset(self, _request, response):
+        with self.lock:
+            if not self.estopped:
+                response.success, response.message = False, "not e-stopped"
+                return response
+            self.estopped = False
+            self._set_mode(IDLE, "e-stop reset by the operator")
+        response.success, response.message = True, "e-stop cleared; idle"
         return response
 
     def _on_end(self, request, response):
@@ -205,8 +303,13 @@ class Arbiter(Node):
         return response
 
     # ---- episodes ----
-    def _start_episode(self, task: str) -> int:
+    def _start_episode(self, task: str) -> int | None:
         with self.lock:
+            if self.estopped:
+                self.get_logger().warn(f"task {task!r} refused: e-stopped (call /skipvla/estop/reset)")
+                return None
+            if self.episode is not None and self.episode.end is None:
+                self._finish("aborted", "a new task arrived")
             self.episodes += 1
             now = self._now()
             self.episode = Episode(self.episodes, task, now, now)
@@ -220,14 +323,15 @@ class Arbiter(Node):
                 self._enter_planner("episode start (I_0 = 1)")
             return self.episodes
 
-    def _finish(self, result: str, reason: str) -> None:
+    def _finish(self, result: str, reason: str, mode: str = DONE) -> None:
         ep = self.episode
         now = self._now()
         self._account(now)
-        ep.result, ep.end = result, now
+        ep.result, ep.reason, ep.end = result, reason, now
         self.plan_id = self.chunk_id = None
+        self.fault_cause = None
         self._hold()
-        self._set_mode(DONE, f"{result}: {reason}")
+        self._set_mode(mode, f"{result}: {reason}")
         self.get_logger().info(
             f"episode {ep.number} {result} ({reason}) in {now - ep.start:.2f} s: {ep.chunk_queries} chunk +"
             f" {ep.feature_queries} features queries, {ep.planner_calls} plans ({ep.planner_fallbacks} fell back),"
@@ -285,7 +389,7 @@ class Arbiter(Node):
                 try:
                     self.episode.planner_compute_ms += float(values["total_ms"])
                 except ValueError:
-                    pass
+                    self._reject("planner_status", f"total_ms {values['total_ms']!r} is not a number")
             if msg.name != self.plan_id or self.mode != PLANNER:
                 return
             result = values.get("result", "")
@@ -305,6 +409,7 @@ class Arbiter(Node):
                 q_goal[index] = last
                 self._validate(self.arm_limits, msg.joint_names, times, positions)
             except (traj.TrajectoryRejected, conversions.ConversionError, IndexError, ValueError) as exc:
+                self._reject("plan", str(exc))
                 self._enter_vla(f"planner trajectory rejected: {exc}; the VLA takes this transit", fallback=True)
                 return
             self.target = self.kinematics.fk(q_goal)[0]
@@ -323,6 +428,7 @@ class Arbiter(Node):
             if ep is None or ep.end is not None or msg.level != DiagnosticStatus.OK:
                 if msg.hardware_id == self.chunk_id and msg.level != DiagnosticStatus.OK:
                     self.get_logger().warn(f"VLA request {msg.hardware_id}: {msg.message}")
+                    self.chunk_error = msg.message or "VLA error status"
                 return
             if values.get("kind") == "features":
                 ep.feature_queries += 1
@@ -330,11 +436,12 @@ class Arbiter(Node):
                 ep.vla_compute_s += float(values.get("compute_ms", 0.0)) / 1e3
                 ep.vla_wait_s += float(values.get("emulated_wait_ms", 0.0)) / 1e3
             except ValueError:
-                pass
+                self._reject("vla_status", f"compute_ms / emulated_wait_ms not numbers in {values}")
 
     def _on_chunk(self, msg: JointTrajectory) -> None:
         with self.lock:
-            if msg.header.frame_id != self.chunk_id or self.mode != VLA:
+            probing = self.mode == FAULT and self.fault_cause == "vla"
+            if msg.header.frame_id != self.chunk_id or not (self.mode == VLA or probing):
                 return
             now = self._now()
             self.vla_latency_s = now - self.chunk_sent
@@ -349,13 +456,14 @@ class Arbiter(Node):
                 self._validate(self.arm_limits, robot_model.ARM_JOINTS, steps, actions[:, :6])
                 self._validate(self.grip_limits, (robot_model.GRIPPER_JOINT,), steps, actions[:, 6:])
             except (traj.TrajectoryRejected, conversions.ConversionError, ValueError) as exc:
-                self.get_logger().error(f"{self.chunk_id}: chunk rejected, holding: {exc}")
+                self._reject("chunk", f"{self.chunk_id}: {exc}")
+                self.chunk_error = f"chunk rejected: {exc}"
                 self._hold()
-                self.chunk_id = None
-                self.next_chunk_at = now
                 return
             self.chunk_id = None
             self.chunk_retry = 0
+            if probing:
+                self._resume("the VLA answered again", have_chunk=True)
             self.arm_pub.publish(conversions.trajectory_msg(robot_model.ARM_JOINTS, steps, actions[:, :6]))
             self.grip_pub.publish(conversions.trajectory_msg((robot_model.GRIPPER_JOINT,), steps, actions[:, 6:]))
             self.next_chunk_at = now + len(actions) / self.p.control_rate_hz
@@ -372,7 +480,7 @@ class Arbiter(Node):
     def _tick(self) -> None:
         with self.lock:
             ep = self.episode
-            if ep is None or ep.end is not None or self.q is None:
+            if ep is None or ep.end is not None or self.estopped:
                 return
             now = self._now()
             if self.success and now - (self.success_since or now) >= self.p.success_settle_s:
@@ -380,6 +488,14 @@ class Arbiter(Node):
                 return
             if now - ep.start > self.p.timeout_s:
                 self._finish("timeout", f"no success within {self.p.timeout_s:.0f} s")
+                return
+            age = now - self.q_stamp
+            if (self.q is None or age > self.p.joint_state_timeout_s) and self.fault_cause != "joint_states":
+                self._fault("joint_states", "no /joint_states received" if self.q is None else
+                            f"/joint_states stale: none for {age * 1000:.0f} ms (joint_state_timeout_s"
+                            f" {self.p.joint_state_timeout_s:.2f})")
+            if self.mode == FAULT:
+                self._tick_fault(now)
                 return
             ee = self.kinematics.fk(self.q[:6])[0]
             switch = self.indicator.update(ee, self.target if self.mode == PLANNER else None, float(self.q[6]),
@@ -403,6 +519,7 @@ class Arbiter(Node):
         overdue = now - (self.plan_end - self.plan_duration) > self.plan_duration * self.p.duration_scale
         if overdue:
             distance = np.linalg.norm(self.kinematics.fk(self.q[:6])[0] - self.target)
+            self._hold_arm()
             self._enter_vla(f"trajectory ran past {self.p.duration_scale:.1f}x its duration"
                             f" {distance * 1000:.0f} mm short of the target; stopped, the VLA takes over",
                             fallback=True)
@@ -415,18 +532,71 @@ class Arbiter(Node):
             if now >= self.next_chunk_at:
                 self._request_chunk()
             return
+        failure = self._chunk_failure(now)
+        if failure is None:
+            return
+        self.chunk_id, self.chunk_error = None, None
+        self._hold()
+        if self.chunk_retry >= self.p.chunk_retries:
+            self._fault("vla", f"VLA: {failure}, after {self.chunk_retry + 1} requests")
+            self.next_chunk_at = now + self.p.fault_probe_period_s
+            return
+        self.chunk_retry += 1
+        self.get_logger().warn(f"VLA: {failure}; holding, retry {self.chunk_retry}/{self.p.chunk_retries}")
+        self._request_chunk()
+
+    def _chunk_failure(self, now: float) -> str | None:
+        """Why the outstanding chunk request failed (an error status, a rejected chunk, the timeout), or None."""
+        if self.chunk_error:
+            return self.chunk_error
         if now - self.chunk_sent > self.p.chunk_timeout_s:
-            if self.chunk_retry >= self.p.chunk_retries:
-                self._hold()
-                self._set_mode(FAULT, f"no chunk after {self.chunk_retry + 1} requests of"
-                                      f" {self.p.chunk_timeout_s:.1f} s")
-                self.episode.result = "fault"
-                return
-            self.chunk_retry += 1
-            self.get_logger().warn(f"{self.chunk_id}: no chunk within {self.p.chunk_timeout_s:.1f} s; holding,"
-                                   f" retry {self.chunk_retry}/{self.p.chunk_retries}")
-            self._hold()
-            self._request_chunk()
+            return f"no chunk within {self.p.chunk_timeout_s:.1f} s"
+        return None
+
+    # ---- faults: hold, then resume once the cause has cleared ----
+    def _fault(self, cause: str, reason: str) -> None:
+        now = self._now()
+        if self.mode != FAULT:
+            self.fault_from, self.fault_since = self.mode, now
+            self.episode.faults += 1
+        self.fault_cause = cause
+        self.episode.last_fault = reason
+        self.plan_id, self.target, self.plan_end = None, None, None
+        if cause != "vla":
+            self.chunk_id = None
+        self._hold()
+        self._set_mode(FAULT, reason)
+
+    def _tick_fault(self, now: float) -> None:
+        if now - self.fault_since > self.p.fault_timeout_s:
+            self._finish("fault", f"{self.episode.last_fault}; not cleared within {self.p.fault_timeout_s:.0f} s")
+            return
+        if self.fault_cause == "joint_states":
+            if now - self.q_stamp <= self.p.joint_state_timeout_s:
+                self._resume("/joint_states fresh again")
+            return
+        # VLA: one probe request at a time; a valid chunk answering it resumes (see _on_chunk).
+        if self.chunk_id is None:
+            if now >= self.next_chunk_at:
+                self._request_chunk()
+        elif self._chunk_failure(now) is not None:
+            self.chunk_id, self.chunk_error = None, None
+            self.next_chunk_at = now + self.p.fault_probe_period_s
+
+    def _resume(self, reason: str, have_chunk: bool = False) -> None:
+        """Back to the activity the fault interrupted, from where the arm is now (``have_chunk``: a probe's
+        chunk is about to be executed)."""
+        self.episode.recoveries += 1
+        self.fault_cause = None
+        self.chunk_retry = 0
+        self.indicator.resync()
+        reason = f"fault cleared ({reason}) after {self._now() - self.fault_since:.1f} s; resuming {self.fault_from}"
+        if self.fault_from == PLANNER:
+            self._enter_planner(reason)
+        elif have_chunk:
+            self._set_mode(VLA, reason)
+        else:
+            self._enter_vla(reason)
 
     def _object_height(self, ee) -> float | None:
         if self.p.mode != "height" or self.objects is None or not self.objects.markers:
@@ -441,14 +611,15 @@ class Arbiter(Node):
     def _hold(self) -> None:
         self._hold_arm()
         if self.q is not None:
-            self.grip_pub.publish(conversions.trajectory_msg((robot_model.GRIPPER_JOINT,), [0.1],
-                                                             [self.grip_limits.clip(self.q[6:])]))
+            self.grip_pub.publish(conversions.trajectory_msg((robot_model.GRIPPER_JOINT,), [HOLD_S],
+                                                             [self.grip_limits.clip(self.q[6:])], [[0.0]]))
 
     def _hold_arm(self) -> None:
-        """Stay where the joints are (clipped into the limits: a reading may sit a hair outside)."""
+        """Stay where the joints are, at zero velocity (clipped into the limits: a reading may sit a hair
+        outside)."""
         if self.q is not None:
-            self.arm_pub.publish(conversions.trajectory_msg(robot_model.ARM_JOINTS, [0.1],
-                                                            [self.arm_limits.clip(self.q[:6])]))
+            self.arm_pub.publish(conversions.trajectory_msg(robot_model.ARM_JOINTS, [HOLD_S],
+                                                            [self.arm_limits.clip(self.q[:6])], [np.zeros(6)]))
 
     # ---- metrics ----
     @staticmethod
@@ -466,8 +637,10 @@ class Arbiter(Node):
                 self._account(now)
             values = {
                 "episode": ep.number, "task": ep.task, "indicator": self.p.mode, "mode": self.mode,
-                "result": ep.result, "wall_time_s": (ep.end or now) - ep.start,
+                "result": ep.result, "reason": ep.reason, "wall_time_s": (ep.end or now) - ep.start,
                 "time_planner_s": ep.time_in[PLANNER], "time_vla_s": ep.time_in[VLA],
+                "time_fault_s": ep.time_in[FAULT], "faults": ep.faults, "recoveries": ep.recoveries,
+                "last_fault": ep.last_fault,
                 "planner_share": self._planner_share(ep, now), "vla_queries": ep.chunk_queries + ep.feature_queries,
                 "vla_chunk_queries": ep.chunk_queries, "vla_features_queries": ep.feature_queries,
                 "planner_calls": ep.planner_calls, "planner_fallbacks": ep.planner_fallbacks,
@@ -475,12 +648,34 @@ class Arbiter(Node):
                 "vla_compute_s": ep.vla_compute_s, "vla_emulated_wait_s": ep.vla_wait_s,
                 "planner_compute_ms": ep.planner_compute_ms, "vla_latency_last_s": self.vla_latency_s,
             }
-        level = DiagnosticStatus.ERROR if self.mode == FAULT else DiagnosticStatus.OK
+        level = DiagnosticStatus.ERROR if self.mode in (FAULT, ESTOP) else DiagnosticStatus.OK
         array = DiagnosticArray()
         array.header.stamp = self.get_clock().now().to_msg()
         array.status.append(DiagnosticStatus(level=level, name="skipvla: episode", message=values["result"],
                                              hardware_id="arbiter", values=_kv(values)))
         self.metrics_pub.publish(array)
+
+    def _publish_diagnostics(self) -> None:
+        with self.lock:
+            total = sum(self.rejected.values())
+            values = {"mode": self.mode, "estop": self.estopped, "estops": self.estops,
+                      "fault_cause": self.fault_cause or "",
+                      "joint_state_age_ms": f"{(self._now() - self.q_stamp) * 1e3:.1f}" if self.q is not None else "",
+                      "episodes": self.episodes, "rejected_total": total,
+                      **{f"rejected_{k}": v for k, v in sorted(self.rejected.items())},
+                      "last_rejection": self.last_rejection}
+            if self.mode in (FAULT, ESTOP):
+                level, message = DiagnosticStatus.ERROR, self.mode
+            elif total > self._reported:  # bad input this period
+                level, message = DiagnosticStatus.WARN, f"{total - self._reported} inputs ignored"
+            else:
+                level, message = DiagnosticStatus.OK, self.mode
+            self._reported = total
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status.append(DiagnosticStatus(level=level, name="arbiter", message=message, hardware_id="arbiter",
+                                             values=_kv(values)))
+        self.diag_pub.publish(array)
 
 
 def main(args=None):
