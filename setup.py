@@ -12,6 +12,7 @@ NODES = {
     "yam_driver": "skipvla_ros.nodes.yam_driver:main",
     "vla": "skipvla_ros.nodes.vla:main",
     "arbiter": "skipvla_ros.nodes.arbiter:main",
+    "planner": "skipvla_ros.nodes.planner:main",
 }
 
 setup(

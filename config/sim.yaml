@@ -34,6 +34,18 @@ box_detector:
     camera_translation: [0.58, -0.25, 0.55]
     camera_quaternion: [0.828215, 0.446501, -0.160713, -0.298107]
 
+planner:
+  ros__parameters:
+    # The trained target scorer (skipvla train-scorer; `skipvla demo` builds one and passes its own path).
+    scorer_path: ~/.cache/skipvla_ros/demo/scorer
+    clearance: 0.08             # hover TCP height above the target's top face [m] (a realistic pre-grasp)
+    box_margin: 0.015
+    table_margin: 0.015
+    check_resolution: 0.06      # margins >= check_resolution / 4
+    velocity_scale: 0.5
+    acceleration_scale: 0.5
+    sample_period: 0.02
+
 arbiter:
   ros__parameters:
     mode: skipvla               # skipvla | vla_only | height

@@ -1,0 +1,390 @@
+"""``planner``: the fast control module pi_fast of SkipVLA: the target pose predictor f_tgt (the scorer over
+the detected boxes and the VLA's VL tokens, then a hover pose above the box it picks) and the motion
+planner P (Eq. 9; ``skipvla_ros.core.planning``: IK, OMPL, Ruckig, on PyBullet).
+
+A request on ``/skipvla/planner/request`` (std_msgs/Header, ``frame_id`` = request id) is served in a worker
+thread, in order:
+
+1. inputs: the latest ``/joint_states``; the latest boxes from ``/skipvla/boxes`` (older than
+   ``boxes_max_age_s``: a ``/skipvla/boxes/request`` and up to ``boxes_wait_s`` for the reply; boxes with
+   NaN are dropped with a warning); a latent from ``/skipvla/vla/latent`` whose observation is at most
+   ``latent_max_age_s`` old (else a features-only request on ``/skipvla/vla/features_request`` with the id
+   ``<request id>/features`` and up to ``latent_wait_s`` for its latent);
+2. the scorer (``scorer_path``) picks the target box from the boxes, the VL tokens and the joint state;
+3. the planner core plans to the hover pose above it.
+
+Publishes ``/skipvla/target_box`` (visualization_msgs/Marker, the chosen box), ``/skipvla/target_pose``
+(geometry_msgs/PoseStamped, frame ``base``, the hover pose the goal reaches), ``/skipvla/planner/trajectory``
+(trajectory_msgs/JointTrajectory over ``joint1..joint6``, ``header.frame_id`` = the request id, a point
+every ``sample_period`` s from the first sample after the start, positions and velocities, zero stamp:
+it starts on receipt) and, for EVERY request, ``/skipvla/planner/status`` (diagnostic_msgs/DiagnosticStatus:
+``name`` = request id, ``level`` OK / WARN (a planning result other than success) / ERROR (an internal
+error), ``message`` = the reason, ``values``: ``result`` = success | no_target | ik_failure |
+planning_failure | invalid_start, the time of each stage ``<stage>_ms``, ``inputs_ms``, ``scorer_ms``,
+``plan_ms``, ``total_ms``, and the target box). Counts and timings on ``/diagnostics`` once a second.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from collections import Counter, deque
+from dataclasses import dataclass, fields
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseStamped
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.node import Node
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float32MultiArray, Header, String
+from trajectory_msgs.msg import JointTrajectory
+from visualization_msgs.msg import Marker, MarkerArray
+
+from skipvla_ros import conversions, params, topics
+from skipvla_ros.core import planning, robot_model
+
+_C = planning.PlannerConfig()   # the core's defaults
+
+
+@dataclass
+class PlannerParams(robot_model.LimitParams):
+    scorer_path: str = params.param("", "trained target scorer folder (scorer.pt + scorer.json, from skipvla"
+                                    " train-scorer); required")
+    clearance: float = params.param(_C.clearance, "hover height of the TCP above the target's top face [m]",
+                                    low=0.08, high=0.5)
+    box_margin: float = params.param(_C.box_margin, "growth of each detected box [m] (>= check_resolution / 4)",
+                                     low=0.0, high=0.2)
+    table_height: float = params.param(_C.table_height, "table top in the base frame [m]", low=-1.0, high=1.0)
+    table_margin: float = params.param(_C.table_margin, "the table top is raised by this [m]"
+                                       " (>= check_resolution / 4)", low=0.0, high=0.2)
+    check_resolution: float = params.param(_C.check_resolution, "motion of any point of the arm between"
+                                           " collision-checked states [m] (validation checks the midpoints)",
+                                           low=0.001, high=0.5)
+    planning_time: float = params.param(_C.planning_time, "RRTConnect time limit [s]", low=0.001, high=10.0)
+    ik_seeds: int = params.param(_C.ik_seeds, "IK seeds per candidate hover yaw", low=1, high=64)
+    velocity_scale: float = params.param(_C.velocity_scale, "fraction of the joint velocity limits the"
+                                         " trajectory uses", low=0.01, high=1.0)
+    acceleration_scale: float = params.param(_C.acceleration_scale, "fraction of the joint acceleration and"
+                                             " jerk limits the trajectory uses", low=0.01, high=1.0)
+    sample_period: float = params.param(_C.sample_period, "time between trajectory points [s]", low=0.001,
+                                        high=1.0)
+    retreat_distance: float = params.param(_C.retreat_distance, "longest straight retreat out of a start in"
+                                           " contact (the tray after a release) [m]", low=0.0, high=0.5)
+    held_max_opening: float = params.param(_C.held_max_opening, "a gripper opening below this (above"
+                                           " empty_grip_opening) holds an object [m]", low=0.0, high=0.2)
+    empty_grip_opening: float = params.param(_C.empty_grip_opening, "a gripper opening at or below this is"
+                                             " closed on nothing [m]", low=0.0, high=0.2)
+    boxes_max_age_s: float = params.param(1.0, "boxes whose frame is older than this are refreshed with a"
+                                          " /skipvla/boxes/request [s]", low=0.0, high=3600.0)
+    boxes_wait_s: float = params.param(0.5, "how long to wait for the detector's reply [s]; then the last"
+                                       " boxes are used", low=0.0, high=10.0)
+    latent_max_age_s: float = params.param(0.5, "a latent whose observation is older than this is refreshed"
+                                           " with a features-only request [s]", low=0.0, high=3600.0)
+    latent_wait_s: float = params.param(3.0, "how long to wait for the VLA's latent [s]; then no_target",
+                                        low=0.0, high=60.0)
+    joint_state_max_age_s: float = params.param(0.5, "the joint state must be this recent [s]", low=0.0,
+                                                high=3600.0)
+    base_frame: str = params.param("base", "frame of the boxes, the hover pose and the trajectory's planning")
+    diagnostics_period_s: float = params.param(1.0, "/diagnostics publish period [s]", low=0.1, high=60.0)
+
+
+CORE_FIELDS = tuple(f.name for f in fields(planning.PlannerConfig) if f.name in {g.name for g in fields(PlannerParams)})
+
+
+def _kv(values: dict) -> list[KeyValue]:
+    return [KeyValue(key=k, value=str(v)) for k, v in values.items()]
+
+
+class InputError(Exception):
+    """A request that cannot be planned for lack of an input: the result and the reason."""
+
+    def __init__(self, result: planning.Result, reason: str):
+        super().__init__(reason)
+        self.result = result
+
+
+class PlannerNode(Node):
+    def __init__(self, selector=None):
+        """``selector``: ``(boxes [M, 6], tokens [T, d], state [7]) -> (index, scores)``; by default the
+        scorer loaded from ``scorer_path``."""
+        super().__init__("planner")
+        self.p = params.declare(self, PlannerParams)
+        overrides = self.p.limit_overrides()
+        config = planning.PlannerConfig(**{name: getattr(self.p, name) for name in CORE_FIELDS})
+        if selector is None:
+            if not self.p.scorer_path:
+                raise ValueError("parameter scorer_path: the planner needs a trained scorer (skipvla train-scorer)")
+            from pathlib import Path
+
+            from skipvla_ros.core.scorer import TargetScorer
+
+            scorer = TargetScorer.load(Path(self.p.scorer_path).expanduser())
+            selector = scorer.select
+        self.select = selector
+        self.core = planning.Planner(config, robot_model.joint_limits(overrides), robot_model.motion_limits(overrides))
+
+        self.cond = threading.Condition()
+        self.joint_state: tuple[float, JointState] | None = None     # (receipt monotonic, msg)
+        self.boxes: tuple[float, MarkerArray] | None = None
+        self.latent: tuple[float, np.ndarray, str, int] | None = None  # (receipt, tokens, id, stamp ns)
+        self.task = ""
+        self.counts: Counter = Counter()
+        self.dropped_boxes = 0
+        self.total_ms: deque[float] = deque(maxlen=100)
+        self.last_error = ""
+        self.requests: queue.Queue[str | None] = queue.Queue()
+
+        events = topics.qos("events")
+        self.traj_pub = self.create_publisher(JointTrajectory, topics.PLANNER_TRAJECTORY, events)
+        self.status_pub = self.create_publisher(DiagnosticStatus, topics.PLANNER_STATUS, events)
+        self.pose_pub = self.create_publisher(PoseStamped, topics.TARGET_POSE, events)
+        self.box_pub = self.create_publisher(Marker, topics.TARGET_BOX, events)
+        self.boxes_req_pub = self.create_publisher(Header, topics.BOXES_REQUEST, events)
+        self.features_pub = self.create_publisher(Header, topics.VLA_FEATURES_REQUEST, events)
+        self.diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, events)
+        self.create_subscription(Header, topics.PLANNER_REQUEST, self._on_request, events)
+        self.create_subscription(JointState, topics.JOINT_STATES, self._on_joint_state, topics.qos("state"))
+        self.create_subscription(MarkerArray, topics.BOXES, self._on_boxes, topics.qos("latched"))
+        self.create_subscription(Float32MultiArray, topics.VLA_LATENT, self._on_latent, events)
+        self.create_subscription(String, topics.TASK, self._on_task, topics.qos("latched"))
+        self.create_timer(self.p.diagnostics_period_s, self._publish_diagnostics)
+        self.worker = threading.Thread(target=self._work, name="planner", daemon=True)
+        self.worker.start()
+        self.get_logger().info(f"planner up: clearance {self.p.clearance:.3f} m, box margin {self.p.box_margin:.3f} m,"
+                               f" velocity scale {self.p.velocity_scale}, scorer {self.p.scorer_path or 'injected'}")
+
+    # ---- inputs (executor thread) ----
+    def _on_joint_state(self, msg: JointState) -> None:
+        with self.cond:
+            self.joint_state = (time.monotonic(), msg)
+
+    def _on_boxes(self, msg: MarkerArray) -> None:
+        with self.cond:
+            self.boxes = (time.monotonic(), msg)
+            self.cond.notify_all()
+
+    def _on_latent(self, msg: Float32MultiArray) -> None:
+        try:
+            tokens, request_id, stamp_ns = conversions.latent_arrays(msg)
+        except (conversions.ConversionError, ValueError) as e:
+            self.get_logger().warn(f"latent not used: {e}", throttle_duration_sec=5.0)
+            return
+        with self.cond:
+            self.latent = (time.monotonic(), tokens, request_id, stamp_ns)
+            self.cond.notify_all()
+
+    def _on_task(self, msg: String) -> None:
+        with self.cond:
+            if msg.data != self.task:
+                self.latent = None          # a latent of another instruction is no use
+            self.task = msg.data
+
+    def _on_request(self, msg: Header) -> None:
+        self.requests.put(msg.frame_id)
+
+    # ---- inputs (worker thread) ----
+    def _now_ns(self) -> int:
+        return self.get_clock().now().nanoseconds
+
+    def _state(self) -> np.ndarray:
+        with self.cond:
+            js = self.joint_state
+        if js is None or time.monotonic() - js[0] > self.p.joint_state_max_age_s:
+            raise InputError(planning.Result.INVALID_START, f"no joint state on {topics.JOINT_STATES} within the last"
+                             f" {self.p.joint_state_max_age_s} s")
+        try:
+            return conversions.joint_positions(js[1], robot_model.ALL_JOINTS)
+        except conversions.ConversionError as e:
+            raise InputError(planning.Result.INVALID_START, f"joint state: {e}") from None
+
+    def _boxes(self, request_id: str) -> tuple[list[int], np.ndarray, list[str]]:
+        """(track ids, boxes [M, 6], notes): fresh boxes, NaN ones dropped."""
+        notes = []
+        with self.cond:
+            cached = self.boxes
+        age = None
+        if cached is not None:
+            stamp = conversions.from_time(cached[1].markers[0].header.stamp) if cached[1].markers else 0.0
+            age = self._now_ns() * 1e-9 - stamp if stamp > 0 else time.monotonic() - cached[0]
+        if cached is None or age > self.p.boxes_max_age_s:
+            asked = time.monotonic()
+            self.boxes_req_pub.publish(Header(stamp=self.get_clock().now().to_msg(), frame_id=request_id))
+            with self.cond:
+                self.cond.wait_for(lambda: self.boxes is not None and self.boxes[0] > asked, self.p.boxes_wait_s)
+                reply = self.boxes
+            if reply is not None and reply[0] > asked:
+                cached = reply
+            elif cached is not None:
+                notes.append(f"detector did not answer within {self.p.boxes_wait_s} s: boxes {age:.2f} s old")
+        if cached is None:
+            raise InputError(planning.Result.NO_TARGET, f"no boxes on {topics.BOXES}")
+        found = conversions.boxes_from_markers(cached[1])
+        ids = [i for i, _, _ in found]
+        raw = np.array([np.concatenate([c, e]) for _, c, e in found]).reshape(-1, 6)
+        boxes, keep = planning.finite_boxes(raw)
+        if len(keep) < len(raw):
+            dropped = [ids[k] for k in range(len(raw)) if k not in set(keep.tolist())]
+            self.dropped_boxes += len(dropped)
+            self.get_logger().warn(f"{request_id}: dropped boxes {dropped} (NaN or non-positive extents)")
+            notes.append(f"dropped boxes {dropped}")
+        return [ids[k] for k in keep], boxes, notes
+
+    def _tokens(self, request_id: str) -> np.ndarray:
+        """VL tokens [T, d] of an observation at most latent_max_age_s old (a features-only request if needed)."""
+        def fresh(latent) -> bool:
+            return latent is not None and (self._now_ns() - latent[3]) * 1e-9 <= self.p.latent_max_age_s
+
+        with self.cond:
+            latent = self.latent
+        if fresh(latent):
+            return latent[1]
+        features_id = f"{request_id}/features"
+        self.features_pub.publish(Header(stamp=self.get_clock().now().to_msg(), frame_id=features_id))
+        with self.cond:
+            self.cond.wait_for(lambda: self.latent is not None and (self.latent[2] == features_id or fresh(self.latent)),
+                               self.p.latent_wait_s)
+            latent = self.latent
+        if latent is None or not (latent[2] == features_id or fresh(latent)):
+            raise InputError(planning.Result.NO_TARGET, f"no VL latent: features request {features_id!r} not answered"
+                             f" on {topics.VLA_LATENT} within {self.p.latent_wait_s} s")
+        return latent[1]
+
+    # ---- planning (worker thread) ----
+    def _work(self) -> None:
+        while True:
+            request_id = self.requests.get()
+            if request_id is None:
+                return
+            try:
+                self._serve(request_id)
+            except Exception as e:  # a bug must not take the node down: say so on the status
+                reason = f"internal error: {type(e).__name__}: {e}"
+                self.get_logger().error(f"{request_id}: {reason}")
+                self.status_pub.publish(DiagnosticStatus(
+                    level=DiagnosticStatus.ERROR, name=request_id, message=reason, hardware_id="planner",
+                    values=_kv({"result": planning.Result.PLANNING_FAILURE.value, "request_id": request_id})))
+
+    def _serve(self, request_id: str) -> None:
+        t0 = time.perf_counter()
+        values: dict = {}
+        try:
+            q = self._state()
+            ids, boxes, notes = self._boxes(request_id)
+            if len(boxes) == 0:
+                raise InputError(planning.Result.NO_TARGET, "no boxes detected" + (f" ({'; '.join(notes)})" if notes else ""))
+            tokens = self._tokens(request_id)
+            values["inputs_ms"] = f"{(time.perf_counter() - t0) * 1e3:.2f}"
+            t1 = time.perf_counter()
+            try:
+                index, scores = self.select(boxes, tokens, q)
+            except ValueError as e:
+                raise InputError(planning.Result.NO_TARGET, f"scorer: {e}") from None
+            values["scorer_ms"] = f"{(time.perf_counter() - t1) * 1e3:.2f}"
+        except InputError as e:
+            values["total_ms"] = f"{(time.perf_counter() - t0) * 1e3:.2f}"
+            self._status(request_id, DiagnosticStatus.WARN, e.result, str(e), values)
+            return
+        box = boxes[index]
+        values.update(target_box_id=ids[index], target_box=" ".join(f"{v:.4f}" for v in box),
+                      scores=" ".join(f"{s:.3f}" for s in np.asarray(scores).reshape(-1)))
+        self._publish_box(box, ids[index])
+        response = self.core.plan(planning.PlanRequest(q, boxes, int(index)))
+        values.update({f"{name}_ms": f"{ms:.2f}" for name, ms in response.stage_ms.items()})
+        values["plan_ms"] = f"{response.total_ms:.2f}"
+        message = "; ".join([response.message] + notes)
+        if response.success:
+            traj = response.trajectory
+            pos, quat, yaw = response.hover
+            self._publish_pose(pos, quat)
+            self.traj_pub.publish(self._trajectory_msg(traj, request_id))
+            values.update(duration_s=f"{traj.duration:.3f}", waypoints=len(response.context.path),
+                          planner=response.context.planner_used, hover=" ".join(f"{v:.4f}" for v in pos),
+                          hover_yaw=f"{yaw:.4f}")
+        values["total_ms"] = f"{(time.perf_counter() - t0) * 1e3:.2f}"
+        level = DiagnosticStatus.OK if response.success else DiagnosticStatus.WARN
+        self._status(request_id, level, response.result, message, values)
+
+    def _trajectory_msg(self, traj: planning.TimedTrajectory, request_id: str) -> JointTrajectory:
+        """Points after the start (the arm is there), or one at the goal if the arm is already there."""
+        times, positions, velocities = traj.times[1:], traj.positions[1:], traj.velocities[1:]
+        if len(times) == 0:
+            times, positions, velocities = np.array([self.p.sample_period]), traj.positions[-1:], np.zeros((1, 6))
+        return conversions.trajectory_msg(robot_model.ARM_JOINTS, times, positions, velocities, frame_id=request_id)
+
+    # ---- outputs ----
+    def _status(self, request_id: str, level: int, result: planning.Result, message: str, values: dict) -> None:
+        status = DiagnosticStatus(level=level, name=request_id, message=message, hardware_id="planner",
+                                  values=_kv({"result": result.value, "request_id": request_id, "task": self.task,
+                                              **values}))
+        self.status_pub.publish(status)
+        self.counts[result.value] += 1
+        if "total_ms" in values:
+            self.total_ms.append(float(values["total_ms"]))
+        line = f"{request_id}: {result.value}: {message} ({values.get('total_ms', '?')} ms)"
+        if result is planning.Result.SUCCESS:
+            self.get_logger().info(line)
+        else:
+            self.get_logger().warn(line)
+            self.last_error = line
+
+    def _publish_box(self, box: np.ndarray, box_id: int) -> None:
+        m = Marker(type=Marker.CUBE, action=Marker.ADD, ns="target_box", id=0)
+        m.header.stamp, m.header.frame_id = self.get_clock().now().to_msg(), self.p.base_frame
+        m.pose.position.x, m.pose.position.y, m.pose.position.z = (float(v) for v in box[:3])
+        m.pose.orientation.w = 1.0
+        m.scale.x, m.scale.y, m.scale.z = (float(v) for v in box[3:])
+        m.color.r, m.color.g, m.color.b, m.color.a = 0.1, 0.9, 0.2, 0.6
+        m.text = f"box {box_id}"
+        self.box_pub.publish(m)
+
+    def _publish_pose(self, pos, quat) -> None:
+        msg = PoseStamped()
+        msg.header.stamp, msg.header.frame_id = self.get_clock().now().to_msg(), self.p.base_frame
+        msg.pose.position.x, msg.pose.position.y, msg.pose.position.z = (float(v) for v in pos)
+        o = msg.pose.orientation
+        o.x, o.y, o.z, o.w = (float(v) for v in quat)
+        self.pose_pub.publish(msg)
+
+    def _publish_diagnostics(self) -> None:
+        values = {**{f"{r.value}": self.counts[r.value] for r in planning.Result}, "dropped_boxes": self.dropped_boxes,
+                  "queued": self.requests.qsize(), "last_error": self.last_error, "task": self.task}
+        if self.total_ms:
+            values["total_ms_p50"] = f"{np.percentile(self.total_ms, 50):.1f}"
+            values["total_ms_max"] = f"{max(self.total_ms):.1f}"
+        array = DiagnosticArray()
+        array.header.stamp = self.get_clock().now().to_msg()
+        array.status.append(DiagnosticStatus(level=DiagnosticStatus.OK, name="planner", message="running",
+                                             hardware_id="planner", values=_kv(values)))
+        self.diag_pub.publish(array)
+
+    def destroy_node(self):
+        self.requests.put(None)
+        self.worker.join(timeout=5.0)
+        self.core.close()
+        super().destroy_node()
+
+
+def main(args=None):
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = PlannerNode()
+        executor = SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ValueError, OSError) as e:  # a bad parameter or scorer folder: say why, exit 1
+        rclpy.logging.get_logger("planner").fatal(f"cannot start: {e}")
+        raise SystemExit(1) from None
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+
+
+if __name__ == "__main__":
+    main()

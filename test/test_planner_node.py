@@ -1,0 +1,107 @@
+"""Topic level: the ``planner`` node as a process; the test plays the arm (joint states), the detector (boxes)
+and the VLA (a latent for each features-only request), with an untrained scorer saved to a folder."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+from diagnostic_msgs.msg import DiagnosticStatus
+from geometry_msgs.msg import PoseStamped
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float32MultiArray, Header
+from trajectory_msgs.msg import JointTrajectory
+from visualization_msgs.msg import Marker, MarkerArray
+
+from skipvla_ros import conversions, topics
+from skipvla_ros.core import robot_model
+from skipvla_ros.core.detection import Box
+from skipvla_ros.core.kinematics import Kinematics
+from skipvla_ros.core.scorer import ScorerConfig, TargetScorer
+from skipvla_ros.standins.yam_sim import HOME_Q
+
+TOKENS = np.random.default_rng(0).normal(size=(8, 16)).astype(np.float32)
+STATE = np.array(list(HOME_Q) + [robot_model.GRIPPER_MAX_OPENING])
+
+
+@pytest.fixture(scope="module")
+def planner_graph(module_graph, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("scorer")
+    scorer = TargetScorer(ScorerConfig(token_dim=16, num_tokens=8))
+    scorer.save(folder)
+    module_graph.start("planner", params={"scorer_path": str(folder)})
+    with module_graph.client() as ros:
+        now_ns = lambda: ros.now().nanoseconds  # noqa: E731
+        latent_pub = ros.publisher(topics.VLA_LATENT, Float32MultiArray, qos="events")
+        features = []
+
+        def answer(msg: Header):                # the test as the VLA: a latent per features-only request
+            features.append(msg.frame_id)
+            latent_pub.publish(conversions.latent_msg(TOKENS, msg.frame_id, now_ns()))
+
+        ros.node.create_subscription(Header, topics.VLA_FEATURES_REQUEST, answer, topics.qos("events"))
+        pubs = {"request": ros.publisher(topics.PLANNER_REQUEST, Header, qos="events"),
+                "joints": ros.publisher(topics.JOINT_STATES, JointState, qos="state"),
+                "boxes": ros.publisher(topics.BOXES, MarkerArray, qos="latched")}
+        inbox = {"status": ros.subscribe(topics.PLANNER_STATUS, DiagnosticStatus, qos="events"),
+                 "trajectory": ros.subscribe(topics.PLANNER_TRAJECTORY, JointTrajectory, qos="events"),
+                 "pose": ros.subscribe(topics.TARGET_POSE, PoseStamped, qos="events"),
+                 "box": ros.subscribe(topics.TARGET_BOX, Marker, qos="events")}
+        ros.wait_for_subscribers(pubs["request"], timeout=60)
+        ros.wait_for_subscribers(latent_pub, timeout=10)
+
+        def request(request_id, boxes, ids):
+            stamp = ros.now().to_msg()
+            pubs["boxes"].publish(conversions.box_markers(boxes, ids, stamp, "base"))
+            pubs["joints"].publish(conversions.joint_state_msg(robot_model.ALL_JOINTS, STATE, np.zeros(7), stamp))
+            time.sleep(0.2)                     # delivered before the request
+            pubs["request"].publish(Header(stamp=stamp, frame_id=request_id))
+            status = inbox["status"].wait(lambda m: m.name == request_id, timeout=20)
+            return status, {kv.key: kv.value for kv in status.values}
+
+        yield request, inbox, scorer, features
+
+
+def box(center, extents=(0.04, 0.04, 0.04)):
+    return Box(np.array(center, float), np.array(extents, float), 100, True)
+
+
+def test_a_request_gives_a_trajectory_with_its_id_and_a_success_status(planner_graph):
+    request, inbox, scorer, features = planner_graph
+    boxes = [box([0.30, -0.15, 0.02]), box([np.nan, 0.0, 0.02]), box([0.28, 0.12, 0.025], (0.16, 0.16, 0.05))]
+    status, values = request("plan-1", boxes, [4, 5, 6])
+    assert values["result"] == "success", status.message
+    assert status.level == DiagnosticStatus.OK and "dropped boxes [5]" in status.message
+    assert "plan-1/features" in features
+    for key in ("inputs_ms", "scorer_ms", "goal_ik_ms", "plan_ms", "validate_ms", "total_ms"):
+        assert float(values[key]) >= 0.0
+    # the scorer chose the target (NaN box dropped before it scored)
+    kept = np.array([[*b.center, *b.extents] for b in (boxes[0], boxes[2])])
+    index, _ = scorer.select(kept, TOKENS, STATE)
+    assert values["target_box_id"] == str([4, 6][index])
+    marker = inbox["box"].wait(timeout=5)
+    assert np.allclose([marker.pose.position.x, marker.pose.position.y], kept[index, :2])
+    traj = inbox["trajectory"].wait(lambda m: m.header.frame_id == "plan-1", timeout=5)
+    assert list(traj.joint_names) == list(robot_model.ARM_JOINTS)
+    times, positions, velocities = conversions.trajectory_arrays(traj)
+    assert times[0] > 0 and np.all(np.diff(times) > 0) and velocities is not None
+    assert np.allclose(velocities[-1], 0.0, atol=1e-6)
+    pose = inbox["pose"].wait(timeout=5)
+    assert pose.header.frame_id == "base"
+    hover = np.array([pose.pose.position.x, pose.pose.position.y, pose.pose.position.z])
+    assert hover[2] == pytest.approx(kept[index, 2] + kept[index, 5] / 2 + 0.08)
+    kin = Kinematics()
+    assert np.linalg.norm(kin.fk(positions[-1])[0] - hover) < 2e-3
+    kin.close()
+
+
+def test_a_failing_request_gives_a_failure_status(planner_graph):
+    request, inbox, _, _ = planner_graph
+    status, values = request("plan-far", [box([1.5, 0.0, 0.02])], [1])
+    assert values["result"] == "ik_failure" and status.level == DiagnosticStatus.WARN
+    assert "unreachable" in status.message
+    status, values = request("plan-none", [box([np.nan, 0.0, 0.02])], [2])
+    assert values["result"] == "no_target" and "no boxes" in status.message
+    with pytest.raises(TimeoutError):
+        inbox["trajectory"].wait(lambda m: m.header.frame_id in ("plan-far", "plan-none"), timeout=0.5)
