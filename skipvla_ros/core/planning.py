@@ -81,8 +81,8 @@ from skipvla_ros.core.kinematics import Kinematics, top_down_quat
 from skipvla_ros.core.trajectory import JointLimits
 
 N_ARM = len(robot_model.ARM_JOINTS)
-IK_POS_TOL = 1e-3       # [m] a goal's TCP within this of the hover position
-IK_ROT_TOL = 0.01       # [rad] and within this of its orientation
+IK_POS_TOL = 2e-3       # [m] a goal's TCP within this of the hover position (0.4 mm seen)
+IK_ROT_TOL = 0.02       # [rad] and within this of its orientation
 
 
 class Result(str, enum.Enum):
@@ -249,7 +249,6 @@ class CollisionWorld:
     TABLE_HALF = (1.5, 1.5, 0.5)      # [m] the table as a big slab under its top face
     QUANTUM = 0.0025                  # [m] cuboid half extents are rounded up to this
     POOL_SIZE = 64                    # cuboid bodies kept for reuse
-    PARKED = (0.0, 0.0, -100.0)       # where unused cuboids wait
 
     def __init__(self, urdf=None):
         c = self._c = p.connect(p.DIRECT)
@@ -342,7 +341,7 @@ class CollisionWorld:
         ``table_top``; the gripper at ``opening``; an attached object or None."""
         c = self._c
         for body in self._boxes + ([self._attached] if self._attached is not None else []):
-            p.resetBasePositionAndOrientation(body, self.PARKED, [0, 0, 0, 1], physicsClientId=c)
+            self._park(body)
         self._boxes, self.box_names, self._attached = [], {}, None
         p.resetBasePositionAndOrientation(self._table, [0.0, 0.0, table_top - self.TABLE_HALF[2]], [0, 0, 0, 1],
                                           physicsClientId=c)
@@ -379,10 +378,15 @@ class CollisionWorld:
                     p.removeBody(body, physicsClientId=self._c)
                     bodies.remove(body)
         shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half.tolist(), physicsClientId=self._c)
-        body = p.createMultiBody(1.0 if dynamic else 0.0, shape, basePosition=self.PARKED, physicsClientId=self._c)
+        body = p.createMultiBody(1.0 if dynamic else 0.0, shape, physicsClientId=self._c)
+        self._park(body)
         self._pool[key].append(body)
         used.add(body)
         return body
+
+    def _park(self, body: int) -> None:
+        """Out of the way, and apart from the other parked bodies (overlapping ones would be checked)."""
+        p.resetBasePositionAndOrientation(body, [10.0 * (body + 1), 0.0, -100.0], [0, 0, 0, 1], physicsClientId=self._c)
 
     def set_gripper(self, opening: float) -> None:
         p.resetJointStatesMultiDof(self._robot, self._fingers,
@@ -400,7 +404,8 @@ class CollisionWorld:
     # ---- checks ----
     def _set(self, q) -> None:
         c = self._c
-        p.resetJointStatesMultiDof(self._robot, self._arm, [[float(x)] for x in q[:N_ARM]], physicsClientId=c)
+        p.resetJointStatesMultiDof(self._robot, self._arm, [[x] for x in np.asarray(q, float)[:N_ARM].tolist()],
+                                   physicsClientId=c)
         if self._attached is not None:
             s = p.getLinkState(self._robot, self._tcp, computeForwardKinematics=True, physicsClientId=c)
             pos, quat = p.multiplyTransforms(s[4], s[5], *self._attached_pose, physicsClientId=c)

@@ -1,0 +1,198 @@
+"""``skipvla bench planner``: the motion planner core (``skipvla_ros.core.planning``) over seeded scenes of
+the PyBullet YAM STAND-IN, without ROS.
+
+Scenes: ``YamSim`` layouts (seed = scene index); the boxes are the ground truth ``objects()`` as the
+detector reports them (axis-aligned bounds of each object in the base frame), not detections. Even
+scenes: the gripper open, the target a block (colour by seed). Odd scenes: the red block held in the
+gripper (closed at the block's width; its box sits at the TCP, as a detector that still sees it would
+report it), the target the open box. Start states: uniform random joint positions within the limits,
+kept when the TCP is in the workspace in front of the arm (radius 0.12..0.5 m, |azimuth| <= 1.6 rad,
+0.05..0.45 m above the table) and the state is collision-free in the planner's own scene.
+
+The scene generator is checked too: a target whose hover pose has no collision-free IK solution over
+every yaw and 32 seeds is the generator's failure, reported and left out of the success rate.
+
+Duration against the scripted expert (STAND-IN): the expert's transit for the same start and target
+(its ``to_block`` / ``to_place`` phases at ``speed=1``, up to the sample where its TCP reaches the same
+hover position) against the planner's trajectory duration; the ratio is planner / expert.
+
+Times: ``total_ms_*`` and ``stage_ms_p50`` are wall time of the planning thread (what a request waits);
+``cpu_ms_*`` its CPU time (``time.thread_time``), which other processes on a shared machine do not inflate.
+
+Goal on this CPU: success >= 98 %, total p50 <= 10 ms, p95 <= 30 ms. Last line:
+``{"bench": "planner", "success": ..., "total_ms_p50": ..., "total_ms_p95": ..., "stage_ms_p50": {...},
+"duration_ratio_vs_expert": ..., "cpu_ms_p50": ..., ...}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+
+import numpy as np
+
+
+def aabb(obj) -> np.ndarray:
+    """Centroid and axis-aligned extents [6] of a stand-in SimObject in the base frame."""
+    from scipy.spatial.transform import Rotation
+
+    extents = np.abs(Rotation.from_quat(obj.quat_xyzw).as_matrix()) @ obj.size
+    return np.concatenate([obj.position, extents])
+
+
+def random_start(rng, planner, boxes, target: int, held: int | None, opening: float, tries: int = 5000):
+    """A collision-free start [7] in the workspace; with ``held``, that box is moved to the TCP first.
+    Returns (q [7], boxes)."""
+    from skipvla_ros.core import planning as pl
+
+    lo, hi = planner.kin.lower, planner.kin.upper
+    for _ in range(tries):
+        q = rng.uniform(lo, hi)
+        tcp, _ = planner.kin.fk(q)
+        r, az = np.hypot(tcp[0], tcp[1]), np.arctan2(tcp[1], tcp[0])
+        if not (0.12 <= r <= 0.5 and abs(az) <= 1.6 and 0.05 <= tcp[2] - planner.config.table_height <= 0.45):
+            continue
+        scene = boxes.copy()
+        if held is not None:
+            scene[held, :3] = tcp - np.array([0.0, 0.0, 0.004])
+        ctx = pl.PlanningContext(pl.PlanRequest(np.append(q, opening), scene, target), planner.config, planner)
+        try:
+            pl.check_request(ctx)
+            pl.load_scene(ctx)
+        except pl.PlanningError:
+            continue
+        if planner.world.valid(ctx.q_start):
+            return np.append(q, opening), scene
+    raise RuntimeError("no collision-free start state found")
+
+
+def reachable(kin, world_planner, box, clearance: float, rng) -> bool:
+    """The scene generator's check: a collision-free IK solution of the hover pose over all four yaws
+    and 32 seeds (with the scene already loaded in ``world_planner``)."""
+    from skipvla_ros.core import planning as pl
+
+    for yaw in (0.0, np.pi / 2, np.pi, -np.pi / 2):
+        pos, quat = pl.hover_pose(box, clearance, yaw)
+        for seed in [world_planner.posture_seed(pos, yaw)[0]] + [None] * 31:
+            seeds = [seed] if seed is not None else [rng.uniform(kin.lower, kin.upper)]
+            q = kin.ik(pos, quat, seeds=seeds, n_seeds=1, pos_tol=pl.IK_POS_TOL, rot_tol=pl.IK_ROT_TOL)
+            if q is not None and world_planner.world.valid(q):
+                return True
+    return False
+
+
+def expert_duration(expert_cls, kin, q_start, objects, colour: str, hover_pos, rate: float = 100.0) -> float | None:
+    """Seconds the scripted expert takes from ``q_start`` until its TCP is within 3 mm of ``hover_pos``
+    (None if it never gets there within 20 s)."""
+    expert = expert_cls("single", colour=colour, control_rate_hz=rate)
+    try:
+        samples = expert.chunk(q_start, objects, int(20 * rate))
+    finally:
+        expert.close()
+    for i, q in enumerate(samples):
+        if np.linalg.norm(kin.fk(q[:6])[0] - hover_pos) < 0.003:
+            return (i + 1) / rate
+    return None
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="skipvla bench planner", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true", help="20 scenes instead of 200")
+    parser.add_argument("--scenes", type=int, default=None)
+    parser.add_argument("--no-expert", action="store_true", help="skip the expert duration comparison")
+    parser.add_argument("--velocity-scale", type=float, default=None, help="planner velocity_scale (default: core's)")
+    parser.add_argument("--acceleration-scale", type=float, default=None, help="planner acceleration_scale")
+    args = parser.parse_args(argv)
+    n_scenes = args.scenes or (20 if args.quick else 200)
+
+    from skipvla_ros.core import planning as pl
+    from skipvla_ros.core.kinematics import Kinematics
+    from skipvla_ros.standins.expert import ScriptedExpert
+    from skipvla_ros.standins.yam_sim import BLOCK_SIZE, COLOURS, SimObject, YamSim
+
+    scales = {k: v for k, v in (("velocity_scale", args.velocity_scale), ("acceleration_scale", args.acceleration_scale))
+              if v is not None}
+    planner = pl.Planner(pl.PlannerConfig(**scales))
+    checker = Kinematics(seed=123)
+    sim = YamSim("single", seed=0)
+    rng = np.random.default_rng(2024)
+    colours = list(COLOURS)
+    rows, generator_failures = [], []
+    for scene in range(n_scenes):
+        sim.reset(scene)
+        objects = sim.objects()
+        names = [o.name for o in objects]
+        boxes = np.array([aabb(o) for o in objects])
+        if scene % 2 == 0:
+            colour = colours[scene // 2 % len(colours)]
+            target, held, opening = names.index(f"{colour}_block"), None, 0.094
+        else:
+            colour = "red"
+            target, held, opening = names.index("box"), names.index("red_block"), BLOCK_SIZE
+        q_start, scene_boxes = random_start(rng, planner, boxes, target, held, opening)
+        request = pl.PlanRequest(q_start, scene_boxes, target)
+        response = planner.plan(request)
+        if response.result is not pl.Result.SUCCESS and response.result is not pl.Result.INVALID_START:
+            if not reachable(checker, planner, scene_boxes[target], planner.config.clearance, rng):
+                generator_failures.append({"scene": scene, "target": names[target], "reason": response.message})
+                continue
+        row = {"scene": scene, "target": names[target], "held": held is not None, "result": response.result.value,
+               "message": response.message, "stage_ms": response.stage_ms, "stage_cpu_ms": response.stage_cpu_ms,
+               "total_ms": response.total_ms, "planner": response.context.planner_used}
+        if response.success:
+            row["duration_s"] = response.trajectory.duration
+            if not args.no_expert:
+                objs = objects
+                if held is not None:
+                    tcp, _ = planner.kin.fk(q_start[:6])
+                    o = objects[held]
+                    objs = [SimObject(x.name, x.kind, x.colour, tcp - np.array([0, 0, 0.004]), x.quat_xyzw, x.size)
+                            if x is o else x for x in objects]
+                row["expert_s"] = expert_duration(ScriptedExpert, planner.kin, q_start, objs, colour,
+                                                  response.hover[0])
+        rows.append(row)
+        print(f"[planner] scene {scene}: {row['result']} {row['total_ms']:.1f} ms ({row['planner']})"
+              f" {row['message'] if not response.success else ''}", file=sys.stderr, flush=True)
+
+    ok = [r for r in rows if r["result"] == "success"]
+    totals = np.array([r["total_ms"] for r in rows])
+    cpu_totals = np.array([sum(r["stage_cpu_ms"].values()) for r in rows])
+    stages = [name for name, _ in pl.PIPELINE]
+
+    def p50(key, name):
+        vals = [r[key][name] for r in rows if name in r[key]]
+        return round(float(np.median(vals)), 3) if vals else None
+
+    ratios = [r["duration_s"] / r["expert_s"] for r in ok if r.get("expert_s")]
+    out = {
+        "bench": "planner",
+        "success": round(len(ok) / max(1, len(rows)), 4),
+        "total_ms_p50": round(float(np.percentile(totals, 50)), 2),
+        "total_ms_p95": round(float(np.percentile(totals, 95)), 2),
+        "stage_ms_p50": {s: p50("stage_ms", s) for s in stages},
+        "duration_ratio_vs_expert": round(float(np.median(ratios)), 3) if ratios else None,
+        "cpu_ms_p50": round(float(np.percentile(cpu_totals, 50)), 2),
+        "cpu_ms_p95": round(float(np.percentile(cpu_totals, 95)), 2),
+        "scenes": len(rows),
+        "generator_failures": generator_failures,
+        "failures": [{k: r[k] for k in ("scene", "target", "result", "message")} for r in rows if r not in ok],
+        "direct_share": round(sum(r["planner"] == "direct" for r in ok) / max(1, len(ok)), 3),
+        "duration_s_p50": round(float(np.median([r["duration_s"] for r in ok])), 3) if ok else None,
+        "expert_s_p50": round(float(np.median([r["expert_s"] for r in ok if r.get("expert_s")])), 3) if ratios else None,
+        "expert_compared": len(ratios),
+        "velocity_scale": planner.config.velocity_scale, "acceleration_scale": planner.config.acceleration_scale,
+        "load_average": round(os.getloadavg()[0], 2),
+        "note": "PyBullet YAM and scripted expert are stand-ins; boxes from ground truth",
+    }
+    planner.close()
+    checker.close()
+    sim.close()
+    print(json.dumps(out), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
