@@ -13,6 +13,7 @@ NODES = {
     "vla": "skipvla_ros.nodes.vla:main",
     "arbiter": "skipvla_ros.nodes.arbiter:main",
     "planner": "skipvla_ros.nodes.planner:main",
+    "recorder": "skipvla_ros.nodes.recorder:main",
 }
 
 setup(

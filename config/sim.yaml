@@ -67,3 +67,10 @@ vla:
     control_rate_hz: 30.0
     chunk_size: 50
     torch_threads: 1
+
+recorder:
+  ros__parameters:
+    # Every episode: ep<number>_<time>/ with an MCAP rosbag2 and summary.json (README: records).
+    output_dir: ~/.cache/skipvla_ros/episodes
+    downsampled_topics: ["/joint_states=20", "/skipvla/obs/workspace/rgb=1", "/skipvla/obs/wrist/rgb=1"]
+    flush_period_s: 1.0

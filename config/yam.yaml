@@ -82,3 +82,9 @@ arbiter:
     n_action_steps: 25
     timeout_s: 90.0               # the paper's real-world single-object timeout
     height_source: boxes          # no ground truth on the robot: the ablation reads the detector's boxes
+
+recorder:
+  ros__parameters:
+    # Every episode on the robot: ep<number>_<time>/ with an MCAP rosbag2 and summary.json.
+    output_dir: ~/.cache/skipvla_ros/episodes
+    downsampled_topics: ["/joint_states=20", "/skipvla/obs/workspace/rgb=1", "/skipvla/obs/wrist/rgb=1"]

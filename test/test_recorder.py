@@ -1,0 +1,133 @@
+"""Episode records: the bag format on its own (flush, a killed writer, repair), and the recorder node cutting
+a live arbiter's episodes into bags with summaries, through a clean stop and a SIGKILL."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from rosbags.highlevel import AnyReader
+from sensor_msgs.msg import Image, JointState
+from std_msgs.msg import String
+from std_srvs.srv import SetBool
+
+from skipvla_ros import conversions, recording, topics
+
+STRING = "std_msgs/msg/String"
+
+
+def cdr_string(text: str) -> bytes:
+    return recording.TYPESTORE.serialize_cdr(recording.TYPESTORE.types[STRING](data=text), STRING).tobytes()
+
+
+def read_bag(folder: Path) -> dict[str, list]:
+    out: dict[str, list] = {}
+    with AnyReader([folder], default_typestore=recording.TYPESTORE) as reader:
+        for connection, t_ns, raw in reader.messages():
+            out.setdefault(connection.topic, []).append((t_ns, reader.deserialize(raw, connection.msgtype)))
+    return out
+
+
+def test_a_killed_writer_keeps_everything_up_to_its_last_flush(tmp_path):
+    bag = recording.EpisodeBag(tmp_path / "ep")
+    for i in range(300):
+        bag.write("/chatter", STRING, cdr_string(f"m{i}"), 1_000_000_000 + i * 1_000_000)
+        if i == 199:
+            bag.flush()
+    # The process dies here: no close, no metadata.yaml, no MCAP summary or footer.
+    assert not recording.is_complete(tmp_path / "ep")
+    recording.repair(tmp_path / "ep")
+    messages = read_bag(tmp_path / "ep")["/chatter"]
+    assert [m.data for _, m in messages] == [f"m{i}" for i in range(200)]
+    # A complete bag is left as it is.
+    done = recording.EpisodeBag(tmp_path / "done")
+    done.write("/chatter", STRING, cdr_string("x"), 1)
+    done.close()
+    before = sorted(p.stat().st_mtime_ns for p in (tmp_path / "done").iterdir())
+    recording.repair(tmp_path / "done")
+    assert sorted(p.stat().st_mtime_ns for p in (tmp_path / "done").iterdir()) == before
+
+
+@pytest.fixture
+def live(graph, tmp_path):
+    out = tmp_path / "episodes"
+    graph.start("sim_arm", params={"camera_rate_hz": 0.0, "seed": 4})
+    graph.start("arbiter", params={"mode": "vla_only", "timeout_s": 60.0})
+    graph.start("recorder", params={"output_dir": str(out)})
+    with graph.client("test_recorder") as ros:
+        ros.task_pub = ros.publisher(topics.TASK, String, qos="latched")
+        ros.image_pub = ros.publisher(topics.OBS_WORKSPACE_RGB, Image, qos="sensor")
+        ros.modes = ros.subscribe(topics.MODE, String, qos="latched")
+        ros.subscribe(topics.JOINT_STATES, JointState).wait(timeout=10)
+        ros.wait_for_subscribers(ros.task_pub, count=2)  # the arbiter and the recorder
+        ros.wait_for_subscribers(ros.image_pub)
+        yield graph, ros, out
+
+
+def publish_images(ros, seconds: float, rate_hz: float = 10.0) -> None:
+    frame = np.zeros((24, 32, 3), np.uint8)
+    for _ in range(int(seconds * rate_hz)):
+        ros.image_pub.publish(conversions.image_to_msg(frame, "rgb8", ros.now().to_msg(), "cam"))
+        time.sleep(1.0 / rate_hz)
+
+
+def episode_folders(out: Path) -> list[Path]:
+    return sorted(p for p in out.iterdir() if p.is_dir() and p.name.startswith("ep"))
+
+
+def wait_for(condition, timeout=10.0):
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, "not in time"
+        time.sleep(0.1)
+
+
+def test_an_episode_is_one_bag_with_its_summary(live):
+    graph, ros, out = live
+    ros.task_pub.publish(String(data="put the red block in the box"))
+    ros.modes.wait(lambda m: m.data == "vla", timeout=5)
+    publish_images(ros, 3.0)
+    assert ros.call(topics.EPISODE_END, SetBool, SetBool.Request(data=True)).success
+    wait_for(lambda: episode_folders(out) and recording.is_complete(episode_folders(out)[0]))
+    wait_for(lambda: json.loads((episode_folders(out)[0] / "summary.json").read_text())["closed"])
+    folder = episode_folders(out)[0]
+    summary = json.loads((folder / "summary.json").read_text())
+    assert summary["episode"] == 1 and summary["result"] == "success"
+    assert summary["reason"] == "ended by the operator" and summary["task"] == "put the red block in the box"
+    assert summary["closed"].startswith("episode ended") and float(summary["metrics"]["wall_time_s"]) > 2.5
+    assert [m["mode"] for m in summary["modes"]][-2:] == ["vla", "done"]
+    bag = read_bag(folder)
+    assert {topics.MODE, topics.METRICS, topics.TASK, topics.VLA_REQUEST, topics.GRIPPER_COMMAND,
+            topics.ARM_COMMAND, topics.JOINT_STATES, topics.OBS_WORKSPACE_RGB} <= set(bag)
+    assert [m.data for _, m in bag[topics.MODE]][-2:] == ["vla", "done"]
+    # Downsampled: joint states at about 20 Hz (100 published), images at about 1 Hz (10 published).
+    span = (bag[topics.JOINT_STATES][-1][0] - bag[topics.JOINT_STATES][0][0]) * 1e-9
+    assert 15 < len(bag[topics.JOINT_STATES]) / span < 22
+    assert 2 <= len(bag[topics.OBS_WORKSPACE_RGB]) <= 5
+    assert summary["messages"][topics.JOINT_STATES] == len(bag[topics.JOINT_STATES])
+
+
+def test_killed_and_stopped_recorders_leave_readable_records(live):
+    graph, ros, out = live
+    ros.task_pub.publish(String(data="put the red block in the box"))
+    ros.modes.wait(lambda m: m.data == "vla", timeout=5)
+    publish_images(ros, 2.5)
+    graph.kill("recorder")                       # SIGKILL mid-episode
+    killed = episode_folders(out)[0]
+    assert not recording.is_complete(killed)
+    graph.start("recorder", params={"output_dir": str(out)})   # repairs what it finds on start
+    wait_for(lambda: recording.is_complete(killed))
+    summary = json.loads((killed / "summary.json").read_text())
+    assert summary["result"] == "running" and summary["closed"].startswith("repaired")
+    bag = read_bag(killed)
+    assert topics.MODE in bag and len(bag[topics.JOINT_STATES]) >= 20  # at least the first second and more
+    # The restarted recorder records the running episode again; SIGINT closes that bag cleanly.
+    wait_for(lambda: len(episode_folders(out)) == 2)
+    graph.stop("recorder")
+    second = episode_folders(out)[1]
+    assert recording.is_complete(second)
+    summary = json.loads((second / "summary.json").read_text())
+    assert summary["closed"] == "the recorder was stopped before the episode ended"
