@@ -20,6 +20,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("skipvla_ros.demo", "run the graph on the PyBullet stand-in and print what happened (make demo)"),
     # VLA (issue 4)
     "make-tiny-policy": ("skipvla_ros.vla.cli", "build a tiny SmolVLA checkpoint offline (test asset, random weights)"),
+    # Target scorer (issue 5)
+    "record": ("skipvla_ros.training.record", "record scripted sim expert (stand-in) demonstrations as a LeRobotDataset"),
 }
 
 import skipvla_ros.bench as _bench_pkg  # noqa: E402  (a namespace of benchmark modules)
