@@ -1,8 +1,11 @@
 """``skipvla bench planner``: the motion planner core (``skipvla_ros.core.planning``) over seeded scenes of
 the PyBullet YAM STAND-IN, without ROS.
 
-Scenes: ``YamSim`` layouts (seed = scene index); the boxes are the ground truth ``objects()`` as the
-detector reports them (axis-aligned bounds of each object in the base frame), not detections. Even
+Scenes: ``YamSim`` layouts (seed = scene index). Boxes (``--boxes``): ``truth`` (default), the ground
+truth ``objects()`` as the detector reports them (axis-aligned bounds of each object in the base frame);
+or ``detector``, the geometric detector core on the stand-in's 320x240 workspace frame with the arm at its
+ready pose (as config/sim.yaml runs it), the target being the detected box nearest the target object (a
+target the detector misses is reported, not planned). Even
 scenes: the gripper open, the target a block (colour by seed). Odd scenes: the red block held in the
 gripper (closed at the block's width; its box sits at the TCP, as a detector that still sees it would
 report it), the target the open box. Start states: uniform random joint positions within the limits,
@@ -41,6 +44,16 @@ def aabb(obj) -> np.ndarray:
 
     extents = np.abs(Rotation.from_quat(obj.quat_xyzw).as_matrix()) @ obj.size
     return np.concatenate([obj.position, extents])
+
+
+def detected_boxes(sim, detector, camera, arm_boxes) -> np.ndarray:
+    """Boxes [K, 6] of the geometric detector core on the stand-in's workspace frame."""
+    from skipvla_ros.core import robot_model
+
+    rgb, depth = sim.render_workspace(camera.width, camera.height)
+    exclude = arm_boxes.at(dict(zip(robot_model.ALL_JOINTS, sim.joint_positions())))
+    found = detector.detect(depth, camera, sim.workspace_extrinsics(), rgb=rgb, exclude_boxes=exclude)
+    return np.array([[*b.center, *b.extents] for b in found]).reshape(-1, 6)
 
 
 def random_start(rng, planner, boxes, target: int, held: int | None, opening: float, tries: int = 5000):
@@ -103,6 +116,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="20 scenes instead of 200")
     parser.add_argument("--scenes", type=int, default=None)
     parser.add_argument("--no-expert", action="store_true", help="skip the expert duration comparison")
+    parser.add_argument("--boxes", choices=("truth", "detector"), default="truth",
+                        help="ground-truth boxes, or the geometric detector core on a rendered frame")
     parser.add_argument("--velocity-scale", type=float, default=None, help="planner velocity_scale (default: core's)")
     parser.add_argument("--acceleration-scale", type=float, default=None, help="planner acceleration_scale")
     args = parser.parse_args(argv)
@@ -117,29 +132,52 @@ def main(argv: list[str] | None = None) -> int:
               if v is not None}
     planner = pl.Planner(pl.PlannerConfig(**scales))
     checker = Kinematics(seed=123)
-    sim = YamSim("single", seed=0)
+    if args.boxes == "detector":
+        from skipvla_ros.bench.detector import sim_camera
+        from skipvla_ros.core.arm_boxes import ArmBoxes
+        from skipvla_ros.core.detection import CameraModel, Detector, DetectorConfig, make_mask_source
+
+        sim = YamSim("single", seed=0, camera_config=sim_camera())
+        camera = CameraModel(320, 240, *sim.intrinsics(320, 240))
+        detector = Detector(make_mask_source("geometric"), DetectorConfig(stride=1))
+        arm_boxes = ArmBoxes()
+    else:
+        sim = YamSim("single", seed=0)
     rng = np.random.default_rng(2024)
     colours = list(COLOURS)
-    rows, generator_failures = [], []
+    rows, generator_failures, detector_misses = [], [], []
     for scene in range(n_scenes):
         sim.reset(scene)
         objects = sim.objects()
         names = [o.name for o in objects]
-        boxes = np.array([aabb(o) for o in objects])
         if scene % 2 == 0:
             colour = colours[scene // 2 % len(colours)]
-            target, held, opening = names.index(f"{colour}_block"), None, 0.094
+            target, held, opening = f"{colour}_block", None, 0.094
         else:
             colour = "red"
-            target, held, opening = names.index("box"), names.index("red_block"), BLOCK_SIZE
+            target, held, opening = "box", "red_block", BLOCK_SIZE
+        position = {o.name: o.position for o in objects}
+        if args.boxes == "truth":
+            boxes = np.array([aabb(o) for o in objects])
+            target, held = names.index(target), None if held is None else names.index(held)
+        else:
+            boxes = detected_boxes(sim, detector, camera, arm_boxes)
+            nearest = {n: int(np.argmin(np.linalg.norm(boxes[:, :2] - position[n][:2], axis=1))) if len(boxes) else -1
+                       for n in (target, held) if n is not None}
+            missed = [n for n, k in nearest.items() if k < 0 or np.linalg.norm(boxes[k, :2] - position[n][:2]) > 0.03]
+            if missed:
+                detector_misses.append({"scene": scene, "missed": missed, "boxes": len(boxes)})
+                continue
+            target, held = nearest[target], None if held is None else nearest[held]
+        target_name = (lambda k: names[k]) if args.boxes == "truth" else (lambda k: f"detected box {k}")
         q_start, scene_boxes = random_start(rng, planner, boxes, target, held, opening)
         request = pl.PlanRequest(q_start, scene_boxes, target)
         response = planner.plan(request)
         if response.result is not pl.Result.SUCCESS and response.result is not pl.Result.INVALID_START:
             if not reachable(checker, planner, scene_boxes[target], planner.config.clearance, rng):
-                generator_failures.append({"scene": scene, "target": names[target], "reason": response.message})
+                generator_failures.append({"scene": scene, "target": target_name(target), "reason": response.message})
                 continue
-        row = {"scene": scene, "target": names[target], "held": held is not None, "result": response.result.value,
+        row = {"scene": scene, "target": target_name(target), "held": held is not None, "result": response.result.value,
                "message": response.message, "stage_ms": response.stage_ms, "stage_cpu_ms": response.stage_cpu_ms,
                "total_ms": response.total_ms, "planner": response.context.planner_used}
         if response.success:
@@ -148,7 +186,7 @@ def main(argv: list[str] | None = None) -> int:
                 objs = objects
                 if held is not None:
                     tcp, _ = planner.kin.fk(q_start[:6])
-                    o = objects[held]
+                    o = objects[names.index("red_block")]
                     objs = [SimObject(x.name, x.kind, x.colour, tcp - np.array([0, 0, 0.004]), x.quat_xyzw, x.size)
                             if x is o else x for x in objects]
                 row["expert_s"] = expert_duration(ScriptedExpert, planner.kin, q_start, objs, colour,
@@ -177,7 +215,9 @@ def main(argv: list[str] | None = None) -> int:
         "cpu_ms_p50": round(float(np.percentile(cpu_totals, 50)), 2),
         "cpu_ms_p95": round(float(np.percentile(cpu_totals, 95)), 2),
         "scenes": len(rows),
+        "boxes": args.boxes,
         "generator_failures": generator_failures,
+        "detector_misses": detector_misses,
         "failures": [{k: r[k] for k in ("scene", "target", "result", "message")} for r in rows if r not in ok],
         "direct_share": round(sum(r["planner"] == "direct" for r in ok) / max(1, len(ok)), 3),
         "duration_s_p50": round(float(np.median([r["duration_s"] for r in ok])), 3) if ok else None,
@@ -185,7 +225,7 @@ def main(argv: list[str] | None = None) -> int:
         "expert_compared": len(ratios),
         "velocity_scale": planner.config.velocity_scale, "acceleration_scale": planner.config.acceleration_scale,
         "load_average": round(os.getloadavg()[0], 2),
-        "note": "PyBullet YAM and scripted expert are stand-ins; boxes from ground truth",
+        "note": f"PyBullet YAM and scripted expert are stand-ins; boxes from {'the ground truth' if args.boxes == 'truth' else 'the geometric detector core'}",
     }
     planner.close()
     checker.close()

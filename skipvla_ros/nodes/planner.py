@@ -87,7 +87,8 @@ class PlannerParams(robot_model.LimitParams):
                                         low=0.0, high=60.0)
     joint_state_max_age_s: float = params.param(0.5, "the joint state must be this recent [s]", low=0.0,
                                                 high=3600.0)
-    base_frame: str = params.param("base", "frame of the boxes, the hover pose and the trajectory's planning")
+    base_frame: str = params.param("base", "frame of /skipvla/target_pose and /skipvla/target_box (the boxes"
+                                   " and the planning are in the arm's base frame)")
     diagnostics_period_s: float = params.param(1.0, "/diagnostics publish period [s]", low=0.1, high=60.0)
 
 
