@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "make-tiny-policy": ("skipvla_ros.vla.cli", "build a tiny SmolVLA checkpoint offline (test asset, random weights)"),
     # Target scorer (issue 5)
     "record": ("skipvla_ros.training.record", "record scripted sim expert (stand-in) demonstrations as a LeRobotDataset"),
+    "label": ("skipvla_ros.training.label", "target labels at gripper events (boxes from the detector core)"),
 }
 
 import skipvla_ros.bench as _bench_pkg  # noqa: E402  (a namespace of benchmark modules)
