@@ -41,7 +41,8 @@ def test_corrected_urdf_content(urdf):
         # R I R^T keeps the principal moments
         def tensor(el):
             a = {k: float(el.find("inertial/inertia").get(k)) for k in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")}
-            return np.array([[a["ixx"], a["ixy"], a["ixz"]], [a["ixy"], a["iyy"], a["iyz"]], [a["ixz"], a["iyz"], a["izz"]]])
+            return np.array([[a["ixx"], a["ixy"], a["ixz"]], [a["ixy"], a["iyy"], a["iyz"]],
+                             [a["ixz"], a["iyz"], a["izz"]]])
         np.testing.assert_allclose(np.linalg.eigvalsh(tensor(link)), np.linalg.eigvalsh(tensor(src_links[name])),
                                    rtol=1e-6, atol=1e-12)
     assert root.find("joint[@name='tcp_joint']/parent").get("link") == rm.GRIPPER_LINK
@@ -52,7 +53,8 @@ def test_finger_gap_stays_open(urdf):
     c = p.connect(p.DIRECT)
     try:
         robot = p.loadURDF(str(urdf), useFixedBase=True, physicsClientId=c)
-        names = [p.getJointInfo(robot, j, physicsClientId=c)[1].decode() for j in range(p.getNumJoints(robot, physicsClientId=c))]
+        names = [p.getJointInfo(robot, j, physicsClientId=c)[1].decode()
+                 for j in range(p.getNumJoints(robot, physicsClientId=c))]
         for opening in (0.04, 0.07):
             for joint, q in zip(rm.FINGER_JOINTS, rm.finger_positions(opening)):
                 p.resetJointState(robot, names.index(joint), q, physicsClientId=c)

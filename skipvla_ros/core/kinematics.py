@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 import pybullet as p
+from scipy.spatial.transform import Rotation
 
 from skipvla_ros.core import robot_model
 
@@ -26,7 +27,6 @@ def top_down_quat(yaw: float = 0.0) -> np.ndarray:
     x = np.array([c, s, 0.0])
     z = np.array([0.0, 0.0, -1.0])
     y = np.cross(z, x)
-    from scipy.spatial.transform import Rotation
     return Rotation.from_matrix(np.column_stack([x, y, z])).as_quat()
 
 
@@ -125,7 +125,6 @@ class Kinematics:
         ref = yaw
         if seeds is not None and len(seeds):
             _, quat = self.fk(seeds[0])
-            from scipy.spatial.transform import Rotation
             x_axis = Rotation.from_quat(quat).as_matrix()[:, 0]
             ref = float(np.arctan2(x_axis[1], x_axis[0]))
         candidates = [yaw + m * step for m in range(symmetry)]

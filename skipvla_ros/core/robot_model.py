@@ -126,7 +126,8 @@ def _fix_inertial(inertial: ET.Element) -> None:
     rot = _rpy_matrix(rpy)
     tensor = rot @ tensor @ rot.T
     origin.set("rpy", "0 0 0")
-    for key, (i, j) in {"ixx": (0, 0), "ixy": (0, 1), "ixz": (0, 2), "iyy": (1, 1), "iyz": (1, 2), "izz": (2, 2)}.items():
+    index = {"ixx": (0, 0), "ixy": (0, 1), "ixz": (0, 2), "iyy": (1, 1), "iyz": (1, 2), "izz": (2, 2)}
+    for key, (i, j) in index.items():
         inertia.set(key, f"{tensor[i, j]:.10g}")
 
 
@@ -204,7 +205,8 @@ def _generate(src: Path, out: Path, final: Path) -> None:
             if origin is not None:
                 collision.append(ET.fromstring(ET.tostring(origin)))
             geometry = ET.SubElement(collision, "geometry")
-            ET.SubElement(geometry, "mesh", {"filename": str(final.resolve() / col_file.name), "scale": mesh.get("scale", "1 1 1")})
+            ET.SubElement(geometry, "mesh", {"filename": str(final.resolve() / col_file.name),
+                                             "scale": mesh.get("scale", "1 1 1")})
     efforts = dict(zip(ARM_JOINTS, ARM_EFFORT))
     for joint in robot.findall("joint"):
         limit = joint.find("limit")
@@ -221,7 +223,8 @@ def _generate(src: Path, out: Path, final: Path) -> None:
     inertial = ET.SubElement(tcp, "inertial")
     ET.SubElement(inertial, "origin", {"xyz": "0 0 0", "rpy": "0 0 0"})
     ET.SubElement(inertial, "mass", {"value": "0.001"})
-    ET.SubElement(inertial, "inertia", {"ixx": "1e-7", "ixy": "0", "ixz": "0", "iyy": "1e-7", "iyz": "0", "izz": "1e-7"})
+    ET.SubElement(inertial, "inertia",
+                  {"ixx": "1e-7", "ixy": "0", "ixz": "0", "iyy": "1e-7", "iyz": "0", "izz": "1e-7"})
     joint = ET.SubElement(robot, "joint", {"name": "tcp_joint", "type": "fixed"})
     ET.SubElement(joint, "origin", {"xyz": _fmt(TCP_OFFSET), "rpy": "0 0 0"})
     ET.SubElement(joint, "parent", {"link": GRIPPER_LINK})

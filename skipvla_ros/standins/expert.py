@@ -33,6 +33,7 @@ from scipy.spatial.transform import Rotation
 
 from skipvla_ros.core import robot_model
 from skipvla_ros.core.kinematics import Kinematics
+from skipvla_ros.core.trajectory import JointLimits
 from skipvla_ros.standins.yam_sim import BLOCK_SIZE, BOX_WALL, MULTI_COLOURS, TASKS, SimObject
 
 log = logging.getLogger(__name__)
@@ -63,12 +64,16 @@ class ScriptedExpert:
     ``control_rate_hz``: rate of the chunk samples; ``speed``: scales all velocities (1 = about 8 s per
     pick-and-place); ``clearance``: hover height of the TCP above the target's top face [m] (>= 0.08);
     ``transit_speed``, ``vertical_speed``: peak TCP speeds [m/s] at ``speed=1``; ``gripper_speed``:
-    opening rate [m/s]; ``pregrasp_opening``: opening before the grasp [m].
+    opening rate [m/s]; ``pregrasp_opening``: opening before the grasp [m]; ``seed``: of the random IK
+    restarts; ``limits``: the joint limits the commands are checked against (default: the model's): arm
+    references peak at 45 % of their velocities (the gripper at 75 %), and no action is more than 90 % of
+    them away from the state it starts from.
     """
 
     def __init__(self, task: str, colour: str = "red", control_rate_hz: float = 30.0, speed: float = 1.0,
                  clearance: float = 0.08, transit_speed: float = 0.35, vertical_speed: float = 0.14,
-                 gripper_speed: float = 0.15, pregrasp_opening: float = 0.075, seed: int = 0):
+                 gripper_speed: float = 0.15, pregrasp_opening: float = 0.075, seed: int = 0,
+                 limits: JointLimits | None = None):
         if task not in TASKS:
             raise ValueError(f"unknown task {task!r}; one of {TASKS}")
         if clearance < 0.08:
@@ -78,10 +83,10 @@ class ScriptedExpert:
         self.task, self.colour = task, colour
         self.rate, self.speed, self.clearance = float(control_rate_hz), float(speed), float(clearance)
         self.transit_speed, self.vertical_speed = transit_speed * speed, vertical_speed * speed
-        limits = robot_model.joint_limits()
+        limits = limits or robot_model.joint_limits()
         self.joint_speed = 0.45 * limits.velocity[:6]                  # peak joint speed of a reference
         self.max_velocity = 0.9 * limits.velocity                      # bound of any action from the state
-        self.gripper_speed = min(gripper_speed * speed, 0.45 * limits.velocity[6])
+        self.gripper_speed = min(gripper_speed * speed, 0.75 * limits.velocity[6])
         self.pregrasp_opening = pregrasp_opening
         self.kin = Kinematics(seed=seed)
         self._stack_order: list[str] | None = None
@@ -317,7 +322,8 @@ class ScriptedExpert:
         if job.place == "stack":
             base = objs[self._stack_order[0]]
             z_block = base.position[2] + job.level * BLOCK_SIZE + 0.004
-            hover = base.position[2] - BLOCK_SIZE / 2 + job.level * BLOCK_SIZE + self.clearance   # tower top + clearance
+            tower_top = base.position[2] - BLOCK_SIZE / 2 + job.level * BLOCK_SIZE
+            hover = tower_top + self.clearance
             return base.position[:2].copy(), z_block, hover, _yaw(base.quat_xyzw), 4
         box = objs["box"]
         box_yaw = _yaw(box.quat_xyzw)

@@ -42,7 +42,7 @@ TABLE_COLOUR = (0.72, 0.72, 0.70, 1.0)
 TABLE_EXTENTS = (1.2, 1.4, 0.05)   # [m] table top, its top face at z = 0
 TABLE_CENTRE_X = 0.3
 FRICTION = 1.0
-SPINNING_FRICTION = 0.02   # [m] torsional friction of the finger pads and the blocks (keeps a grasped block from pivoting)
+SPINNING_FRICTION = 0.02   # [m] torsional friction of the finger pads and blocks: a grasped block does not pivot
 HOME_Q = (0.0, 1.0, 1.0, -np.pi / 2, 0.0, -np.pi / 2)  # arm ready pose: TCP top-down at (0.12, 0, 0.15)
 
 # Layout region (polar about the base z axis, in front of the arm): within top-down reach up to the
