@@ -21,7 +21,8 @@ it starts on receipt) and, for EVERY request, ``/skipvla/planner/status`` (diagn
 ``name`` = request id, ``level`` OK / WARN (a planning result other than success) / ERROR (an internal
 error), ``message`` = the reason, ``values``: ``result`` = success | no_target | ik_failure |
 planning_failure | invalid_start, the time of each stage ``<stage>_ms``, ``inputs_ms``, ``scorer_ms``,
-``plan_ms``, ``total_ms``, and the target box). Counts and timings on ``/diagnostics`` once a second.
+``pipeline_ms`` (the stages together), ``total_ms`` (from the request to the status), and the target box).
+Counts and timings on ``/diagnostics`` once a second.
 """
 
 from __future__ import annotations
@@ -89,6 +90,8 @@ class PlannerParams(robot_model.LimitParams):
                                                 high=3600.0)
     base_frame: str = params.param("base", "frame of /skipvla/target_pose and /skipvla/target_box (the boxes"
                                    " and the planning are in the arm's base frame)")
+    torch_threads: int = params.param(1, "torch intra-op threads of the scorer (a tiny model: 1 avoids"
+                                      " contention with the VLA's); 0: torch's default", low=0, high=256)
     diagnostics_period_s: float = params.param(1.0, "/diagnostics publish period [s]", low=0.1, high=60.0)
 
 
@@ -120,8 +123,12 @@ class PlannerNode(Node):
                 raise ValueError("parameter scorer_path: the planner needs a trained scorer (skipvla train-scorer)")
             from pathlib import Path
 
+            import torch
+
             from skipvla_ros.core.scorer import TargetScorer
 
+            if self.p.torch_threads:
+                torch.set_num_threads(self.p.torch_threads)
             scorer = TargetScorer.load(Path(self.p.scorer_path).expanduser())
             selector = scorer.select
         self.select = selector
@@ -294,7 +301,7 @@ class PlannerNode(Node):
         self._publish_box(box, ids[index])
         response = self.core.plan(planning.PlanRequest(q, boxes, int(index)))
         values.update({f"{name}_ms": f"{ms:.2f}" for name, ms in response.stage_ms.items()})
-        values["plan_ms"] = f"{response.total_ms:.2f}"
+        values["pipeline_ms"] = f"{response.total_ms:.2f}"
         message = "; ".join([response.message] + notes)
         if response.success:
             traj = response.trajectory
