@@ -1,50 +1,54 @@
-"""``skipvla demo`` (README's first command, via ``make demo``): run the graph on the PyBullet stand-in and
-print what happened.
+"""``skipvla demo`` (README's first command, via ``make demo``): the whole graph on the PyBullet stand-in,
+SkipVLA against the VLA alone, and what happened.
 
-Today it starts ``sim_arm`` (the PyBullet YAM stand-in) and drives it with the scripted sim expert (a
-stand-in for a VLA) through the topics, episode after episode, printing each episode and a summary. The
-arbiter issue replaces the expert loop with the full SkipVLA graph against the VLA-only baseline.
+It brings up ``sim_arm`` (the PyBullet YAM stand-in), ``camera_bridge``, ``box_detector``, ``vla`` (the
+``scripted`` backend: the scripted sim expert as a STAND-IN for the VLA's actions, with an emulated
+latency, and VL tokens from a tiny SmolVLA built offline), ``planner`` (with a scorer trained on recorded
+stand-in demonstrations) and ``arbiter``; runs episodes of ``single`` in ``skipvla`` mode and in
+``vla_only`` mode; prints a table like the paper's and writes a CDF plot of success against wall-clock
+budget. The first run builds the tiny policy, records demonstrations, labels and trains the scorer (with
+progress bars) and caches them; later runs reuse the cache.
 """
 
 from __future__ import annotations
 
 import argparse
-import statistics
 import tempfile
 from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--task", default="single", choices=("single", "multi", "stack"))
-    parser.add_argument("--episodes", type=int, default=3)
-    parser.add_argument("--timeout", type=float, default=60.0, help="per episode [s]")
-    parser.add_argument("--config", default="sim.yaml", help="params file of the graph")
-    parser.add_argument("--log-dir", default=None, help="node logs (default: a temporary folder)")
+    parser.add_argument("--episodes", type=int, default=3, help="episodes per mode")
+    parser.add_argument("--modes", default="skipvla,vla_only", help="arbiter modes to compare")
+    parser.add_argument("--latency", type=float, default=0.25, help="emulated VLA latency of the stand-in [s]")
+    parser.add_argument("--seed", type=int, default=100, help="layout seed before the first episode")
+    parser.add_argument("--out", default="out/demo", help="folder for the CDF plot and the node logs")
+    parser.add_argument("--cache", default=None, help="asset cache (default ~/.cache/skipvla_ros/demo)")
 
 
 def run_cli(args) -> int:
+    from skipvla_ros import experiment
+    from skipvla_ros.assets import ensure_demo_assets
     from skipvla_ros.runner import Graph
-    from skipvla_ros.standins.expert_driver import ExpertDriver
 
-    log_dir = Path(args.log_dir or tempfile.mkdtemp(prefix="skipvla_demo_"))
-    print(f"skipvla demo: PyBullet YAM stand-in driven by the scripted sim expert (a stand-in for a VLA),"
-          f" task {args.task!r}, {args.episodes} episodes; node logs in {log_dir}", flush=True)
-    results = []
-    with Graph(args.config, log_dir=log_dir, overrides={"sim_arm": {"task": args.task}}) as graph:
-        graph.start("sim_arm")
-        with graph.client("skipvla_demo") as ros:
-            driver = ExpertDriver(ros, task=args.task)
-            for i in range(args.episodes):
-                r = driver.run_episode(timeout_s=args.timeout)
-                results.append(r)
-                print(f"  episode {i + 1}: {'success' if r.success else 'FAILED '}  {r.wall_s:6.1f} s"
-                      f"  {r.chunks:3d} chunks  ({r.reset_message})", flush=True)
-    ok = [r for r in results if r.success]
-    walls = [r.wall_s for r in ok]
-    summary = f"success {len(ok)}/{len(results)}"
-    if walls:
-        std = statistics.stdev(walls) if len(walls) > 1 else 0.0
-        summary += (f", wall time {statistics.mean(walls):.1f} ± {std:.1f} s"
-                    f" (median {statistics.median(walls):.1f} s) over successful episodes")
-    print(f"scripted expert on the stand-in: {summary}", flush=True)
-    return 0 if ok else 1
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    print("skipvla demo on the PyBullet YAM stand-in. The VLA's actions come from the scripted sim expert"
+          f" (a stand-in, emulated latency {args.latency:.2f} s); its VL tokens from a tiny SmolVLA built offline."
+          " Nothing here is a result of the real arm or of a real VLA.", flush=True)
+    assets = ensure_demo_assets(args.cache)
+    log_dir = Path(tempfile.mkdtemp(prefix="logs_", dir=out))
+    overrides = experiment.graph_overrides(assets, args.task, args.latency, args.seed)
+    with Graph("sim.yaml", log_dir=log_dir, overrides=overrides) as graph:
+        print(f"starting {', '.join(experiment.NODES)} (ROS_DOMAIN_ID {graph.domain_id}; logs in {log_dir})",
+              flush=True)
+        graph.start_all([n for n in experiment.NODES if n != "arbiter"], timeout=180.0)
+        experiment.wait_ready(graph)
+        rows = experiment.run_modes(graph, args.task, args.modes.split(","), args.episodes, args.latency)
+    print()
+    print(experiment.table(rows))
+    plot = experiment.cdf_plot(rows, out / f"cdf_{args.task}.png",
+                               f"PyBullet YAM stand-in, scripted-expert VLA stand-in, latency {args.latency:.2f} s")
+    print(f"\nCDF of success against wall-clock budget: {plot}")
+    return 0 if all(row.successes for row in rows) else 1

@@ -1,0 +1,70 @@
+"""``skipvla bench e2e``: SkipVLA against the VLA alone (and the height ablation) on the whole graph, on the
+PyBullet YAM stand-in with the scripted-expert VLA stand-in.
+
+Full mode: the three tasks and the three modes at an emulated VLA latency of 0.25 s, >= 20 episodes each;
+``single`` and ``multi`` also at 0.05 and 1.0 s, >= 5 episodes each (speedup against latency). Goal at
+0.25 s: VLA-only over SkipVLA median wall time >= 3x on ``single`` and >= 2x on ``multi``, median VLA
+queries >= 2.5x fewer, success rate not lower on any task. ``--quick``: ``single`` only, 0.25 s, 3 episodes
+per mode. Last line: ``{"bench": "e2e", "hover_clearance_m": ..., "latency_s": {"0.25": {"single":
+{"skipvla": {"sr": ..., "wall_s_median": ..., "queries_median": ..., "planner_share": ...}, ...}}}}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+MODES = ("skipvla", "vla_only", "height")
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="skipvla bench e2e", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--episodes", type=int, default=None, help="episodes per task and mode at 0.25 s")
+    parser.add_argument("--sweep-episodes", type=int, default=5, help="episodes per task and mode at 0.05 / 1.0 s")
+    parser.add_argument("--out", default="out/bench_e2e", help="CDF plots and node logs")
+    parser.add_argument("--cache", default=None, help="asset cache (default ~/.cache/skipvla_ros/demo)")
+    args = parser.parse_args(argv)
+
+    from skipvla_ros import experiment, rosenv
+    from skipvla_ros.assets import ensure_demo_assets
+    from skipvla_ros.runner import Graph, read_params
+
+    if args.quick:
+        plan = [(0.25, ("single",), ("skipvla", "vla_only"), args.episodes or 3)]
+    else:
+        n = args.episodes or 20
+        plan = [(0.25, ("single", "multi", "stack"), MODES, n),
+                (0.05, ("single", "multi"), MODES, args.sweep_episodes),
+                (1.0, ("single", "multi"), MODES, args.sweep_episodes)]
+    assets = ensure_demo_assets(args.cache)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    result: dict = {}
+    log = lambda line: print(line, file=sys.stderr, flush=True)  # noqa: E731  (stdout ends with the JSON line)
+    for latency, tasks, modes, episodes in plan:
+        for task in tasks:
+            log_dir = Path(tempfile.mkdtemp(prefix=f"logs_{task}_{latency}_", dir=out))
+            overrides = experiment.graph_overrides(assets, task, latency, seed=2000)
+            with Graph("sim.yaml", log_dir=log_dir, overrides=overrides) as graph:
+                graph.start_all([n for n in experiment.NODES if n != "arbiter"], timeout=180.0)
+                experiment.wait_ready(graph)
+                rows = experiment.run_modes(graph, task, list(modes), episodes, latency, log=log)
+            log(experiment.table(rows))
+            result.setdefault(f"{latency:g}", {})[task] = {row.mode: row.summary() for row in rows}
+            experiment.cdf_plot(rows, out / f"cdf_{task}_{latency:g}.png",
+                                f"PyBullet stand-in, scripted VLA stand-in, latency {latency:.2f} s")
+    from skipvla_ros.nodes.planner import PlannerParams
+
+    section = read_params(rosenv.config_path("sim.yaml")).get("planner", {}).get("ros__parameters", {})
+    clearance = section.get("clearance", PlannerParams().clearance)
+    print(json.dumps({"bench": "e2e", "hover_clearance_m": clearance, "latency_s": result,
+                      "note": "PyBullet YAM stand-in, scripted-expert VLA stand-in with emulated latency"}), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
