@@ -68,8 +68,9 @@ def image_to_msg(array: np.ndarray, encoding: str, stamp: Time, frame_id: str) -
     return msg
 
 
-def msg_to_image(msg: Image, expect_encoding: str | tuple[str, ...] | None = None) -> np.ndarray:
-    """Image -> array [H, W] or [H, W, C]; ConversionError on an unknown encoding or a size mismatch."""
+def check_image(msg: Image, expect_encoding: str | tuple[str, ...] | None = None) -> int:
+    """ConversionError on an unexpected or unknown encoding, an empty image or a data size that does not
+    match width, height and step (without touching the pixels); returns the bytes of a row."""
     if expect_encoding is not None:
         allowed = (expect_encoding,) if isinstance(expect_encoding, str) else expect_encoding
         if msg.encoding not in allowed:
@@ -84,6 +85,13 @@ def msg_to_image(msg: Image, expect_encoding: str | tuple[str, ...] | None = Non
         raise ConversionError(
             f"{msg.width}x{msg.height} {msg.encoding}: data has {len(msg.data)} bytes, step {msg.step},"
             f" expected {msg.height} rows of at least {row} bytes")
+    return row
+
+
+def msg_to_image(msg: Image, expect_encoding: str | tuple[str, ...] | None = None) -> np.ndarray:
+    """Image -> array [H, W] or [H, W, C]; ConversionError on an unknown encoding or a size mismatch."""
+    row = check_image(msg, expect_encoding)
+    dtype, channels = ENCODINGS[msg.encoding]
     buf = np.frombuffer(bytes(msg.data), dtype=np.uint8).reshape(msg.height, msg.step)[:, :row]
     array = buf.copy().view(dtype)
     if msg.is_bigendian != (np.dtype(dtype).byteorder == ">") and np.dtype(dtype).itemsize > 1:
@@ -104,6 +112,16 @@ def camera_info_msg(width: int, height: int, fx: float, fy: float, cx: float, cy
     return msg
 
 
+def check_camera_info(msg: CameraInfo) -> None:
+    """ConversionError for a camera_info no pixel can be projected with: an empty size, or K not finite
+    with positive focal lengths."""
+    if msg.width == 0 or msg.height == 0:
+        raise ConversionError(f"camera_info of size {msg.width}x{msg.height}")
+    k = np.asarray(msg.k, dtype=float)
+    if k.size != 9 or not np.all(np.isfinite(k)) or k[0] <= 0 or k[4] <= 0:
+        raise ConversionError(f"camera_info K {k.tolist()}: not finite with fx, fy > 0")
+
+
 def joint_state_msg(names, positions, velocities, stamp: Time) -> JointState:
     msg = JointState()
     msg.header.stamp = stamp
@@ -116,6 +134,8 @@ def joint_state_msg(names, positions, velocities, stamp: Time) -> JointState:
 def joint_state_dict(msg: JointState) -> dict[str, float]:
     if len(msg.position) != len(msg.name):
         raise ConversionError(f"joint state: {len(msg.name)} names but {len(msg.position)} positions")
+    if not np.all(np.isfinite(np.asarray(msg.position, dtype=float))):
+        raise ConversionError("NaN or Inf in the joint state")
     return dict(zip(msg.name, msg.position))
 
 
@@ -125,10 +145,7 @@ def joint_positions(msg: JointState, names) -> np.ndarray:
     missing = [n for n in names if n not in named]
     if missing:
         raise ConversionError(f"joint state lacks {missing}")
-    q = np.array([named[n] for n in names], dtype=float)
-    if not np.all(np.isfinite(q)):
-        raise ConversionError("NaN or Inf in the joint state")
-    return q
+    return np.array([named[n] for n in names], dtype=float)
 
 
 def trajectory_msg(names, times, positions, velocities=None, stamp: Time | None = None,

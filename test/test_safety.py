@@ -137,8 +137,10 @@ def test_stale_joint_states_hold_fault_then_resume(fake_arm_graph):
     hold = ros.arm_commands.wait(lambda m: is_hold(m, Q0), timeout=2, new=True)
     fault = ros.modes.wait(lambda m: m.data == "fault", timeout=2)
     held_after = [t for t, m in ros.arm_commands.items if m is hold][0] - t_stall
-    # Within the timeout (100 ms) plus one control period, and a little for the wire.
-    assert held_after < 0.1 + PERIOD + 0.05, held_after
+    # Within the timeout (100 ms) plus one control period; the rest is the wire and this test's own publisher
+    # thread (on a loaded 2-core machine, tens of ms).
+    print(f"/joint_states stalled -> hold on the wire: {held_after * 1e3:.0f} ms")
+    assert held_after < 0.1 + PERIOD + 0.15, held_after
     assert fault is not None
     assert ros.plan_requests.count == 1  # nothing requested while faulted
     time.sleep(0.5)

@@ -16,7 +16,13 @@ import numpy as np
 
 
 class TrajectoryRejected(ValueError):
-    """A command that must not be executed; ``str()`` is the reason, for the log and diagnostics."""
+    """A command that must not be executed; ``str()`` is the reason, for the log, ``kind`` a short name of
+    it for per-reason counters (unknown_joint, duplicate_joint, no_joints, empty, too_many_points, size,
+    nan, time_order, position_limit, start_tolerance, velocity_limit)."""
+
+    def __init__(self, reason: str, kind: str = "invalid"):
+        super().__init__(reason)
+        self.kind = kind
 
 
 @dataclass(frozen=True)
@@ -38,9 +44,10 @@ class JointLimits:
     def index(self, names) -> np.ndarray:
         unknown = [n for n in names if n not in self.names]
         if unknown:
-            raise TrajectoryRejected(f"unknown joint names {unknown}; this controller has {list(self.names)}")
+            raise TrajectoryRejected(f"unknown joint names {unknown}; this controller has {list(self.names)}",
+                                     "unknown_joint")
         if len(set(names)) != len(names):
-            raise TrajectoryRejected(f"duplicate joint names in {list(names)}")
+            raise TrajectoryRejected(f"duplicate joint names in {list(names)}", "duplicate_joint")
         return np.array([self.names.index(n) for n in names], dtype=int)
 
     def clip(self, q: np.ndarray) -> np.ndarray:
@@ -112,34 +119,36 @@ def build(limits: JointLimits, current: np.ndarray, start_time: float, joint_nam
     """
     index = limits.index(list(joint_names))
     if len(index) == 0:
-        raise TrajectoryRejected("no joint names")
+        raise TrajectoryRejected("no joint names", "no_joints")
     times = np.asarray(times, dtype=float).reshape(-1)
     if times.size == 0:
-        raise TrajectoryRejected("no trajectory points")
+        raise TrajectoryRejected("no trajectory points", "empty")
     if times.size > max_points:
-        raise TrajectoryRejected(f"{times.size} points: more than the {max_points} accepted")
+        raise TrajectoryRejected(f"{times.size} points: more than the {max_points} accepted", "too_many_points")
     try:
         pos = np.asarray(positions, dtype=float).reshape(times.size, len(index))
     except ValueError:
         raise TrajectoryRejected(
-            f"positions do not match: {times.size} points of {len(index)} joints expected") from None
+            f"positions do not match: {times.size} points of {len(index)} joints expected", "size") from None
     vel = None
     if velocities is not None and np.size(velocities) > 0:
         try:
             vel = np.asarray(velocities, dtype=float).reshape(times.size, len(index))
         except ValueError:
-            raise TrajectoryRejected("velocities do not match the positions in size") from None
+            raise TrajectoryRejected("velocities do not match the positions in size", "size") from None
     for label, arr in (("time_from_start", times), ("positions", pos), ("velocities", vel)):
         if arr is not None and not np.all(np.isfinite(arr)):
-            raise TrajectoryRejected(f"NaN or Inf in {label}")
+            raise TrajectoryRejected(f"NaN or Inf in {label}", "nan")
     if times[0] < 0 or np.any(np.diff(times) <= 0):
-        raise TrajectoryRejected("time_from_start must be >= 0 and strictly increasing (time runs backwards)")
+        raise TrajectoryRejected("time_from_start must be >= 0 and strictly increasing (time runs backwards)",
+                                 "time_order")
     lo, hi = limits.lower[index], limits.upper[index]
     bad = np.argwhere((pos < lo - position_tolerance) | (pos > hi + position_tolerance))
     if bad.size:
         p, j = bad[0]
         raise TrajectoryRejected(
-            f"point {p}: {joint_names[j]}={pos[p, j]:.4f} outside its limits [{lo[j]:.4f}, {hi[j]:.4f}]")
+            f"point {p}: {joint_names[j]}={pos[p, j]:.4f} outside its limits [{lo[j]:.4f}, {hi[j]:.4f}]",
+            "position_limit")
     pos = np.clip(pos, lo, hi)  # within the tolerance: a reading a hair outside, as joint states give them
     current = np.asarray(current, dtype=float).reshape(len(limits.names))
     full = np.repeat(current[None, :], times.size + 1, axis=0)
@@ -150,7 +159,7 @@ def build(limits: JointLimits, current: np.ndarray, start_time: float, joint_nam
             j = int(np.argmax(jump))
             raise TrajectoryRejected(
                 f"first point at time 0 is {jump[j]:.4f} away from the current {limits.names[j]}"
-                f" (start tolerance {start_tolerance})")
+                f" (start tolerance {start_tolerance})", "start_tolerance")
         full[0] = full[1]
         times = times.copy()
         times[0] = min(1e-3, times[1] / 2) if times.size > 1 else 1e-3
@@ -164,11 +173,11 @@ def build(limits: JointLimits, current: np.ndarray, start_time: float, joint_nam
         p, j = over[0]
         raise TrajectoryRejected(
             f"segment to point {p}: {limits.names[j]} at {implied[p, j]:.3f}/s beyond its velocity limit"
-            f" {limits.velocity[j]:.3f}/s")
+            f" {limits.velocity[j]:.3f}/s", "velocity_limit")
     full_vel = None
     if vel is not None:
         if np.any(np.abs(vel) > vmax[index][None, :]):
-            raise TrajectoryRejected("a commanded velocity is beyond its limit")
+            raise TrajectoryRejected("a commanded velocity is beyond its limit", "velocity_limit")
         full_vel = np.zeros_like(full)
         full_vel[1:, index] = vel
     return Trajectory(float(start_time), times, full, full_vel)

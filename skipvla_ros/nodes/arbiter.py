@@ -26,7 +26,8 @@ Safety (JTC- and MoveIt-style execution monitoring; nothing here stops a healthy
   (result ``fault``). A planner that does not answer within ``planner_timeout_s`` hands the transit to the
   VLA (no fault). A planner trajectory still short of its target after its duration times
   ``duration_scale`` is stopped (hold) and the transit handed to the VLA.
-- Nothing is forwarded that a driver must reject (``_validate``: names, NaN/Inf, joint and velocity limits).
+- Nothing is forwarded that a driver must reject (``_validate``: names, NaN/Inf, joint limits, velocity limits
+  between the points and from the measured joints to the first point; positions clipped into the limits).
 - E-stop: ``/skipvla/estop`` (std_msgs/Bool) ``true`` holds the arm at once (in the callback, well within a
   control period), drops every outstanding request, ends a running episode (result ``estop``) and puts the
   mode to ``estop``; tasks are refused while it lasts. ``false`` does not clear it: only the
@@ -63,6 +64,7 @@ from skipvla_ros.core.kinematics import Kinematics
 IDLE, PLANNER, VLA, DONE, FAULT, ESTOP = "idle", "planner", "vla", "done", "fault", "estop"
 PLANNER_FAILURES = ("no_target", "ik_failure", "planning_failure", "invalid_start")
 HOLD_S = 0.1  # a hold command reaches the held position after this [s]
+MAX_CHUNK_POINTS = 1000  # an action chunk longer than this is malformed (policies give tens)
 
 
 @dataclass
@@ -399,15 +401,14 @@ class Arbiter(Node):
 
     def _on_plan(self, msg: JointTrajectory) -> None:
         with self.lock:
-            if msg.header.frame_id != self.plan_id or self.mode != PLANNER:
+            if msg.header.frame_id != self.plan_id or self.mode != PLANNER or self.q is None:
                 return
             try:
                 times, positions, velocities = conversions.trajectory_arrays(msg)
-                index = self.arm_limits.index(list(msg.joint_names))
-                last = np.asarray(positions[-1], dtype=float)
-                q_goal = np.empty(6)
-                q_goal[index] = last
-                self._validate(self.arm_limits, msg.joint_names, times, positions)
+                positions = self._validate(self.arm_limits, msg.joint_names, times, positions, self.q[:6],
+                                           velocities)
+                q_goal = self.q[:6].copy()
+                q_goal[self.arm_limits.index(list(msg.joint_names))] = positions[-1]
             except (traj.TrajectoryRejected, conversions.ConversionError, IndexError, ValueError) as exc:
                 self._reject("plan", str(exc))
                 self._enter_vla(f"planner trajectory rejected: {exc}; the VLA takes this transit", fallback=True)
@@ -441,11 +442,13 @@ class Arbiter(Node):
     def _on_chunk(self, msg: JointTrajectory) -> None:
         with self.lock:
             probing = self.mode == FAULT and self.fault_cause == "vla"
-            if msg.header.frame_id != self.chunk_id or not (self.mode == VLA or probing):
+            if msg.header.frame_id != self.chunk_id or not (self.mode == VLA or probing) or self.q is None:
                 return
             now = self._now()
             self.vla_latency_s = now - self.chunk_sent
             try:
+                if len(msg.points) > MAX_CHUNK_POINTS:
+                    raise conversions.ConversionError(f"{len(msg.points)} points, more than {MAX_CHUNK_POINTS}")
                 times, positions, _ = conversions.trajectory_arrays(msg)
                 names = list(msg.joint_names)
                 if set(names) != set(robot_model.ALL_JOINTS):
@@ -453,8 +456,9 @@ class Arbiter(Node):
                 actions = np.asarray(positions, dtype=float)[: self.p.n_action_steps]
                 actions = actions[:, [names.index(n) for n in robot_model.ALL_JOINTS]]
                 steps = (np.arange(len(actions)) + 1) / self.p.control_rate_hz
-                self._validate(self.arm_limits, robot_model.ARM_JOINTS, steps, actions[:, :6])
-                self._validate(self.grip_limits, (robot_model.GRIPPER_JOINT,), steps, actions[:, 6:])
+                arm = self._validate(self.arm_limits, robot_model.ARM_JOINTS, steps, actions[:, :6], self.q[:6])
+                grip = self._validate(self.grip_limits, (robot_model.GRIPPER_JOINT,), steps, actions[:, 6:],
+                                      self.q[6:])
             except (traj.TrajectoryRejected, conversions.ConversionError, ValueError) as exc:
                 self._reject("chunk", f"{self.chunk_id}: {exc}")
                 self.chunk_error = f"chunk rejected: {exc}"
@@ -464,17 +468,16 @@ class Arbiter(Node):
             self.chunk_retry = 0
             if probing:
                 self._resume("the VLA answered again", have_chunk=True)
-            self.arm_pub.publish(conversions.trajectory_msg(robot_model.ARM_JOINTS, steps, actions[:, :6]))
-            self.grip_pub.publish(conversions.trajectory_msg((robot_model.GRIPPER_JOINT,), steps, actions[:, 6:]))
+            self.arm_pub.publish(conversions.trajectory_msg(robot_model.ARM_JOINTS, steps, arm))
+            self.grip_pub.publish(conversions.trajectory_msg((robot_model.GRIPPER_JOINT,), steps, grip))
             self.next_chunk_at = now + len(actions) / self.p.control_rate_hz
 
-    def _validate(self, limits: traj.JointLimits, names, times, positions) -> None:
-        """Never forward what a driver must reject: names, NaN, limits, velocities between the points
-        (the first segment is checked by the driver against its set-point)."""
-        positions = np.asarray(positions, dtype=float)
-        first = np.zeros(len(limits.names))
-        first[limits.index(list(names))] = positions[0]
-        traj.build(limits, first, 0.0, names, times, positions)
+    def _validate(self, limits: traj.JointLimits, names, times, positions, start, velocities=None) -> np.ndarray:
+        """Never forward what a driver must reject: names, NaN, limits, velocities between the points and from
+        ``start`` (where the controller's joints are now, in ``limits`` order) to the first. Returns the
+        positions [P, len(names)] clipped into the limits (a reading may sit a hair outside)."""
+        checked = traj.build(limits, start, 0.0, names, times, positions, velocities)
+        return checked.positions[1:][:, limits.index(list(names))]
 
     # ---- the control loop: Eq. 10 at the control rate ----
     def _tick(self) -> None:

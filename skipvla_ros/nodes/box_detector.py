@@ -10,8 +10,8 @@ every ``1 / rate_hz`` s from the newest frame, and at once on a ``/skipvla/boxes
 (std_msgs/Header; the reply is the latest boxes, stamped with their frame's time), so a planner never
 waits for the next frame.
 
-Bad input (a frame the detector cannot use, a missing camera_info, a joint state without the arm's
-joints) is logged with the reason and counted on ``/diagnostics``; the last good boxes stay.
+Bad input (a frame the detector cannot use, a missing or unusable camera_info, a joint state without the
+arm's joints or with NaN) is logged with the reason and counted on ``/diagnostics``; the last good boxes stay.
 """
 
 from __future__ import annotations
@@ -152,6 +152,11 @@ class BoxDetector(Node):
 
     # ---- inputs ----
     def _on_info(self, msg: CameraInfo) -> None:
+        try:
+            conversions.check_camera_info(msg)
+        except conversions.ConversionError as exc:
+            self._error(f"camera_info: {exc}")
+            return
         self.info = msg
 
     def _on_depth(self, msg: Image) -> None:

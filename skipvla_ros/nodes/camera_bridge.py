@@ -8,8 +8,9 @@ return) and republishes one observation set under one stamp (the workspace colou
 ``/skipvla/obs/workspace/{rgb,depth,camera_info}`` and ``/skipvla/obs/wrist/rgb``.
 
 Frames that cannot be used are dropped with the reason logged (throttled) and counted per reason on
-``/diagnostics``: an encoding that is not allowed, a size that does not match the camera_info, no
-camera_info yet, depth not registered to colour (other size), a stamp not after the last of its stream.
+``/diagnostics``: an encoding that is not allowed, a size that does not match the camera_info, data that
+does not match the size, no camera_info yet, depth not registered to colour (other size), a stamp not
+after the last of its stream; so is a camera_info that cannot project (the last good one stays).
 """
 
 from __future__ import annotations
@@ -61,6 +62,10 @@ def _check(msg: Image, info: CameraInfo | None, encodings: tuple[str, ...], what
         raise Rejected(f"no_camera_info: no camera_info for {what} yet")
     if (msg.width, msg.height) != (info.width, info.height):
         raise Rejected(f"size: {what} is {msg.width}x{msg.height}, its camera_info {info.width}x{info.height}")
+    try:
+        conversions.check_image(msg)
+    except conversions.ConversionError as exc:
+        raise Rejected(f"data: {what}: {exc}") from None
 
 
 class CameraBridge(Node):
@@ -87,7 +92,7 @@ class CameraBridge(Node):
                  "workspace_depth": self.p.workspace_depth_info_topic, "wrist_rgb": self.p.wrist_color_info_topic}
         for name in self.streams:
             self.create_subscription(Image, images[name], lambda m, n=name: self._on_image(n, m), sensor)
-            self.create_subscription(CameraInfo, infos[name], lambda m, n=name: self.info.__setitem__(n, m), sensor)
+            self.create_subscription(CameraInfo, infos[name], lambda m, n=name: self._on_info(n, m), sensor)
         self.create_timer(self.p.diagnostics_period_s, self._publish_diagnostics)
         self.get_logger().info(f"pairing {', '.join(images[n] for n in self.streams)} within"
                                f" {self.p.max_skew_s * 1e3:.0f} ms")
@@ -96,6 +101,14 @@ class CameraBridge(Node):
         self.rejected[reason.split(":", 1)[0]] += 1
         self.last_reason = reason
         self.get_logger().warn(f"frame dropped: {reason}", throttle_duration_sec=5.0)
+
+    def _on_info(self, name: str, msg: CameraInfo) -> None:
+        try:
+            conversions.check_camera_info(msg)
+        except conversions.ConversionError as exc:
+            self._reject(f"camera_info: {name}: {exc}")
+            return
+        self.info[name] = msg
 
     def _on_image(self, name: str, msg: Image) -> None:
         encodings = DEPTH_ENCODINGS if name == "workspace_depth" else COLOUR_ENCODINGS

@@ -23,6 +23,11 @@ error), ``message`` = the reason, ``values``: ``result`` = success | no_target |
 planning_failure | invalid_start, the time of each stage ``<stage>_ms``, ``inputs_ms``, ``scorer_ms``,
 ``pipeline_ms`` (the stages together), ``total_ms`` (from the request to the status), and the target box).
 Counts and timings on ``/diagnostics`` once a second.
+
+Bad input is dropped on arrival (the last good input stays), logged with the reason and counted per reason on
+``/diagnostics`` (``rejected_<reason>``): a joint state without the seven joints or with NaN, a malformed
+latent or one with NaN, a latent of another width than the scorer's, boxes with NaN or non-positive extents
+(kept: only those boxes are dropped, at planning), a request without an id.
 """
 
 from __future__ import annotations
@@ -131,6 +136,9 @@ class PlannerNode(Node):
                 torch.set_num_threads(self.p.torch_threads)
             scorer = TargetScorer.load(Path(self.p.scorer_path).expanduser())
             selector = scorer.select
+            self.token_dim: int | None = scorer.config.token_dim
+        else:
+            self.token_dim = None
         self.select = selector
         self.core = planning.Planner(config, robot_model.joint_limits(overrides), robot_model.motion_limits(overrides))
 
@@ -140,6 +148,8 @@ class PlannerNode(Node):
         self.latent: tuple[float, np.ndarray, str, int] | None = None  # (receipt, tokens, id, stamp ns)
         self.task = ""
         self.counts: Counter = Counter()
+        self.rejected: Counter = Counter()
+        self.last_rejection = ""
         self.dropped_boxes = 0
         self.total_ms: deque[float] = deque(maxlen=100)
         self.last_error = ""
@@ -165,11 +175,27 @@ class PlannerNode(Node):
                                f" velocity scale {self.p.velocity_scale}, scorer {self.p.scorer_path or 'injected'}")
 
     # ---- inputs (executor thread) ----
+    def _reject(self, kind: str, reason: str) -> None:
+        with self.cond:
+            self.rejected[kind] += 1
+            self.last_rejection = f"{kind}: {reason}"
+        self.get_logger().warn(f"ignored {kind}: {reason}", throttle_duration_sec=1.0)
+
     def _on_joint_state(self, msg: JointState) -> None:
+        try:
+            conversions.joint_positions(msg, robot_model.ALL_JOINTS)
+        except conversions.ConversionError as exc:
+            self._reject("joint_state", str(exc))
+            return
         with self.cond:
             self.joint_state = (time.monotonic(), msg)
 
     def _on_boxes(self, msg: MarkerArray) -> None:
+        found = conversions.boxes_from_markers(msg)
+        raw = np.array([np.concatenate([c, e]) for _, c, e in found]).reshape(-1, 6)
+        bad = len(raw) - len(planning.finite_boxes(raw)[1])
+        if bad:
+            self._reject("boxes", f"{bad} of {len(raw)} boxes with NaN or non-positive extents (dropped when planning)")
         with self.cond:
             self.boxes = (time.monotonic(), msg)
             self.cond.notify_all()
@@ -178,7 +204,14 @@ class PlannerNode(Node):
         try:
             tokens, request_id, stamp_ns = conversions.latent_arrays(msg)
         except (conversions.ConversionError, ValueError) as e:
-            self.get_logger().warn(f"latent not used: {e}", throttle_duration_sec=5.0)
+            self._reject("latent", str(e))
+            return
+        if not np.all(np.isfinite(tokens)):
+            self._reject("latent", f"NaN or Inf in the latent of {request_id!r}")
+            return
+        if self.token_dim is not None and tokens.shape[1] != self.token_dim:
+            self._reject("latent_width", f"latent of {request_id!r} is [{tokens.shape[0]}, {tokens.shape[1]}];"
+                                         f" the scorer takes tokens of width {self.token_dim}")
             return
         with self.cond:
             self.latent = (time.monotonic(), tokens, request_id, stamp_ns)
@@ -191,6 +224,10 @@ class PlannerNode(Node):
             self.task = msg.data
 
     def _on_request(self, msg: Header) -> None:
+        if not msg.frame_id:
+            self._reject("request", "planner request without an id (header.frame_id): its answer could not be"
+                                    " matched")
+            return
         self.requests.put(msg.frame_id)
 
     # ---- inputs (worker thread) ----
@@ -358,6 +395,8 @@ class PlannerNode(Node):
 
     def _publish_diagnostics(self) -> None:
         values = {**{f"{r.value}": self.counts[r.value] for r in planning.Result}, "dropped_boxes": self.dropped_boxes,
+                  "rejected_total": sum(self.rejected.values()),
+                  **{f"rejected_{k}": v for k, v in sorted(self.rejected.items())}, "last_rejection": self.last_rejection,
                   "queued": self.requests.qsize(), "last_error": self.last_error, "task": self.task}
         if self.total_ms:
             values["total_ms_p50"] = f"{np.percentile(self.total_ms, 50):.1f}"

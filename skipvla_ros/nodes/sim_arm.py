@@ -15,6 +15,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import threading
 import time
+from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
@@ -94,6 +95,7 @@ class SimArm(Node):
         self.arm_traj = traj.hold(now, q[:6])
         self.grip_traj = traj.hold(now, q[6:])
         self.rejected = 0
+        self.rejected_kinds: Counter = Counter()   # "<arm|gripper>_<TrajectoryRejected.kind>"
         self.last_rejection = ""
         self.rtf = 1.0
         self.step_ms = 0.0
@@ -153,6 +155,7 @@ class SimArm(Node):
                                  start_tolerance=self.p.start_tolerance, measured=measured)
             except (traj.TrajectoryRejected, conversions.ConversionError) as exc:
                 self.rejected += 1
+                self.rejected_kinds[f"{which}_{getattr(exc, 'kind', 'size')}"] += 1  # ConversionError: point sizes
                 self.last_rejection = f"{which}: {exc}"
                 new = traj.hold(now, current)
                 self.get_logger().error(f"rejected {which} command: {exc}; holding position")
@@ -287,7 +290,9 @@ class SimArm(Node):
             self.get_logger().warn(message, throttle_duration_sec=10.0)
         values = {"real_time_factor": f"{self.rtf:.3f}", "step_ms": f"{self.step_ms:.3f}",
                   "camera_frames": self.frames, "render_ms": f"{self.render_ms:.1f}",
-                  "rejected_commands": self.rejected, "last_rejection": self.last_rejection, "seed": self.seed,
+                  "rejected_commands": self.rejected,
+                  **{f"rejected_{k}": v for k, v in sorted(self.rejected_kinds.items())},
+                  "last_rejection": self.last_rejection, "seed": self.seed,
                   "task": self.sim.task_text()}
         array = DiagnosticArray()
         array.header.stamp = self.get_clock().now().to_msg()

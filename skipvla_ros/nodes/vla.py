@@ -15,7 +15,11 @@ Every request ends with one diagnostic_msgs/DiagnosticStatus on ``/skipvla/vla/s
 request id; level OK with the timings, WARN when refused because the queue is full, ERROR with the reason
 for a malformed or missing observation or a failed inference). Inference runs in a worker thread; up to
 ``queue_size`` requests wait behind the running one, in order; one more is refused. Counts, latencies and
-the queue are on ``/diagnostics`` once a second, and each error at once.
+the queue are on ``/diagnostics`` once a second, and each error at once. Bad input is logged with the
+reason and counted per reason on ``/diagnostics`` (``rejected_<reason>``) on arrival: an image of another
+encoding or whose data does not match its size (kept: a request on it fails with the reason), and, dropped,
+an image stamped before the last of its camera, a joint state without the seven joints or with NaN, an
+empty task, a request without an id.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from __future__ import annotations
 import queue
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -122,6 +126,8 @@ class VlaNode(Node):
         self.task = self.p.task
         self.objects = None
         self.counts = {"chunk_queries": 0, "features_queries": 0, "errors": 0, "refused": 0}
+        self.rejected: Counter = Counter()
+        self.last_rejection = ""
         self.latency = {CHUNK: deque(maxlen=100), FEATURES: deque(maxlen=100)}
         self.last = {"compute_ms": 0.0, "wait_ms": 0.0, "error": ""}
         self.pending = 0  # requests accepted and not yet answered (running + queued)
@@ -166,15 +172,43 @@ class VlaNode(Node):
             control_rate_hz=p.control_rate_hz, expert_options={"speed": p.expert_speed}, **common)
 
     # ---- inputs (executor thread) ----
-    def _on_image(self, camera: str, msg: Image) -> None:
+    def _reject(self, kind: str, reason: str) -> None:
         with self.lock:
-            self.images[camera].append(msg)
+            self.rejected[kind] += 1
+            self.last_rejection = f"{kind}: {reason}"
+        self.get_logger().warn(f"ignored {kind}: {reason}", throttle_duration_sec=1.0)
+
+    def _on_image(self, camera: str, msg: Image) -> None:
+        try:
+            conversions.check_image(msg, "rgb8")
+        except conversions.ConversionError as exc:  # kept: the request that would use it says why it fails
+            self._reject("image", f"{CAMERA_TOPICS[camera]}: {exc}")
+        stamp = conversions.from_time(msg.header.stamp)
+        with self.lock:
+            buffer = self.images[camera]
+            back = conversions.from_time(buffer[-1].header.stamp) - stamp if buffer else 0.0
+            if back > 1.0:  # a clock reset (a restarted driver on sim time), not a late frame: start over
+                buffer.clear()
+            if 0.0 < back <= 1.0:
+                reason = f"{CAMERA_TOPICS[camera]}: stamped {back * 1e3:.0f} ms before the last image"
+            else:
+                buffer.append(msg)
+                return
+        self._reject("out_of_order", reason)
 
     def _on_joint_state(self, msg: JointState) -> None:
+        try:
+            conversions.joint_positions(msg, robot_model.ALL_JOINTS)
+        except conversions.ConversionError as exc:
+            self._reject("joint_state", str(exc))
+            return
         with self.lock:
             self.joint_states.append((conversions.from_time(msg.header.stamp), msg))
 
     def _on_task(self, msg: String) -> None:
+        if not msg.data.strip():
+            self._reject("task", "empty task")
+            return
         with self.lock:
             changed = msg.data != self.task
             self.task = msg.data
@@ -186,6 +220,10 @@ class VlaNode(Node):
             self.objects = msg
 
     def _on_request(self, kind: str, msg: Header) -> None:
+        if not msg.frame_id:
+            self._reject("request", f"{kind} request without an id (header.frame_id): its answer could not be"
+                                    " matched")
+            return
         request = Request(kind, msg.frame_id, time.monotonic())
         with self.lock:
             accept = self.pending < self.p.queue_size + 1
@@ -317,7 +355,10 @@ class VlaNode(Node):
     # ---- diagnostics (executor thread) ----
     def _publish_diagnostics(self) -> None:
         with self.lock:
-            values = {**self.counts, "queue_depth": max(self.pending - 1, 0), "busy": self.pending > 0,
+            values = {**self.counts, "rejected_total": sum(self.rejected.values()),
+                      **{f"rejected_{k}": v for k, v in sorted(self.rejected.items())},
+                      "last_rejection": self.last_rejection,
+                      "queue_depth": max(self.pending - 1, 0), "busy": self.pending > 0,
                       "queue_size": self.p.queue_size, "last_compute_ms": f"{self.last['compute_ms']:.1f}",
                       "last_emulated_wait_ms": f"{self.last['wait_ms']:.1f}", "last_error": self.last["error"]}
             for kind, samples in self.latency.items():

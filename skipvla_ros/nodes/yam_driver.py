@@ -143,6 +143,7 @@ class YamDriver(Node):
         }
         self.lock = threading.Lock()
         self.rejected = 0
+        self.rejected_kinds: collections.Counter = collections.Counter()   # "<arm|gripper>_<kind>"
         self.last_rejection = ""
         self.timeouts = 0
         self.sdk_errors = 0
@@ -199,6 +200,7 @@ class YamDriver(Node):
                 ctrl.last_command = now
             except (traj.TrajectoryRejected, conversions.ConversionError) as exc:
                 self.rejected += 1
+                self.rejected_kinds[f"{which}_{getattr(exc, 'kind', 'size')}"] += 1  # ConversionError: point sizes
                 self.last_rejection = f"{which}: {exc}"
                 ctrl.trajectory = traj.hold(now, current)
                 self.get_logger().error(f"rejected {which} command: {exc}; holding position")
@@ -318,7 +320,9 @@ class YamDriver(Node):
         values = {"mode": "sim (I2RT MuJoCo SimRobot)" if self.p.sim else f"CAN {self.p.channel}",
                   "loop_rate_hz": f"{stats['rate_hz']:.2f}", "jitter_ms_p99": f"{stats['jitter_ms_p99']:.3f}",
                   "jitter_ms_max": f"{stats['jitter_ms_max']:.3f}", "sdk_call_ms_p99": f"{stats['sdk_call_ms_p99']:.3f}",
-                  "overruns": self.overruns, "rejected_commands": self.rejected, "last_rejection": self.last_rejection,
+                  "overruns": self.overruns, "rejected_commands": self.rejected,
+                  **{f"rejected_{k}": v for k, v in sorted(self.rejected_kinds.items())},
+                  "last_rejection": self.last_rejection,
                   "cmd_timeouts": self.timeouts, "sdk_errors": self.sdk_errors, "last_sdk_error": self.last_sdk_error}
         status = DiagnosticStatus(level=level, name="yam_driver: I2RT YAM", message=message,
                                   hardware_id=self.hardware_id,
