@@ -37,6 +37,12 @@ class Inbox:
         with self.cond:
             return [m for _, m in self.items]
 
+    @property
+    def stamped(self) -> list[tuple[float, object]]:
+        """(receipt time, message) pairs, oldest first."""
+        with self.cond:
+            return list(self.items)
+
     def last(self):
         with self.cond:
             return self.items[-1][1] if self.items else None
