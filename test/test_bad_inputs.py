@@ -390,8 +390,8 @@ def test_bad_input_is_counted_with_its_reason_and_changes_nothing(name, request)
     case.send(wire, ctx)
     deadline = time.monotonic() + 5.0
     while any(counter(wire, *e) <= before[e] for e in case.expect):
-        assert time.monotonic() < deadline, (f"not counted: {[e for e in case.expect if counter(wire, *e) <= before[e]]}"
-                                             f" {wire.values(case.expect[0][0])}")
+        missing = [e for e in case.expect if counter(wire, *e) <= before[e]]
+        assert time.monotonic() < deadline, f"not counted: {missing} {wire.values(case.expect[0][0])}"
         time.sleep(0.05)
     assert case.reason in wire.values(case.expect[0][0])["last_rejection"]
     assert not wire.graph.crashed(), wire.graph.crashed()

@@ -87,6 +87,10 @@ class ArbiterParams(robot_model.LimitParams):
     chunk_timeout_s: float = params.param(5.0, "a chunk that has not arrived by then is requested again [s]",
                                           low=0.1, high=120.0)
     chunk_retries: int = params.param(2, "requests again before the mode goes to fault", low=0, high=100)
+    chunk_retry_delay_s: float = params.param(
+        0.3, "a failed chunk request is made again after this [s]: the hold stops the arm and the cameras see it"
+        " stopped (a chunk from an observation of the arm in motion starts behind it and is rejected)",
+        low=0.0, high=10.0)
     joint_state_timeout_s: float = params.param(0.1, "/joint_states older than this: hold, mode fault [s]",
                                                 low=0.01, high=10.0)
     fault_probe_period_s: float = params.param(1.0, "in a VLA fault, a probe chunk request this long after the"
@@ -174,6 +178,8 @@ class Arbiter(Node):
         self.vla_latency_s = 0.0
         # safety
         self.js_stamp = 0.0                    # header stamp of the last accepted joint state
+        self.last_tick = 0.0
+        self.stale_deferred = False
         self.fault_cause: str | None = None    # "joint_states" | "vla" while the mode is fault
         self.fault_from = PLANNER              # the activity a cleared fault resumes
         self.fault_since = 0.0
@@ -189,7 +195,9 @@ class Arbiter(Node):
         self.grip_pub = self.create_publisher(JointTrajectory, topics.GRIPPER_COMMAND, topics.qos("state"))
         self.plan_req_pub = self.create_publisher(Header, topics.PLANNER_REQUEST, topics.qos("events"))
         self.vla_req_pub = self.create_publisher(Header, topics.VLA_REQUEST, topics.qos("events"))
-        self.create_subscription(JointState, topics.JOINT_STATES, self._on_joint_state, topics.qos("state"))
+        # Joint states in their own callback group: never queued behind a slower callback (the watchdog reads them).
+        self.create_subscription(JointState, topics.JOINT_STATES, self._on_joint_state, topics.qos("state"),
+                                 callback_group=MutuallyExclusiveCallbackGroup())
         self.create_subscription(JointTrajectory, topics.PLANNER_TRAJECTORY, self._on_plan, topics.qos("events"))
         self.create_subscription(DiagnosticStatus, topics.PLANNER_STATUS, self._on_plan_status,
                                  topics.qos("events"))
@@ -492,8 +500,16 @@ class Arbiter(Node):
             if now - ep.start > self.p.timeout_s:
                 self._finish("timeout", f"no success within {self.p.timeout_s:.0f} s")
                 return
+            # A tick late by more than a period means this process was not running (a loaded machine): the joint
+            # states waiting in its queue are no evidence of a silent driver, so the next tick decides (once).
+            starved = now - self.last_tick > 2.0 / self.p.control_rate_hz
+            self.last_tick = now
             age = now - self.q_stamp
-            if (self.q is None or age > self.p.joint_state_timeout_s) and self.fault_cause != "joint_states":
+            old = age > self.p.joint_state_timeout_s
+            defer = old and starved and not self.stale_deferred
+            self.stale_deferred = defer
+            stale = self.q is None or (old and not defer)
+            if stale and self.fault_cause != "joint_states":
                 self._fault("joint_states", "no /joint_states received" if self.q is None else
                             f"/joint_states stale: none for {age * 1000:.0f} ms (joint_state_timeout_s"
                             f" {self.p.joint_state_timeout_s:.2f})")
@@ -545,8 +561,9 @@ class Arbiter(Node):
             self.next_chunk_at = now + self.p.fault_probe_period_s
             return
         self.chunk_retry += 1
-        self.get_logger().warn(f"VLA: {failure}; holding, retry {self.chunk_retry}/{self.p.chunk_retries}")
-        self._request_chunk()
+        self.get_logger().warn(f"VLA: {failure}; holding, retry {self.chunk_retry}/{self.p.chunk_retries} in"
+                               f" {self.p.chunk_retry_delay_s:.2f} s")
+        self.next_chunk_at = now + self.p.chunk_retry_delay_s
 
     def _chunk_failure(self, now: float) -> str | None:
         """Why the outstanding chunk request failed (an error status, a rejected chunk, the timeout), or None."""
