@@ -1,7 +1,6 @@
 """The process environment, parameters and CLI plumbing (no node processes)."""
 
 import dataclasses
-import json
 import os
 import subprocess
 import sys

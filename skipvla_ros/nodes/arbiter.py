@@ -38,16 +38,15 @@ Safety (JTC- and MoveIt-style execution monitoring; nothing here stops a healthy
 
 from __future__ import annotations
 
+import sys
 import itertools
 import threading
 from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Header, String
@@ -55,7 +54,7 @@ from std_srvs.srv import SetBool, Trigger
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
 
-from skipvla_ros import conversions, params, topics
+from skipvla_ros import conversions, params, rosnode, topics
 from skipvla_ros.core import indicator as ind
 from skipvla_ros.core import robot_model
 from skipvla_ros.core import trajectory as traj
@@ -698,21 +697,9 @@ class Arbiter(Node):
         self.diag_pub.publish(array)
 
 
-def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = Arbiter()
-        executor = MultiThreadedExecutor(num_threads=2)
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+def main(args=None) -> int:
+    return rosnode.run(Arbiter, "arbiter", args, threads=2)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

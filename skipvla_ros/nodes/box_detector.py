@@ -16,22 +16,21 @@ arm's joints or with NaN) is logged with the reason and counted on ``/diagnostic
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 from collections import Counter, deque
 from dataclasses import dataclass
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_msgs.msg import Header, String
 from visualization_msgs.msg import MarkerArray
 
-from skipvla_ros import conversions, params, topics
+from skipvla_ros import conversions, params, rosnode, topics
 from skipvla_ros.core import detection, transforms
 
 _D = detection.DetectorConfig()  # the geometry's defaults
@@ -265,25 +264,9 @@ class BoxDetector(Node):
         super().destroy_node()
 
 
-def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    try:
-        try:
-            node = BoxDetector()
-        except (FileNotFoundError, ValueError) as exc:
-            rclpy.logging.get_logger("box_detector").fatal(f"cannot start: {exc}")
-            raise SystemExit(1) from exc
-        executor = MultiThreadedExecutor(num_threads=2)
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+def main(args=None) -> int:
+    return rosnode.run(BoxDetector, "box_detector", args, threads=2)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

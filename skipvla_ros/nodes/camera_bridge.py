@@ -15,17 +15,16 @@ after the last of its stream; so is a camera_info that cannot project (the last 
 
 from __future__ import annotations
 
+import sys
 from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image
 
-from skipvla_ros import conversions, params, topics
+from skipvla_ros import conversions, params, rosnode, topics
 from skipvla_ros.core.sync import ApproximateSync, OutOfOrder
 
 COLOUR_ENCODINGS = ("rgb8", "bgr8")
@@ -179,19 +178,9 @@ class CameraBridge(Node):
         self.diag_pub.publish(array)
 
 
-def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = CameraBridge()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+def main(args=None) -> int:
+    return rosnode.run(CameraBridge, "camera_bridge", args)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -32,6 +32,7 @@ latent or one with NaN, a latent of another width than the scorer's, boxes with 
 
 from __future__ import annotations
 
+import sys
 import queue
 import threading
 import time
@@ -39,17 +40,15 @@ from collections import Counter, deque
 from dataclasses import dataclass, fields
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, Header, String
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import Marker, MarkerArray
 
-from skipvla_ros import conversions, params, topics
+from skipvla_ros import conversions, params, rosnode, topics
 from skipvla_ros.core import planning, robot_model
 
 _C = planning.PlannerConfig()   # the core's defaults
@@ -414,24 +413,9 @@ class PlannerNode(Node):
         super().destroy_node()
 
 
-def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = PlannerNode()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ValueError, OSError) as e:  # a bad parameter or scorer folder: say why, exit 1
-        rclpy.logging.get_logger("planner").fatal(f"cannot start: {e}")
-        raise SystemExit(1) from None
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+def main(args=None) -> int:
+    return rosnode.run(PlannerNode, "planner", args)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -17,6 +17,7 @@ everything up to its last flush. Bags are closed when the arbiter falls silent f
 
 from __future__ import annotations
 
+import sys
 import json
 import time
 from collections import deque
@@ -24,9 +25,7 @@ from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image, JointState
@@ -34,7 +33,7 @@ from std_msgs.msg import Bool, Header, String
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
 
-from skipvla_ros import params, recording, topics
+from skipvla_ros import params, recording, rosnode, topics
 from skipvla_ros.episodes import metrics_values
 
 # The topics the recorder knows: type and QoS kind (the contract of skipvla_ros/topics.py).
@@ -286,19 +285,9 @@ class Recorder(Node):
         super().destroy_node()
 
 
-def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = Recorder()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+def main(args=None) -> int:
+    return rosnode.run(Recorder, "recorder", args)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -12,7 +12,7 @@ snapshots of the physics state, so rendering never stalls the physics or the joi
 
 from __future__ import annotations
 
-import multiprocessing as mp
+import sys
 import threading
 import time
 from collections import Counter
@@ -21,7 +21,6 @@ from dataclasses import dataclass
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_msgs.msg import Bool
@@ -29,7 +28,7 @@ from std_srvs.srv import Trigger
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
 
-from skipvla_ros import conversions, params, topics
+from skipvla_ros import conversions, params, rosnode, topics
 from skipvla_ros.core import robot_model, transforms
 from skipvla_ros.core import trajectory as traj
 from skipvla_ros.standins.ground_truth import objects_to_markers
@@ -307,21 +306,9 @@ class SimArm(Node):
         super().destroy_node()
 
 
-def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = SimArm()
-        executor = MultiThreadedExecutor(num_threads=2)
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+def main(args=None) -> int:
+    return rosnode.run(SimArm, "sim_arm", args, threads=2)
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -24,6 +24,7 @@ empty task, a request without an id.
 
 from __future__ import annotations
 
+import sys
 import queue
 import threading
 import time
@@ -31,16 +32,14 @@ from collections import Counter, deque
 from dataclasses import dataclass
 
 import numpy as np
-import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Float32MultiArray, Header, String
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
 
-from skipvla_ros import conversions, params, topics
+from skipvla_ros import conversions, params, rosnode, topics
 from skipvla_ros.core import robot_model
 from skipvla_ros.vla import backends
 
@@ -378,23 +377,9 @@ class VlaNode(Node):
         super().destroy_node()
 
 
-def main(args=None):
-    rclpy.init(args=args)
-    node = None
-    try:
-        node = VlaNode()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except (ValueError, OSError, RuntimeError) as e:  # a bad parameter, checkpoint or environment: say why
-        rclpy.logging.get_logger("vla").fatal(f"cannot start: {e}")
-        raise SystemExit(1) from None
-    finally:
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
+def main(args=None) -> int:
+    return rosnode.run(VlaNode, "vla", args)
+
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())

@@ -53,12 +53,11 @@ from dataclasses import dataclass
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
 
-from skipvla_ros import conversions, params, topics
+from skipvla_ros import conversions, params, rosnode, topics
 from skipvla_ros.core import robot_model
 from skipvla_ros.core import trajectory as traj
 from skipvla_ros.core.yam_conventions import YamConventions
@@ -332,6 +331,10 @@ class YamDriver(Node):
         self.diag_pub.publish(array)
 
     # ---- shutdown: hold, then close the SDK ----
+    def destroy_node(self):
+        self.close()
+        super().destroy_node()
+
     def close(self) -> None:
         if not self.running:
             return
@@ -350,25 +353,7 @@ class YamDriver(Node):
 
 
 def main(args=None) -> int:
-    rclpy.init(args=args)
-    node = None
-    code = 0
-    try:
-        node = YamDriver()
-        executor = SingleThreadedExecutor()
-        executor.add_node(node)
-        executor.spin()
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except SdkStartError as exc:
-        rclpy.logging.get_logger("yam_driver").fatal(str(exc))
-        code = 1
-    finally:
-        if node is not None:
-            node.close()
-            node.destroy_node()
-        rclpy.try_shutdown()
-    return code
+    return rosnode.run(YamDriver, "yam_driver", args, startup_errors=rosnode.STARTUP_ERRORS + (SdkStartError,))
 
 
 if __name__ == "__main__":

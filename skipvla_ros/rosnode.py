@@ -1,0 +1,40 @@
+"""The one ``main()`` of every node: init, build the node, spin, and a clean shutdown.
+
+    def main(args=None) -> int:
+        return rosnode.run(SimArm, "sim_arm", args, threads=2)
+
+A node that cannot start for a reason the operator can fix (a bad parameter, a missing checkpoint or
+weights file, an SDK that does not come up: ``startup_errors``) says why in one FATAL line and exits 1;
+Ctrl-C and SIGTERM are a normal exit (0). The node's ``destroy_node`` does its own clean-up (holding the
+arm, closing the SDK, closing a bag)."""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import rclpy
+from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
+
+STARTUP_ERRORS: tuple[type[BaseException], ...] = (ValueError, OSError, RuntimeError)
+
+
+def run(factory: Callable[[], rclpy.node.Node], name: str, args=None, threads: int = 1,
+        startup_errors: tuple[type[BaseException], ...] = STARTUP_ERRORS) -> int:
+    rclpy.init(args=args)
+    node = None
+    try:
+        try:
+            node = factory()
+        except startup_errors as exc:
+            rclpy.logging.get_logger(name).fatal(f"cannot start: {exc}")
+            return 1
+        executor = MultiThreadedExecutor(num_threads=threads) if threads > 1 else SingleThreadedExecutor()
+        executor.add_node(node)
+        executor.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
