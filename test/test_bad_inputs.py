@@ -367,7 +367,9 @@ CASES = {
         ((ARB, "rejected_chunk"),), "5000 points", setup=vla_mode),
     "chunk_jump": Case("control", pub("chunk", lambda w, c: trajectory(
         ALL, steps(10), np.repeat((q_now(w) + np.r_[0, 2.5, 0, 0, 0, 0, 0])[None], 10, axis=0), frame_id=c)),
-        ((ARB, "rejected_chunk"),), "beyond its velocity limit", setup=vla_mode),
+        ((ARB, "rejected_chunk_start"),), "out of reach from the measured joints", setup=vla_mode),
+    "chunk_empty": Case("control", pub("chunk", lambda w, c: trajectory(ALL, [], [], frame_id=c)),
+                        ((ARB, "rejected_chunk"),), "0 points", setup=vla_mode),
     "chunk_beyond_limits": Case("control", pub("chunk", lambda w, c: trajectory(
         ALL, steps(10), np.repeat(np.r_[q_now(w)[:6], LIMITS.upper[6] + 0.005][None], 10, axis=0), frame_id=c)),
         ((ARB, "rejected_chunk"),), "outside its limits", setup=vla_mode),

@@ -22,6 +22,7 @@ from skipvla_ros.episodes import metrics_values
 ARM, ALL = robot_model.ARM_JOINTS, robot_model.ALL_JOINTS
 TASK = "put the red block in the box"
 PERIOD = 1.0 / 30.0          # the arbiter's control period (sim.yaml)
+STALE = 0.25                 # joint_state_timeout_s (sim.yaml: this test's publisher thread stalls on a loaded machine)
 Q0 = np.array([0.0, 0.6, 0.6, 0.0, 0.0, 0.0, 0.09])
 
 
@@ -76,7 +77,8 @@ def _wire(ros):
 def fake_arm_graph(graph):
     """The arbiter alone, with short timeouts; the test is the arm, the planner and the VLA."""
     def start(**params):
-        graph.start("arbiter", params={"mode": "skipvla", "timeout_s": 60.0, "chunk_timeout_s": 0.6,
+        graph.start("arbiter", params={"mode": "skipvla", "timeout_s": 60.0, "joint_state_timeout_s": STALE,
+                                       "chunk_timeout_s": 0.6,
                                        "chunk_retries": 1, "fault_probe_period_s": 0.3, "planner_timeout_s": 3.0,
                                        **params})
         ros = graph.client("test_safety")
@@ -137,10 +139,10 @@ def test_stale_joint_states_hold_fault_then_resume(fake_arm_graph):
     hold = ros.arm_commands.wait(lambda m: is_hold(m, Q0), timeout=2, new=True)
     fault = ros.modes.wait(lambda m: m.data == "fault", timeout=2)
     held_after = [t for t, m in ros.arm_commands.items if m is hold][0] - t_stall
-    # Within the timeout (100 ms) plus one control period; the rest is the wire and this test's own publisher
-    # thread (on a loaded 2-core machine, tens of ms).
+    # Within the timeout plus one control period; the rest is the wire and this test's own publisher thread (on
+    # a loaded 2-core machine, tens of ms).
     print(f"/joint_states stalled -> hold on the wire: {held_after * 1e3:.0f} ms")
-    assert held_after < 0.1 + PERIOD + 0.15, held_after
+    assert held_after < STALE + PERIOD + 0.15, held_after
     assert fault is not None
     assert ros.plan_requests.count == 1  # nothing requested while faulted
     time.sleep(0.5)

@@ -128,6 +128,7 @@ class Episode:
     vla_wait_s: float = 0.0
     planner_compute_ms: float = 0.0
     last_switch: str = ""
+    chunks_out_of_reach: int = 0
     faults: int = 0
     recoveries: int = 0
     last_fault: str = ""
@@ -454,8 +455,8 @@ class Arbiter(Node):
             now = self._now()
             self.vla_latency_s = now - self.chunk_sent
             try:
-                if len(msg.points) > MAX_CHUNK_POINTS:
-                    raise conversions.ConversionError(f"{len(msg.points)} points, more than {MAX_CHUNK_POINTS}")
+                if not 0 < len(msg.points) <= MAX_CHUNK_POINTS:
+                    raise conversions.ConversionError(f"{len(msg.points)} points: 1 to {MAX_CHUNK_POINTS} expected")
                 times, positions, _ = conversions.trajectory_arrays(msg)
                 names = list(msg.joint_names)
                 if set(names) != set(robot_model.ALL_JOINTS):
@@ -466,10 +467,21 @@ class Arbiter(Node):
                 arm = self._validate(self.arm_limits, robot_model.ARM_JOINTS, steps, actions[:, :6], self.q[:6])
                 grip = self._validate(self.grip_limits, (robot_model.GRIPPER_JOINT,), steps, actions[:, 6:],
                                       self.q[6:])
-            except (traj.TrajectoryRejected, conversions.ConversionError, ValueError) as exc:
-                self._reject("chunk", f"{self.chunk_id}: {exc}")
-                self.chunk_error = f"chunk rejected: {exc}"
+            except traj.TrajectoryRejected as exc:
                 self._hold()
+                if exc.kind != "start":
+                    self._chunk_rejected(exc)
+                    return
+                # Sound in itself, but it starts where the arm was when the observation was taken, not where it
+                # is: the arm is stopped and a new chunk requested (no VLA failure: not counted towards a fault).
+                self._reject("chunk_start", f"{self.chunk_id}: {exc}")
+                self.episode.chunks_out_of_reach += 1
+                self.chunk_id, self.chunk_error = None, None
+                self.next_chunk_at = now + self.p.chunk_retry_delay_s
+                return
+            except (conversions.ConversionError, ValueError, IndexError) as exc:
+                self._hold()
+                self._chunk_rejected(exc)
                 return
             self.chunk_id = None
             self.chunk_retry = 0
@@ -479,12 +491,30 @@ class Arbiter(Node):
             self.grip_pub.publish(conversions.trajectory_msg((robot_model.GRIPPER_JOINT,), steps, grip))
             self.next_chunk_at = now + len(actions) / self.p.control_rate_hz
 
+    def _chunk_rejected(self, exc: Exception) -> None:
+        """A malformed chunk: a failed request (the tick retries, then faults)."""
+        self._reject("chunk", f"{self.chunk_id}: {exc}")
+        self.chunk_error = f"chunk rejected: {exc}"
+
     def _validate(self, limits: traj.JointLimits, names, times, positions, start, velocities=None) -> np.ndarray:
-        """Never forward what a driver must reject: names, NaN, limits, velocities between the points and from
-        ``start`` (where the controller's joints are now, in ``limits`` order) to the first. Returns the
-        positions [P, len(names)] clipped into the limits (a reading may sit a hair outside)."""
-        checked = traj.build(limits, start, 0.0, names, times, positions, velocities)
-        return checked.positions[1:][:, limits.index(list(names))]
+        """Never forward what a driver must reject: names, NaN, limits, velocities between the points, and from
+        ``start`` (where the controller's joints are now, in ``limits`` order) to the first point; the last is
+        TrajectoryRejected of kind ``start``. Returns the positions [P, len(names)] clipped into the limits (a
+        reading may sit a hair outside)."""
+        index = limits.index(list(names))
+        positions = np.asarray(positions, dtype=float)
+        if positions.ndim != 2 or positions.shape[0] == 0 or positions.shape[1] != len(index):
+            raise traj.TrajectoryRejected(f"positions of shape {list(positions.shape)} for {len(index)} joints",
+                                          "size")
+        own = np.array(start, dtype=float)
+        own[index] = positions[0]
+        traj.build(limits, own, 0.0, names, times, positions, velocities)   # the points among themselves
+        try:
+            checked = traj.build(limits, start, 0.0, names, times, positions, velocities)
+        except traj.TrajectoryRejected as exc:
+            raise traj.TrajectoryRejected(f"first point out of reach from the measured joints: {exc}", "start") \
+                from None
+        return checked.positions[1:][:, index]
 
     # ---- the control loop: Eq. 10 at the control rate ----
     def _tick(self) -> None:
@@ -662,6 +692,7 @@ class Arbiter(Node):
                 "last_fault": ep.last_fault,
                 "planner_share": self._planner_share(ep, now), "vla_queries": ep.chunk_queries + ep.feature_queries,
                 "vla_chunk_queries": ep.chunk_queries, "vla_features_queries": ep.feature_queries,
+                "vla_chunks_out_of_reach": ep.chunks_out_of_reach,
                 "planner_calls": ep.planner_calls, "planner_fallbacks": ep.planner_fallbacks,
                 "switches": ep.switches, "last_switch": ep.last_switch,
                 "vla_compute_s": ep.vla_compute_s, "vla_emulated_wait_s": ep.vla_wait_s,
