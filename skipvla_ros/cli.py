@@ -18,11 +18,13 @@ import sys
 # command -> (module, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("skipvla_ros.demo", "run the graph on the PyBullet stand-in and print what happened (make demo)"),
+    "params": ("skipvla_ros.params_cli", "every node's parameters with default and help (Markdown)"),
     # VLA (issue 4)
     "make-tiny-policy": ("skipvla_ros.vla.cli", "build a tiny SmolVLA checkpoint offline (test asset, random weights)"),
     # Target scorer (issue 5)
     "record": ("skipvla_ros.training.record", "record scripted sim expert (stand-in) demonstrations as a LeRobotDataset"),
     "label": ("skipvla_ros.training.label", "target labels at gripper events (boxes from the detector core)"),
+    "train-scorer": ("skipvla_ros.training.train_scorer", "train the target scorer on frozen VL tokens of a policy"),
 }
 
 import skipvla_ros.bench as _bench_pkg  # noqa: E402  (a namespace of benchmark modules)

@@ -1,7 +1,11 @@
-"""``skipvla demo`` (README's first command, via ``make demo``): the whole graph on the PyBullet stand-in,
-SkipVLA against the VLA alone, and what happened.
+"""``skipvla demo`` (README's first command, via ``make demo``): the graph on the PyBullet stand-in, and what
+happened.
 
-It brings up ``sim_arm`` (the PyBullet YAM stand-in), ``camera_bridge``, ``box_detector``, ``vla`` (the
+By default it starts ``sim_arm`` (the PyBullet YAM stand-in) and drives it with the scripted sim expert (a
+stand-in for a VLA) through the topics only, episode after episode, printing each and a summary.
+
+``--full`` is SkipVLA against the VLA alone on the whole graph (being completed: the scorer's training does
+not reach its accuracy goal yet, see README "Status"). It brings up ``sim_arm`` (the PyBullet YAM stand-in), ``camera_bridge``, ``box_detector``, ``vla`` (the
 ``scripted`` backend: the scripted sim expert as a STAND-IN for the VLA's actions, with an emulated
 latency, and VL tokens from a tiny SmolVLA built offline), ``planner`` (with a scorer trained on recorded
 stand-in demonstrations) and ``arbiter``; runs episodes of ``single`` in ``skipvla`` mode and in
@@ -18,6 +22,7 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--full", action="store_true", help="the whole graph, SkipVLA against VLA-only")
     parser.add_argument("--task", default="single", choices=("single", "multi", "stack"))
     parser.add_argument("--episodes", type=int, default=3, help="episodes per mode")
     parser.add_argument("--modes", default="skipvla,vla_only", help="arbiter modes to compare")
@@ -28,6 +33,41 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_cli(args) -> int:
+    return run_full(args) if args.full else run_expert(args)
+
+
+def run_expert(args) -> int:
+    import statistics
+
+    from skipvla_ros.runner import Graph
+    from skipvla_ros.standins.expert_driver import ExpertDriver
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    log_dir = Path(tempfile.mkdtemp(prefix="logs_", dir=out))
+    print(f"skipvla demo: the PyBullet YAM stand-in driven by the scripted sim expert (a stand-in for a VLA)"
+          f" through the topics, task {args.task!r}, {args.episodes} episodes; node logs in {log_dir}", flush=True)
+    results = []
+    with Graph("sim.yaml", log_dir=log_dir, overrides={"sim_arm": {"task": args.task, "seed": args.seed}}) as graph:
+        graph.start("sim_arm")
+        with graph.client("skipvla_demo") as ros:
+            driver = ExpertDriver(ros, task=args.task)
+            for i in range(args.episodes):
+                r = driver.run_episode(timeout_s=90.0)
+                results.append(r)
+                print(f"  episode {i + 1}: {'success' if r.success else 'FAILED '}  {r.wall_s:6.1f} s"
+                      f"  {r.chunks:3d} chunks  ({r.reset_message})", flush=True)
+    walls = [r.wall_s for r in results if r.success]
+    summary = f"success {len(walls)}/{len(results)}"
+    if walls:
+        std = statistics.stdev(walls) if len(walls) > 1 else 0.0
+        summary += (f", wall time {statistics.mean(walls):.1f} ± {std:.1f} s (median {statistics.median(walls):.1f} s)"
+                    " over successful episodes")
+    print(f"scripted expert on the PyBullet stand-in: {summary}", flush=True)
+    return 0 if walls else 1
+
+
+def run_full(args) -> int:
     from skipvla_ros import experiment
     from skipvla_ros.assets import ensure_demo_assets
     from skipvla_ros.runner import Graph

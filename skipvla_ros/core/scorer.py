@@ -35,7 +35,7 @@ CONFIG = "scorer.json"
 @dataclass
 class ScorerConfig:
     token_dim: int                 # d of the VL tokens F_vl [T, d]
-    num_tokens: int                # T: the policy's token count (fixed layout)
+    num_tokens: int                # T: the policy's token count (the most, where instructions differ in length)
     state_dim: int = 7             # proprioceptive state: 6 arm joints + gripper opening
     model_dim: int = 64            # d_k
     heads: int = 4
@@ -43,6 +43,10 @@ class ScorerConfig:
     position_scale: float = 1.0    # [m] the workspace size the bands are relative to
     aux_dim: int = 3               # auxiliary target per box (mean RGB of its image crop)
     dropout: float = 0.0
+    min_tokens: int | None = None  # fewest tokens accepted (None: exactly num_tokens); shorter latents are
+                                   # padded at the end and masked (the language part varies with the instruction)
+    state_mean: list | None = None  # normalisation of the state (None: 0 / 1), e.g. from the training data
+    state_std: list | None = None
 
 
 class TargetScorer(nn.Module):
@@ -62,6 +66,10 @@ class TargetScorer(nn.Module):
         self.head = nn.Sequential(nn.Linear(2 * c.model_dim, c.model_dim), nn.GELU(), nn.Linear(c.model_dim, 1))
         self.aux_head = nn.Linear(c.model_dim, c.aux_dim)
         nn.init.normal_(self.token_pos, std=0.02)
+        mean = torch.tensor(c.state_mean if c.state_mean is not None else [0.0] * c.state_dim, dtype=torch.float32)
+        std = torch.tensor(c.state_std if c.state_std is not None else [1.0] * c.state_dim, dtype=torch.float32)
+        self.register_buffer("state_mean", mean, persistent=False)
+        self.register_buffer("state_std", std.clamp_min(1e-6), persistent=False)
 
     def _box_features(self, boxes: torch.Tensor) -> torch.Tensor:
         c = self.config
@@ -71,14 +79,18 @@ class TargetScorer(nn.Module):
         fourier = torch.cat([angles.sin(), angles.cos()], dim=-1).flatten(-2)
         return torch.cat([boxes, fourier], dim=-1)
 
-    def forward(self, boxes: torch.Tensor, box_mask: torch.Tensor, tokens: torch.Tensor, state: torch.Tensor):
+    def forward(self, boxes: torch.Tensor, box_mask: torch.Tensor, tokens: torch.Tensor, state: torch.Tensor,
+                token_mask: torch.Tensor | None = None):
         """boxes [B, M, 6] (centroid, extents), box_mask [B, M] (True = a real box), tokens [B, T, d],
-        state [B, state_dim] -> (scores [B, M] with -inf at padding, aux [B, M, aux_dim])."""
+        state [B, state_dim], token_mask [B, T] (True = a real token; None: all) -> (scores [B, M] with
+        -inf at padding, aux [B, M, aux_dim])."""
         tokens = self.token_norm(tokens)
         keys = self.key_proj(tokens) + self.token_pos[None, : tokens.shape[1]]
         values = self.value_proj(tokens)
+        state = (state - self.state_mean) / self.state_std
         query = self.phi_pos(self._box_features(boxes)) + self.state_embed(state)[:, None, :]
-        attended, _ = self.attention(query, keys, values, need_weights=False)
+        padding = None if token_mask is None else ~token_mask
+        attended, _ = self.attention(query, keys, values, key_padding_mask=padding, need_weights=False)
         scores = self.head(torch.cat([attended, query], dim=-1)).squeeze(-1)
         scores = scores.masked_fill(~box_mask, float("-inf"))
         return scores, self.aux_head(attended)
@@ -95,8 +107,10 @@ class TargetScorer(nn.Module):
             raise ValueError("no boxes to choose from")
         if tokens.ndim != 2 or tokens.shape[1] != c.token_dim:
             raise ValueError(f"latent must be [T, {c.token_dim}], got {list(tokens.shape)}")
-        if tokens.shape[0] != c.num_tokens:
-            raise ValueError(f"latent has {tokens.shape[0]} tokens; the scorer was trained on {c.num_tokens}"
+        fewest = c.num_tokens if c.min_tokens is None else c.min_tokens
+        if not fewest <= tokens.shape[0] <= c.num_tokens:
+            trained = c.num_tokens if fewest == c.num_tokens else f"{fewest}..{c.num_tokens}"
+            raise ValueError(f"latent has {tokens.shape[0]} tokens; the scorer was trained on {trained}"
                              " (a different policy or camera set?)")
         if state.size != c.state_dim:
             raise ValueError(f"state must have {c.state_dim} values, got {state.size}")

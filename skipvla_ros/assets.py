@@ -1,0 +1,110 @@
+"""Build-once assets for the demo and the scorer benchmark: the tiny SmolVLA, recorded demonstrations,
+their labels and a trained scorer, each made when missing (with progress bars) and reused after.
+
+    assets = ensure_demo_assets()      # {"policy": ..., "scorer": ..., "dataset": ...}
+
+Each step leaves a marker (``.skipvla_built.json``, with the step's parameters) once it finished; a
+folder without it, or built with other parameters, is built again. The demo cache lives under
+``~/.cache/skipvla_ros/demo/v<DEMO_VERSION>`` (bump the version when what the assets are changes).
+Everything is a STAND-IN: random policy weights, scripted sim expert demonstrations.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+
+DEMO_VERSION = "1"
+DEMO_CACHE = "~/.cache/skipvla_ros/demo"
+MARKER = ".skipvla_built.json"
+
+# The demo's sizes: modest, so that the first `make demo` builds in a few minutes on 2 cores.
+DEMO_TASKS = ("single",)
+DEMO_EPISODES = 24
+DEMO_FRAME_STRIDE = 3      # 10 fps
+DEMO_EPOCHS = 40
+
+
+def _built(folder: Path, params: dict) -> bool:
+    marker = folder / MARKER
+    return marker.is_file() and json.loads(marker.read_text()) == params
+
+
+def _mark(folder: Path, params: dict) -> None:
+    (folder / MARKER).write_text(json.dumps(params, indent=1))
+
+
+def ensure_policy(folder: str | Path) -> Path:
+    """The tiny SmolVLA (``skipvla make-tiny-policy``) under ``folder``; returns its checkpoint folder."""
+    folder = Path(folder).expanduser().resolve()
+    params = {"step": "make-tiny-policy"}
+    if not _built(folder, params):
+        from skipvla_ros import cli
+
+        print(f"[assets] building the tiny SmolVLA (random weights, a stand-in) in {folder}", flush=True)
+        shutil.rmtree(folder, ignore_errors=True)
+        if cli.main(["make-tiny-policy", str(folder)]) != 0:
+            raise RuntimeError("make-tiny-policy failed")
+        _mark(folder, params)
+    return folder / "policy"
+
+
+def ensure_dataset(folder: str | Path, tasks, episodes: int, seed: int = 0, frame_stride: int = DEMO_FRAME_STRIDE,
+                   progress: bool = True) -> Path:
+    """A recorded and labelled dataset (``skipvla record`` + ``skipvla label``) at ``folder``."""
+    from skipvla_ros.training.label import LABELS, LabelConfig, label_dataset
+    from skipvla_ros.training.record import record
+
+    folder = Path(folder).expanduser().resolve()
+    params = {"step": "record+label", "tasks": list(tasks), "episodes": int(episodes), "seed": int(seed),
+              "frame_stride": int(frame_stride), "label": LabelConfig().__dict__}
+    if not _built(folder, params):
+        print(f"[assets] recording {episodes} episode(s) of {', '.join(tasks)} with the scripted sim expert"
+              f" (stand-in) in {folder}", flush=True)
+        record(list(tasks), episodes, folder, seed=seed, frame_stride=frame_stride, overwrite=True, progress=progress)
+        label_dataset(folder, progress=progress)
+        assert (folder / LABELS).is_file()
+        _mark(folder, params)
+    return folder
+
+
+def policy_key(policy: str | Path) -> str:
+    """A short name of a checkpoint's content (for cache folder names)."""
+    from skipvla_ros.training.train_scorer import policy_fingerprint
+
+    return policy_fingerprint(policy)[:8]
+
+
+def ensure_scorer(folder: str | Path, dataset: str | Path, policy: str | Path, progress: bool = True,
+                  **train) -> Path:
+    """A scorer trained (``skipvla train-scorer``) on ``dataset`` with ``policy``'s tokens at ``folder``."""
+    from skipvla_ros.training.dataset import DemoDataset
+    from skipvla_ros.training.train_scorer import TrainConfig, policy_fingerprint, train_scorer
+
+    folder = Path(folder).expanduser().resolve()
+    config = TrainConfig(**train)
+    params = {"step": "train-scorer", "dataset": DemoDataset(dataset).fingerprint(),
+              "policy": policy_fingerprint(policy), "config": config.__dict__}
+    if not _built(folder, params):
+        print(f"[assets] training the target scorer in {folder}", flush=True)
+        shutil.rmtree(folder, ignore_errors=True)
+        summary = train_scorer(dataset, str(policy), folder, config, progress=progress)
+        val = summary["val_eval"]
+        if val:
+            print(f"[assets] scorer: held-out top-1 {val['accuracy']:.3f} {val['per_task']}", flush=True)
+        _mark(folder, params)
+    return folder
+
+
+def ensure_demo_assets(cache_dir: str | Path | None = None, progress: bool = True) -> dict:
+    """Build (once) and return the demo's assets: ``policy`` (the tiny SmolVLA checkpoint whose VL tokens
+    the scorer was trained on: give the same one to the vla node), ``scorer`` (the trained scorer
+    folder) and ``dataset`` (the labelled demonstrations)."""
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    root = Path(cache_dir or DEMO_CACHE).expanduser().resolve() / f"v{DEMO_VERSION}"
+    policy = ensure_policy(root / "tiny_smolvla")
+    dataset = ensure_dataset(root / "dataset", DEMO_TASKS, DEMO_EPISODES, progress=progress)
+    scorer = ensure_scorer(root / "scorer", dataset, policy, progress=progress, epochs=DEMO_EPOCHS)
+    return {"policy": policy, "scorer": scorer, "dataset": dataset}
