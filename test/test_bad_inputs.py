@@ -113,7 +113,7 @@ def _publishers(ros, spec):
     pubs = {key: ros.publisher(topic, cls, qos=qos) for key, (topic, cls, qos) in spec.items()}
     for key, pub in pubs.items():
         if spec[key][2] != "sensor":
-            ros.wait_for_subscribers(pub, timeout=60)
+            ros.wait_for_subscribers(pub, timeout=180)   # the vla node subscribes once its policy has loaded (minutes when loaded)
     return pubs
 
 
