@@ -21,6 +21,10 @@ DEMO_CACHE = "~/.cache/skipvla_ros/demo"
 MARKER = ".skipvla_built.json"
 
 # The demo's sizes: modest, so that the first `make demo` builds in a few minutes on 2 cores.
+# The tiny SmolVLA sees 256 px images (64 VL tokens per camera, as many as a real SmolVLA has per image):
+# at make-tiny-policy's default 128 px (16 tokens per camera) its random tokens hardly tell a block's
+# colour (a linear probe's held-out R^2 ~0.1, against ~0.55 at 256 px).
+DEMO_POLICY_SPEC = {"vision_image_size": 256}
 DEMO_TASKS = ("single",)
 DEMO_EPISODES = 24
 DEMO_FRAME_STRIDE = 3      # 10 fps
@@ -36,17 +40,17 @@ def _mark(folder: Path, params: dict) -> None:
     (folder / MARKER).write_text(json.dumps(params, indent=1))
 
 
-def ensure_policy(folder: str | Path) -> Path:
-    """The tiny SmolVLA (``skipvla make-tiny-policy``) under ``folder``; returns its checkpoint folder."""
+def ensure_policy(folder: str | Path, spec: dict | None = None) -> Path:
+    """The tiny SmolVLA (``skipvla make-tiny-policy``'s builder; ``spec``: TinySpec fields other than the
+    defaults) under ``folder``; returns its checkpoint folder."""
     folder = Path(folder).expanduser().resolve()
-    params = {"step": "make-tiny-policy"}
+    params = {"step": "make-tiny-policy", "spec": dict(spec or {})}
     if not _built(folder, params):
-        from skipvla_ros import cli
+        from skipvla_ros.vla.tiny_policy import TinySpec, build_tiny_smolvla
 
         print(f"[assets] building the tiny SmolVLA (random weights, a stand-in) in {folder}", flush=True)
         shutil.rmtree(folder, ignore_errors=True)
-        if cli.main(["make-tiny-policy", str(folder)]) != 0:
-            raise RuntimeError("make-tiny-policy failed")
+        build_tiny_smolvla(folder, TinySpec(**(spec or {})))
         _mark(folder, params)
     return folder / "policy"
 
@@ -104,7 +108,7 @@ def ensure_demo_assets(cache_dir: str | Path | None = None, progress: bool = Tru
     folder) and ``dataset`` (the labelled demonstrations)."""
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     root = Path(cache_dir or DEMO_CACHE).expanduser().resolve() / f"v{DEMO_VERSION}"
-    policy = ensure_policy(root / "tiny_smolvla")
+    policy = ensure_policy(root / "tiny_smolvla", DEMO_POLICY_SPEC)
     dataset = ensure_dataset(root / "dataset", DEMO_TASKS, DEMO_EPISODES, progress=progress)
     scorer = ensure_scorer(root / "scorer", dataset, policy, progress=progress, epochs=DEMO_EPOCHS)
     return {"policy": policy, "scorer": scorer, "dataset": dataset}

@@ -58,6 +58,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--test-episodes", type=int, default=None, help="test episodes per task (default 20; --quick 5)")
     parser.add_argument("--frame-stride", type=int, default=3, help="record a frame every N control steps (3: 10 fps)")
     parser.add_argument("--policy", default=None, help="lerobot checkpoint (default: the tiny SmolVLA, built in --work)")
+    parser.add_argument("--tiny-image-size", type=int, default=256,
+                        help="the tiny SmolVLA's vision input side [px] (256: 64 tokens per camera; 128: 16)")
     parser.add_argument("--scorer", default=None, help="a trained scorer to test instead of training one")
     parser.add_argument("--epochs", type=int, default=40)
     parser.add_argument("--work", default="~/.cache/skipvla_ros/bench_scorer", help="datasets, policy and scorer")
@@ -72,7 +74,9 @@ def main(argv: list[str] | None = None) -> int:
     n_train = args.train_episodes or (24 if args.quick else 80)
     n_test = args.test_episodes or (5 if args.quick else 20)
     work = Path(args.work).expanduser().resolve()
-    policy = Path(args.policy).expanduser() if args.policy else assets.ensure_policy(work / "tiny_smolvla")
+    policy = (Path(args.policy).expanduser() if args.policy else
+              assets.ensure_policy(work / f"tiny_smolvla_{args.tiny_image_size}",
+                                   {"vision_image_size": args.tiny_image_size}))
     scorer = Path(args.scorer).expanduser() if args.scorer else None
     if scorer is None:
         train = assets.ensure_dataset(work / f"train-{'-'.join(tasks)}-{n_train}-x{args.frame_stride}", tasks,
