@@ -110,6 +110,23 @@ def test_an_episode_is_one_bag_with_its_summary(live):
     assert summary["messages"][topics.JOINT_STATES] == len(bag[topics.JOINT_STATES])
 
 
+def test_back_to_back_episodes_each_get_their_own_start(live):
+    graph, ros, out = live
+    for k in range(2):      # the second task comes within the first episode's post-roll
+        ros.task_pub.publish(String(data=f"put the red block in the box {k}"))
+        ros.modes.wait(lambda m: m.data == "vla", timeout=5, new=True)
+        time.sleep(1.5)
+        assert ros.call(topics.EPISODE_END, SetBool, SetBool.Request(data=True)).success
+        time.sleep(0.3)
+    wait_for(lambda: len(episode_folders(out)) == 2 and all(
+        json.loads((f / "summary.json").read_text())["closed"] for f in episode_folders(out)))
+    for k, folder in enumerate(episode_folders(out)):
+        summary = json.loads((folder / "summary.json").read_text())
+        assert [m["mode"] for m in summary["modes"]] == ["vla", "done"], summary["modes"]
+        bag = read_bag(folder)
+        assert [m.data for _, m in bag[topics.TASK]] == [f"put the red block in the box {k}"]
+
+
 def test_killed_and_stopped_recorders_leave_readable_records(live):
     graph, ros, out = live
     ros.task_pub.publish(String(data="put the red block in the box"))

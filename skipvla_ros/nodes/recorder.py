@@ -5,7 +5,8 @@ at most at their rate, as serialized messages (no conversion on the way), and cu
 from the arbiter's ``/skipvla/metrics`` (a new episode number opens a bag; the episode's result, once it is
 no longer ``running``, closes it ``postroll_s`` later) and ``/skipvla/mode``. While no bag is open it
 keeps the last ``preroll_s`` of messages and writes them first, so a bag starts with the task and the
-first mode switch. One folder per episode under ``output_dir``: ``ep<number>_<start time>/`` holds the
+first mode switch (the post-roll of the previous episode ends early when a new task or an active mode
+comes). One folder per episode under ``output_dir``: ``ep<number>_<start time>/`` holds the
 bag (``metadata.yaml``, ``*.mcap``) and ``summary.json`` (task, result, reason, times, the final metrics,
 the mode switches, message counts).
 
@@ -35,6 +36,8 @@ from visualization_msgs.msg import MarkerArray
 
 from skipvla_ros import params, recording, rosnode, topics
 from skipvla_ros.episodes import metrics_values
+
+ACTIVE_MODES = ("planner", "vla", "fault")   # /skipvla/mode while an episode runs
 
 # The topics the recorder knows: type and QoS kind (the contract of skipvla_ros/topics.py).
 KNOWN = {
@@ -164,10 +167,14 @@ class Recorder(Node):
             self.last_write[topic] = now
         t_ns = self.get_clock().now().nanoseconds
         name = recording.msgtype_name(cls)
+        mode = deserialize_message(raw, cls).data if topic == topics.MODE else None
+        ep = self.episode
+        if ep is not None and ep.close_at is not None and (topic == topics.TASK or mode in ACTIVE_MODES):
+            self._close("episode ended: " + ep.summary["result"])   # the post-roll ends where the next episode begins
         if topic == topics.METRICS:
             self._on_metrics(deserialize_message(raw, cls), now)
-        elif topic == topics.MODE:
-            self._on_mode(deserialize_message(raw, cls).data, now)
+        elif mode is not None:
+            self._on_mode(mode, now)
         if self.episode is not None:
             self._write(topic, name, raw, t_ns)
         else:
