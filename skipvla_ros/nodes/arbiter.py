@@ -28,8 +28,9 @@ Safety (JTC- and MoveIt-style execution monitoring; nothing here stops a healthy
   ``duration_scale`` is stopped (hold) and the transit handed to the VLA.
 - Nothing is forwarded that a driver must reject (``_validate``: names, NaN/Inf, joint limits, velocity limits
   between the points and from the measured joints to the first point; positions clipped into the limits).
-- E-stop: ``/skipvla/estop`` (std_msgs/Bool) ``true`` holds the arm at once (in the callback, well within a
-  control period), drops every outstanding request, ends a running episode (result ``estop``) and puts the
+- E-stop: ``/skipvla/estop`` (std_msgs/Bool) ``true`` holds the arm at once (first thing in its callback, before
+  any lock; the time from the e-stop's publication to the hold is logged and on ``/diagnostics`` as
+  ``estop_hold_ms``), drops every outstanding request, ends a running episode (result ``estop``) and puts the
   mode to ``estop``; tasks are refused while it lasts. ``false`` does not clear it: only the
   ``/skipvla/estop/reset`` service (std_srvs/Trigger) does, back to ``idle``.
 - Bad input (malformed joint states, plans, chunks, statuses, tasks) is logged with the reason and counted
@@ -39,6 +40,7 @@ Safety (JTC- and MoveIt-style execution monitoring; nothing here stops a healthy
 from __future__ import annotations
 
 import sys
+import time
 import itertools
 import threading
 from collections import Counter
@@ -46,7 +48,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Header, String
@@ -92,6 +94,9 @@ class ArbiterParams(robot_model.LimitParams):
         low=0.0, high=10.0)
     joint_state_timeout_s: float = params.param(0.1, "/joint_states older than this: hold, mode fault [s]",
                                                 low=0.01, high=10.0)
+    joint_state_wait_s: float = params.param(
+        5.0, "an episode that starts before the first /joint_states waits this long for them (mode idle) before"
+        " its first phase, which then faults on the missing state [s]", low=0.0, high=120.0)
     fault_probe_period_s: float = params.param(1.0, "in a VLA fault, a probe chunk request this long after the"
                                                " last failed one [s]", low=0.05, high=60.0)
     fault_timeout_s: float = params.param(30.0, "a fault not cleared within this ends the episode (result"
@@ -185,6 +190,7 @@ class Arbiter(Node):
         self.fault_since = 0.0
         self.estopped = False
         self.estops = 0
+        self.estop_hold_ms: float | None = None  # e-stop message published -> hold published, last e-stop
         self.rejected: Counter = Counter()
         self.last_rejection = ""
         self._reported = 0
@@ -195,9 +201,7 @@ class Arbiter(Node):
         self.grip_pub = self.create_publisher(JointTrajectory, topics.GRIPPER_COMMAND, topics.qos("state"))
         self.plan_req_pub = self.create_publisher(Header, topics.PLANNER_REQUEST, topics.qos("events"))
         self.vla_req_pub = self.create_publisher(Header, topics.VLA_REQUEST, topics.qos("events"))
-        # Joint states in their own callback group: never queued behind a slower callback (the watchdog reads them).
-        self.create_subscription(JointState, topics.JOINT_STATES, self._on_joint_state, topics.qos("state"),
-                                 callback_group=MutuallyExclusiveCallbackGroup())
+        self.create_subscription(JointState, topics.JOINT_STATES, self._on_joint_state, topics.qos("state"))
         self.create_subscription(JointTrajectory, topics.PLANNER_TRAJECTORY, self._on_plan, topics.qos("events"))
         self.create_subscription(DiagnosticStatus, topics.PLANNER_STATUS, self._on_plan_status,
                                  topics.qos("events"))
@@ -205,9 +209,15 @@ class Arbiter(Node):
         self.create_subscription(DiagnosticStatus, topics.VLA_STATUS, self._on_vla_status, topics.qos("events"))
         self.create_subscription(String, topics.TASK, self._on_task, topics.qos("latched"))
         self.create_subscription(Bool, topics.SIM_TASK_SUCCESS, self._on_success, topics.qos("latched"))
-        # Its own callback group: an e-stop never waits behind another callback in the executor's queue.
-        self.create_subscription(Bool, topics.ESTOP, self._on_estop, topics.qos("events"),
-                                 callback_group=MutuallyExclusiveCallbackGroup())
+        # The e-stop on its own node and executor thread: the main executor's dispatch, shared by 100 Hz joint
+        # states, the control tick and the planner and VLA traffic, was seen to hold a ready e-stop for 100-800 ms
+        # on a loaded 2-core machine; a thread that waits on nothing else wakes within milliseconds.
+        self.estop_node = Node(f"{self.get_name()}_estop")
+        self.estop_node.create_subscription(Bool, topics.ESTOP, self._on_estop, topics.qos("events"))
+        self.estop_executor = SingleThreadedExecutor()
+        self.estop_executor.add_node(self.estop_node)
+        threading.Thread(target=self._spin_estop, name="estop", daemon=True).start()
+        sys.setswitchinterval(0.001)  # a woken e-stop thread gets the GIL within 1 ms, not Python's default 5
         if self.p.mode == "height":
             source = topics.SIM_OBJECTS if self.p.height_source == "sim_objects" else topics.BOXES
             self.create_subscription(MarkerArray, source, self._on_objects, topics.qos("latched"))
@@ -274,17 +284,33 @@ class Arbiter(Node):
         return response
 
     # ---- e-stop ----
-    def _on_estop(self, msg: Bool) -> None:
+    def _spin_estop(self) -> None:
+        try:
+            self.estop_executor.spin()
+        except ExternalShutdownException:
+            pass
+
+    def destroy_node(self) -> None:
+        self.estop_executor.shutdown()
+        self.estop_node.destroy_node()
+        super().destroy_node()
+
+    def _on_estop(self, msg: Bool, info: dict) -> None:
+        if msg.data:
+            # First of all, before the lock (a tick may hold it): the last joint state is one atomic reference.
+            self._hold()
+            held_ms = (time.time_ns() - info["source_timestamp"]) * 1e-6
         with self.lock:
             if not msg.data:
                 if self.estopped:
                     self.get_logger().info("e-stop released; it stays on until /skipvla/estop/reset")
                 return
-            self._hold()  # first of all
             if self.estopped:
                 return
             self.estopped = True
             self.estops += 1
+            self.estop_hold_ms = held_ms
+            self.get_logger().warn(f"e-stop: hold sent {held_ms:.1f} ms after the e-stop was published")
             self.plan_id = self.chunk_id = None
             self.fault_cause = None
             reason = "e-stop on /skipvla/estop: holding; call /skipvla/estop/reset to clear"
@@ -327,11 +353,18 @@ class Arbiter(Node):
             self.indicator = ind.Indicator(self.p.mode, self.p.eps_d, self.p.gripper_close_below,
                                            self.p.gripper_open_above, self.p.height_threshold)
             self.get_logger().info(f"episode {self.episodes}: {task!r} in {self.p.mode} mode")
-            if self.indicator.source == ind.Source.VLA:
-                self._enter_vla("vla_only: the VLA drives the whole task")
+            if self.q is None:
+                self.get_logger().info(f"waiting up to {self.p.joint_state_wait_s:.1f} s for the first /joint_states")
             else:
-                self._enter_planner("episode start (I_0 = 1)")
+                self._begin()
             return self.episodes
+
+    def _begin(self) -> None:
+        """The episode's first phase (I_0)."""
+        if self.indicator.source == ind.Source.VLA:
+            self._enter_vla("vla_only: the VLA drives the whole task")
+        else:
+            self._enter_planner("episode start (I_0 = 1)")
 
     def _finish(self, result: str, reason: str, mode: str = DONE) -> None:
         ep = self.episode
@@ -529,6 +562,10 @@ class Arbiter(Node):
             if now - ep.start > self.p.timeout_s:
                 self._finish("timeout", f"no success within {self.p.timeout_s:.0f} s")
                 return
+            if self.mode == IDLE:  # started before the first joint state: the first phase waits for it
+                if self.q is None and now - ep.start <= self.p.joint_state_wait_s:
+                    return
+                self._begin()
             # A tick late by more than a period means this process was not running (a loaded machine): the joint
             # states waiting in its queue are no evidence of a silent driver, so the next tick decides (once).
             starved = now - self.last_tick > 2.0 / self.p.control_rate_hz
@@ -709,6 +746,7 @@ class Arbiter(Node):
         with self.lock:
             total = sum(self.rejected.values())
             values = {"mode": self.mode, "estop": self.estopped, "estops": self.estops,
+                      "estop_hold_ms": "" if self.estop_hold_ms is None else f"{self.estop_hold_ms:.1f}",
                       "fault_cause": self.fault_cause or "",
                       "joint_state_age_ms": f"{(self._now() - self.q_stamp) * 1e3:.1f}" if self.q is not None else "",
                       "episodes": self.episodes, "rejected_total": total,
@@ -729,7 +767,9 @@ class Arbiter(Node):
 
 
 def main(args=None) -> int:
-    return rosnode.run(Arbiter, "arbiter", args, threads=2)
+    # One executor thread (rclpy's multi-threaded executor cost half as much CPU again at 100 Hz joint states);
+    # the e-stop has its own.
+    return rosnode.run(Arbiter, "arbiter", args)
 
 
 if __name__ == "__main__":
