@@ -74,6 +74,25 @@ vla:
     device: cuda                  # cpu without a GPU (slow: seconds per chunk)
     control_rate_hz: 30.0
 
+planner:
+  ros__parameters:
+    # The scorer trained on YOUR demonstrations with YOUR policy's tokens (skipvla record/label or your own
+    # LeRobotDataset, then skipvla train-scorer --policy <the vla node's policy_path>): the latent it reads
+    # must come from the same checkpoint. An absolute path.
+    scorer_path: /opt/skipvla/scorer
+    clearance: 0.08               # hover TCP height above the target's top face [m]: a realistic pre-grasp
+    # Real boxes are noisier than the stand-in's (depth noise, FastSAM mask edges): a wider margin.
+    box_margin: 0.025
+    table_height: 0.0             # table top in the base frame [m]: MEASURE on your set-up
+    table_margin: 0.02
+    check_resolution: 0.06        # margins >= check_resolution / 4
+    # A first run on hardware: half speed, as the stand-in (the planner's transits are then ~0.7x the
+    # scripted expert's). Raise both once the trajectories are watched.
+    velocity_scale: 0.5
+    acceleration_scale: 0.5
+    sample_period: 0.02
+    torch_threads: 1
+
 arbiter:
   ros__parameters:
     mode: skipvla                 # skipvla | vla_only | height

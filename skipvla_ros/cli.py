@@ -4,7 +4,8 @@
     skipvla bench NAME [--quick] [...]                 a benchmark of skipvla_ros/bench (``all``: each)
     skipvla <command> ...                              the commands registered in COMMANDS
 
-Each registered command is a module with ``add_arguments(parser)`` and ``run_cli(args) -> int``; it is
+Each registered command is a module with ``add_arguments(parser)`` and ``run_cli(args) -> int`` (or
+``module:name``, an object of that module with the two, for a module serving several commands); it is
 imported only when it is asked for, so that ``skipvla --help`` stays fast.
 """
 
@@ -19,6 +20,9 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("skipvla_ros.demo", "run the graph on the PyBullet stand-in and print what happened (make demo)"),
     "params": ("skipvla_ros.params_cli", "every node's parameters with default and help (Markdown)"),
+    # Watching a running graph (what ros2 topic echo does on a ROS install)
+    "echo": ("skipvla_ros.monitor:echo", "print a topic's messages field by field, like ros2 topic echo"),
+    "status": ("skipvla_ros.monitor:status", "the operator's screen: mode, episode, queries, last switch"),
     # VLA (issue 4)
     "make-tiny-policy": ("skipvla_ros.vla.cli", "build a tiny SmolVLA checkpoint offline (test asset, random weights)"),
     # Target scorer (issue 5)
@@ -80,7 +84,10 @@ def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     parser = build_parser()
     if argv and argv[0] in COMMANDS:
-        module = importlib.import_module(COMMANDS[argv[0]][0])
+        module_name, _, attr = COMMANDS[argv[0]][0].partition(":")
+        module = importlib.import_module(module_name)
+        if attr:
+            module = getattr(module, attr)
         p = argparse.ArgumentParser(prog=f"skipvla {argv[0]}", description=COMMANDS[argv[0]][1])
         module.add_arguments(p)
         return int(module.run_cli(p.parse_args(argv[1:])) or 0)
