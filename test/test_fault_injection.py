@@ -28,10 +28,9 @@ from trajectory_msgs.msg import JointTrajectory
 
 from skipvla_ros import experiment, recording, rosenv, topics
 from skipvla_ros.core import robot_model
-from skipvla_ros.core.scorer import ScorerConfig, TargetScorer
 from skipvla_ros.episodes import metrics_values
 from skipvla_ros.runner import Graph
-from vla_fixtures import tiny_policy  # noqa: F401  (pytest fixture)
+from vla_fixtures import graph_assets, tiny_policy  # noqa: F401  (pytest fixtures)
 
 PERIOD = 1.0 / 30.0
 LIMITS = robot_model.joint_limits()
@@ -42,11 +41,9 @@ DIAGNOSTIC_NAME = {"sim_arm": "sim_arm: PyBullet YAM stand-in"}
 
 
 @pytest.fixture(scope="module")
-def full(request, tmp_path_factory, tiny_policy):  # noqa: F811
-    scorer = tmp_path_factory.mktemp("scorer")
-    TargetScorer(ScorerConfig(token_dim=128, num_tokens=64, min_tokens=8)).save(scorer)
+def full(request, tmp_path_factory, graph_assets):  # noqa: F811
     records = tmp_path_factory.mktemp("episodes")
-    overrides = experiment.graph_overrides({"policy": tiny_policy, "scorer": scorer}, "single", 0.1, seed=7)
+    overrides = experiment.graph_overrides(graph_assets, "single", 0.1, seed=7)
     overrides["arbiter"] = {**overrides["arbiter"], **ARBITER}
     overrides["recorder"] = {"output_dir": str(records)}
     graph = Graph("sim.yaml", domain_id=rosenv.free_domain_id(), log_dir=tmp_path_factory.mktemp("logs"),

@@ -26,6 +26,19 @@ def tiny_policy(tmp_path_factory) -> str:
     return str(out / "policy")
 
 
+@pytest.fixture(scope="session")
+def graph_assets(tiny_policy, tmp_path_factory) -> dict:  # noqa: F811
+    """Assets of a whole-graph test: the tiny SmolVLA and an UNTRAINED scorer of its latent size (its pick
+    is arbitrary: the scripted VLA stand-in goes on to the task's own target from wherever the planner
+    left the arm). The trained demo scorer (skipvla_ros.assets) takes minutes to build; bench scorer
+    measures it."""
+    from skipvla_ros.core.scorer import ScorerConfig, TargetScorer
+
+    scorer = tmp_path_factory.mktemp("untrained_scorer")
+    TargetScorer(ScorerConfig(token_dim=128, num_tokens=64, min_tokens=8)).save(scorer)
+    return {"policy": tiny_policy, "scorer": scorer}
+
+
 def make_observation(seed: int = 0, workspace=(240, 320), wrist=(120, 160)):
     from skipvla_ros.vla.backends import Observation
 

@@ -1,0 +1,60 @@
+"""Topic level, the whole graph: sim_arm, camera_bridge, box_detector, vla (scripted stand-in, tiny SmolVLA
+tokens), planner and arbiter complete `single`, observed on the wire; and with the planner made to fail, the
+episode still completes in VLA mode (the fallback).
+
+The scorer is untrained (``vla_fixtures.graph_assets``): this tests the graph and the indicator, not which box
+the scorer picks (``skipvla bench scorer`` measures that)."""
+
+from __future__ import annotations
+
+import itertools
+
+import pytest
+from std_msgs.msg import Bool
+from trajectory_msgs.msg import JointTrajectory
+
+from skipvla_ros import experiment, topics
+from skipvla_ros.episodes import EpisodeRunner
+from vla_fixtures import graph_assets, tiny_policy  # noqa: F401  (pytest fixtures)
+
+
+def start_graph(graph, assets, **overrides):
+    for node, params in experiment.graph_overrides(assets, "single", 0.25, seed=300).items():
+        graph.overrides[node] = {**params, **overrides.get(node, {})}
+    graph.start_all([n for n in experiment.NODES if n != "arbiter"], timeout=180.0)
+    experiment.wait_ready(graph)
+    graph.start("arbiter", params={"mode": "skipvla"})
+
+
+def without_faults(modes: list[str]) -> list[str]:
+    """The mode sequence with watchdog faults (a stale joint state on a loaded machine) taken out."""
+    return [m for m, _ in itertools.groupby(m for m in modes if m != "fault")]
+
+
+def test_full_graph_completes_single_planner_vla_planner_vla_done(graph, graph_assets):  # noqa: F811
+    start_graph(graph, graph_assets)
+    with graph.client("test_e2e") as ros:
+        trajectories = ros.subscribe(topics.ARM_COMMAND, JointTrajectory)
+        plans = ros.subscribe(topics.PLANNER_TRAJECTORY, JointTrajectory, qos="events")
+        chunks = ros.subscribe(topics.VLA_ACTION_CHUNK, JointTrajectory, qos="events")
+        success = ros.subscribe(topics.SIM_TASK_SUCCESS, Bool, qos="latched")
+        record = EpisodeRunner(ros).run(experiment.TASKS["single"], timeout_s=150.0)
+        assert record.success, (record.result, record.metrics, graph.logs())
+        assert without_faults(record.modes) == ["planner", "vla", "planner", "vla", "done"], record.modes
+        assert plans.count >= 1 and chunks.count >= 1
+        forwarded = {len(m.points) for m in trajectories.messages}
+        assert any(n > 25 for n in forwarded), "a planner trajectory reached the arm controller"
+        assert 25 in forwarded, "a VLA chunk's n_action_steps reached the arm controller"
+        assert success.wait(lambda m: m.data, timeout=5)
+        assert int(record.metrics["vla_features_queries"]) >= 1
+        assert float(record.metrics["planner_share"]) > 0.1
+
+
+def test_with_the_planner_failing_the_vla_takes_every_transit(graph, graph_assets):  # noqa: F811
+    # A hover half a metre above the target is out of the arm's top-down reach: every plan fails (IK).
+    start_graph(graph, graph_assets, planner={"clearance": 0.5})
+    with graph.client("test_e2e_fallback") as ros:
+        record = EpisodeRunner(ros).run(experiment.TASKS["single"], timeout_s=150.0)
+    assert record.success, (record.result, record.metrics)
+    assert int(record.metrics["planner_fallbacks"]) >= 1
+    assert "vla" in record.modes and float(record.metrics["time_vla_s"]) > 0
