@@ -10,6 +10,7 @@ import array
 
 import numpy as np
 from builtin_interfaces.msg import Duration, Time
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from trajectory_msgs.msg import JointTrajectory, JointTrajectoryPoint
 
@@ -261,3 +262,14 @@ def boxes_from_markers(msg) -> list[tuple[int, np.ndarray, np.ndarray]]:
             p, s = m.pose.position, m.scale
             out.append((m.id, np.array([p.x, p.y, p.z]), np.array([s.x, s.y, s.z])))
     return out
+
+
+def key_values(values: dict) -> list[KeyValue]:
+    """diagnostic_msgs KeyValues of a dict, in its order (floats to 3 decimals: the keys carry the units)."""
+    return [KeyValue(key=k, value=f"{v:.3f}" if isinstance(v, float) else str(v)) for k, v in values.items()]
+
+
+def diagnostic_array(stamp: Time, *statuses: DiagnosticStatus) -> DiagnosticArray:
+    array = DiagnosticArray(status=list(statuses))
+    array.header.stamp = stamp
+    return array

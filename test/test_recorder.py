@@ -64,6 +64,12 @@ def live(graph, tmp_path):
         ros.subscribe(topics.JOINT_STATES, JointState).wait(timeout=10)
         ros.wait_for_subscribers(ros.task_pub, count=2)  # the arbiter and the recorder
         ros.wait_for_subscribers(ros.image_pub)
+        # The recorder's subscriptions to the arbiter's outputs are in the graph (discovery is slow on a loaded
+        # machine: a request published before the match would be missing from the bag).
+        # Subscribers besides the recorder: sim_arm on the commands, this test on the mode.
+        for topic, others in ((topics.VLA_REQUEST, 0), (topics.METRICS, 0), (topics.ARM_COMMAND, 1),
+                              (topics.GRIPPER_COMMAND, 1), (topics.MODE, 1)):
+            wait_for(lambda: ros.node.count_subscribers(topic) >= others + 1, timeout=30)
         yield graph, ros, out
 
 
@@ -122,7 +128,10 @@ def test_back_to_back_episodes_each_get_their_own_start(live):
         json.loads((f / "summary.json").read_text())["closed"] for f in episode_folders(out)))
     for k, folder in enumerate(episode_folders(out)):
         summary = json.loads((folder / "summary.json").read_text())
-        assert [m["mode"] for m in summary["modes"]] == ["vla", "done"], summary["modes"]
+        modes = [m["mode"] for m in summary["modes"]]
+        if k == 0 and modes[0] == "idle":  # the arbiter's latched start-up mode, in the first pre-roll
+            modes = modes[1:]
+        assert modes == ["vla", "done"], summary["modes"]
         bag = read_bag(folder)
         assert [m.data for _, m in bag[topics.TASK]] == [f"put the red block in the box {k}"]
 
@@ -136,9 +145,12 @@ def test_killed_and_stopped_recorders_leave_readable_records(live):
     killed = episode_folders(out)[0]
     assert not recording.is_complete(killed)
     graph.start("recorder", params={"output_dir": str(out)})   # repairs what it finds on start
-    wait_for(lambda: recording.is_complete(killed))
+    # The bag is repaired first, then its summary marked.
+    wait_for(lambda: recording.is_complete(killed)
+             and json.loads((killed / "summary.json").read_text())["closed"].startswith("repaired"),
+             timeout=60)  # a restart is seconds of imports on a loaded machine
     summary = json.loads((killed / "summary.json").read_text())
-    assert summary["result"] == "running" and summary["closed"].startswith("repaired")
+    assert summary["result"] == "running"
     bag = read_bag(killed)
     assert topics.MODE in bag and len(bag[topics.JOINT_STATES]) >= 20  # at least the first second and more
     # The restarted recorder records the running episode again; SIGINT closes that bag cleanly.

@@ -47,7 +47,7 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
@@ -95,8 +95,8 @@ class ArbiterParams(robot_model.LimitParams):
     joint_state_timeout_s: float = params.param(0.1, "/joint_states older than this: hold, mode fault [s]",
                                                 low=0.01, high=10.0)
     joint_state_wait_s: float = params.param(
-        5.0, "an episode that starts before the first /joint_states waits this long for them (mode idle) before"
-        " its first phase, which then faults on the missing state [s]", low=0.0, high=120.0)
+        5.0, "a task that comes before the first /joint_states waits this long for them before its episode"
+        " starts (whose first phase then faults on the missing state) [s]", low=0.0, high=120.0)
     fault_probe_period_s: float = params.param(1.0, "in a VLA fault, a probe chunk request this long after the"
                                                " last failed one [s]", low=0.05, high=60.0)
     fault_timeout_s: float = params.param(30.0, "a fault not cleared within this ends the episode (result"
@@ -141,9 +141,6 @@ class Episode:
     reason: str = ""
     end: float | None = None
 
-
-def _kv(values: dict) -> list[KeyValue]:
-    return [KeyValue(key=k, value=f"{v:.3f}" if isinstance(v, float) else str(v)) for k, v in values.items()]
 
 
 class Arbiter(Node):
@@ -190,6 +187,7 @@ class Arbiter(Node):
         self.fault_since = 0.0
         self.estopped = False
         self.estops = 0
+        self.pending: tuple[str, float] | None = None  # a task that came before the first joint state, and when
         self.estop_hold_ms: float | None = None  # e-stop message published -> hold published, last e-stop
         self.rejected: Counter = Counter()
         self.last_rejection = ""
@@ -309,6 +307,7 @@ class Arbiter(Node):
                 return
             self.estopped = True
             self.estops += 1
+            self.pending = None
             self.estop_hold_ms = held_ms
             self.get_logger().warn(f"e-stop: hold sent {held_ms:.1f} ms after the e-stop was published")
             self.plan_id = self.chunk_id = None
@@ -339,11 +338,19 @@ class Arbiter(Node):
         return response
 
     # ---- episodes ----
-    def _start_episode(self, task: str) -> int | None:
+    def _start_episode(self, task: str, waited: bool = False) -> int | None:
+        """A new episode (its number); None if e-stopped. Before the first /joint_states the task waits (the
+        tick starts it once they come, or after ``joint_state_wait_s``, when its first phase faults)."""
         with self.lock:
             if self.estopped:
                 self.get_logger().warn(f"task {task!r} refused: e-stopped (call /skipvla/estop/reset)")
                 return None
+            if self.q is None and not waited:
+                self.pending = (task, self._now())
+                self.get_logger().info(f"task {task!r}: waiting up to {self.p.joint_state_wait_s:.1f} s for the"
+                                       " first /joint_states")
+                return self.episodes + 1
+            self.pending = None
             if self.episode is not None and self.episode.end is None:
                 self._finish("aborted", "a new task arrived")
             self.episodes += 1
@@ -353,18 +360,11 @@ class Arbiter(Node):
             self.indicator = ind.Indicator(self.p.mode, self.p.eps_d, self.p.gripper_close_below,
                                            self.p.gripper_open_above, self.p.height_threshold)
             self.get_logger().info(f"episode {self.episodes}: {task!r} in {self.p.mode} mode")
-            if self.q is None:
-                self.get_logger().info(f"waiting up to {self.p.joint_state_wait_s:.1f} s for the first /joint_states")
+            if self.indicator.source == ind.Source.VLA:
+                self._enter_vla("vla_only: the VLA drives the whole task")
             else:
-                self._begin()
+                self._enter_planner("episode start (I_0 = 1)")
             return self.episodes
-
-    def _begin(self) -> None:
-        """The episode's first phase (I_0)."""
-        if self.indicator.source == ind.Source.VLA:
-            self._enter_vla("vla_only: the VLA drives the whole task")
-        else:
-            self._enter_planner("episode start (I_0 = 1)")
 
     def _finish(self, result: str, reason: str, mode: str = DONE) -> None:
         ep = self.episode
@@ -552,6 +552,9 @@ class Arbiter(Node):
     # ---- the control loop: Eq. 10 at the control rate ----
     def _tick(self) -> None:
         with self.lock:
+            if self.pending is not None and (self.q is not None
+                                             or self._now() - self.pending[1] > self.p.joint_state_wait_s):
+                self._start_episode(self.pending[0], waited=True)
             ep = self.episode
             if ep is None or ep.end is not None or self.estopped:
                 return
@@ -562,10 +565,6 @@ class Arbiter(Node):
             if now - ep.start > self.p.timeout_s:
                 self._finish("timeout", f"no success within {self.p.timeout_s:.0f} s")
                 return
-            if self.mode == IDLE:  # started before the first joint state: the first phase waits for it
-                if self.q is None and now - ep.start <= self.p.joint_state_wait_s:
-                    return
-                self._begin()
             # A tick late by more than a period means this process was not running (a loaded machine): the joint
             # states waiting in its queue are no evidence of a silent driver, so the next tick decides (once).
             starved = now - self.last_tick > 2.0 / self.p.control_rate_hz
@@ -736,10 +735,8 @@ class Arbiter(Node):
                 "planner_compute_ms": ep.planner_compute_ms, "vla_latency_last_s": self.vla_latency_s,
             }
         level = DiagnosticStatus.ERROR if self.mode in (FAULT, ESTOP) else DiagnosticStatus.OK
-        array = DiagnosticArray()
-        array.header.stamp = self.get_clock().now().to_msg()
-        array.status.append(DiagnosticStatus(level=level, name="skipvla: episode", message=values["result"],
-                                             hardware_id="arbiter", values=_kv(values)))
+        array = conversions.diagnostic_array(self.get_clock().now().to_msg(), DiagnosticStatus(level=level, name="skipvla: episode", message=values["result"],
+                                             hardware_id="arbiter", values=conversions.key_values(values)))
         self.metrics_pub.publish(array)
 
     def _publish_diagnostics(self) -> None:
@@ -759,10 +756,8 @@ class Arbiter(Node):
             else:
                 level, message = DiagnosticStatus.OK, self.mode
             self._reported = total
-        array = DiagnosticArray()
-        array.header.stamp = self.get_clock().now().to_msg()
-        array.status.append(DiagnosticStatus(level=level, name="arbiter", message=message, hardware_id="arbiter",
-                                             values=_kv(values)))
+        array = conversions.diagnostic_array(self.get_clock().now().to_msg(), DiagnosticStatus(level=level, name="arbiter", message=message, hardware_id="arbiter",
+                                             values=conversions.key_values(values)))
         self.diag_pub.publish(array)
 
 

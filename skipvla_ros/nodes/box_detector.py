@@ -23,7 +23,7 @@ from collections import Counter, deque
 from dataclasses import dataclass
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image, JointState
@@ -253,9 +253,8 @@ class BoxDetector(Node):
                   **{f"rejected_{k}": v for k, v in sorted(self.errors.items())}, "last_rejection": self.last_error}
         status = DiagnosticStatus(level=level, name="box_detector", hardware_id="perception",
                                   message=f"{self.n_boxes} boxes, {ms:.0f} ms per frame, {total} frames not used",
-                                  values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
-        array = DiagnosticArray(status=[status])
-        array.header.stamp = self.get_clock().now().to_msg()
+                                  values=conversions.key_values(values))
+        array = conversions.diagnostic_array(self.get_clock().now().to_msg(), status)
         self.diag_pub.publish(array)
 
     def destroy_node(self):

@@ -20,7 +20,7 @@ from collections import Counter
 from dataclasses import dataclass
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image
 
@@ -172,9 +172,8 @@ class CameraBridge(Node):
                   **{f"rejected_{k}": v for k, v in sorted(self.rejected.items())}, "last_rejection": self.last_reason}
         status = DiagnosticStatus(level=level, name="camera_bridge", hardware_id="cameras",
                                   message=f"{self.published} sets, {total} frames dropped",
-                                  values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
-        array = DiagnosticArray(status=[status])
-        array.header.stamp = self.get_clock().now().to_msg()
+                                  values=conversions.key_values(values))
+        array = conversions.diagnostic_array(self.get_clock().now().to_msg(), status)
         self.diag_pub.publish(array)
 
 

@@ -40,7 +40,7 @@ from collections import Counter, deque
 from dataclasses import dataclass, fields
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import PoseStamped
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
@@ -101,9 +101,6 @@ class PlannerParams(robot_model.LimitParams):
 
 CORE_FIELDS = tuple(f.name for f in fields(planning.PlannerConfig) if f.name in {g.name for g in fields(PlannerParams)})
 
-
-def _kv(values: dict) -> list[KeyValue]:
-    return [KeyValue(key=k, value=str(v)) for k, v in values.items()]
 
 
 class InputError(Exception):
@@ -309,7 +306,7 @@ class PlannerNode(Node):
                 self.get_logger().error(f"{request_id}: {reason}")
                 self.status_pub.publish(DiagnosticStatus(
                     level=DiagnosticStatus.ERROR, name=request_id, message=reason, hardware_id="planner",
-                    values=_kv({"result": planning.Result.PLANNING_FAILURE.value, "request_id": request_id})))
+                    values=conversions.key_values({"result": planning.Result.PLANNING_FAILURE.value, "request_id": request_id})))
 
     def _serve(self, request_id: str) -> None:
         t0 = time.perf_counter()
@@ -361,7 +358,7 @@ class PlannerNode(Node):
     # ---- outputs ----
     def _status(self, request_id: str, level: int, result: planning.Result, message: str, values: dict) -> None:
         status = DiagnosticStatus(level=level, name=request_id, message=message, hardware_id="planner",
-                                  values=_kv({"result": result.value, "request_id": request_id, "task": self.task,
+                                  values=conversions.key_values({"result": result.value, "request_id": request_id, "task": self.task,
                                               **values}))
         self.status_pub.publish(status)
         self.counts[result.value] += 1
@@ -400,10 +397,8 @@ class PlannerNode(Node):
         if self.total_ms:
             values["total_ms_p50"] = f"{np.percentile(self.total_ms, 50):.1f}"
             values["total_ms_max"] = f"{max(self.total_ms):.1f}"
-        array = DiagnosticArray()
-        array.header.stamp = self.get_clock().now().to_msg()
-        array.status.append(DiagnosticStatus(level=DiagnosticStatus.OK, name="planner", message="running",
-                                             hardware_id="planner", values=_kv(values)))
+        array = conversions.diagnostic_array(self.get_clock().now().to_msg(), DiagnosticStatus(level=DiagnosticStatus.OK, name="planner", message="running",
+                                             hardware_id="planner", values=conversions.key_values(values)))
         self.diag_pub.publish(array)
 
     def destroy_node(self):

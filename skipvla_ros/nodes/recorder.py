@@ -26,7 +26,7 @@ from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
 
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image, JointState
@@ -34,7 +34,7 @@ from std_msgs.msg import Bool, Header, String
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
 
-from skipvla_ros import params, recording, rosnode, topics
+from skipvla_ros import conversions, params, recording, rosnode, topics
 from skipvla_ros.episodes import metrics_values
 
 ACTIVE_MODES = ("planner", "vla", "fault")   # /skipvla/mode while an episode runs
@@ -281,9 +281,8 @@ class Recorder(Node):
         level = DiagnosticStatus.ERROR if self.errors else DiagnosticStatus.OK
         status = DiagnosticStatus(level=level, name="recorder", hardware_id="disk",
                                   message=f"recording {ep.folder.name}" if ep else "idle",
-                                  values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
-        array = DiagnosticArray(status=[status])
-        array.header.stamp = self.get_clock().now().to_msg()
+                                  values=conversions.key_values(values))
+        array = conversions.diagnostic_array(self.get_clock().now().to_msg(), status)
         self.diag_pub.publish(array)
 
     def destroy_node(self):

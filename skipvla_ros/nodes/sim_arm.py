@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_msgs.msg import Bool
@@ -72,7 +72,7 @@ class SimArmParams(robot_model.LimitParams):
 
 def _status(name: str, level: int, message: str, values: dict) -> DiagnosticStatus:
     return DiagnosticStatus(level=level, name=name, message=message, hardware_id="pybullet_yam_standin",
-                            values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
+                            values=conversions.key_values(values))
 
 
 class SimArm(Node):
@@ -293,9 +293,7 @@ class SimArm(Node):
                   **{f"rejected_{k}": v for k, v in sorted(self.rejected_kinds.items())},
                   "last_rejection": self.last_rejection, "seed": self.seed,
                   "task": self.sim.task_text()}
-        array = DiagnosticArray()
-        array.header.stamp = self.get_clock().now().to_msg()
-        array.status.append(_status("sim_arm: PyBullet YAM stand-in", level, message, values))
+        array = conversions.diagnostic_array(self.get_clock().now().to_msg(), _status("sim_arm: PyBullet YAM stand-in", level, message, values))
         self.diag_pub.publish(array)
 
     def destroy_node(self):

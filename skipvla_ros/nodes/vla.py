@@ -32,7 +32,7 @@ from collections import Counter, deque
 from dataclasses import dataclass
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
 from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Float32MultiArray, Header, String
@@ -94,9 +94,6 @@ def parse_feature_map(entries: list[str]) -> dict[str, str]:
         out[name.strip()] = key.strip()
     return out
 
-
-def _kv(values: dict) -> list[KeyValue]:
-    return [KeyValue(key=k, value=str(v)) for k, v in values.items()]
 
 
 @dataclass
@@ -339,15 +336,13 @@ class VlaNode(Node):
             self.counts["errors"] += 1
             self.last["error"] = reason
         status = self._status(request, DiagnosticStatus.ERROR, reason, {})
-        array = DiagnosticArray()
-        array.header.stamp = self.get_clock().now().to_msg()
-        array.status.append(status)
+        array = conversions.diagnostic_array(self.get_clock().now().to_msg(), status)
         self.diag_pub.publish(array)
 
     def _status(self, request: Request, level: int, message: str, values: dict) -> DiagnosticStatus:
         status = DiagnosticStatus(level=level, name="vla: request", message=message,
                                   hardware_id=request.request_id,
-                                  values=_kv({"request_id": request.request_id, "kind": request.kind, **values}))
+                                  values=conversions.key_values({"request_id": request.request_id, "kind": request.kind, **values}))
         self.status_pub.publish(status)
         return status
 
@@ -365,10 +360,8 @@ class VlaNode(Node):
                     values[f"{kind}_latency_ms_p50"] = f"{np.percentile(samples, 50):.1f}"
                     values[f"{kind}_latency_ms_max"] = f"{max(samples):.1f}"
         values.update(backend=self.backend.describe(), K=self.k, A=self.backend.action_dim, task=self.task)
-        array = DiagnosticArray()
-        array.header.stamp = self.get_clock().now().to_msg()
-        array.status.append(DiagnosticStatus(level=DiagnosticStatus.OK, name="vla", message="running",
-                                             hardware_id=self.p.backend, values=_kv(values)))
+        array = conversions.diagnostic_array(self.get_clock().now().to_msg(), DiagnosticStatus(level=DiagnosticStatus.OK, name="vla", message="running",
+                                             hardware_id=self.p.backend, values=conversions.key_values(values)))
         self.diag_pub.publish(array)
 
     def destroy_node(self):

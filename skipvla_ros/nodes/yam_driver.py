@@ -52,7 +52,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from trajectory_msgs.msg import JointTrajectory
@@ -325,9 +325,8 @@ class YamDriver(Node):
                   "cmd_timeouts": self.timeouts, "sdk_errors": self.sdk_errors, "last_sdk_error": self.last_sdk_error}
         status = DiagnosticStatus(level=level, name="yam_driver: I2RT YAM", message=message,
                                   hardware_id=self.hardware_id,
-                                  values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
-        array = DiagnosticArray(status=[status])
-        array.header.stamp = self.get_clock().now().to_msg()
+                                  values=conversions.key_values(values))
+        array = conversions.diagnostic_array(self.get_clock().now().to_msg(), status)
         self.diag_pub.publish(array)
 
     # ---- shutdown: hold, then close the SDK ----

@@ -35,12 +35,14 @@ class TrainConfig:
     epochs: int = 40
     batch_size: int = 64
     lr: float = 2e-3
-    weight_decay: float = 1e-4
-    aux_weight: float = 1.0
+    weight_decay: float = 0.05     # with few layouts (tens of episodes) the scorer otherwise learns them by heart
+    aux_weight: float = 5.0
     val_fraction: float = 0.2
     seed: int = 0
     model_dim: int = 64
     heads: int = 4
+    fourier_bands: int = 3         # of the box centroid; more bands let it memorise the training layouts
+    dropout: float = 0.1           # in the cross-attention
     torch_threads: int = 0       # > 0: torch.set_num_threads
 
 
@@ -290,7 +292,8 @@ def train_scorer(dataset: str | Path, policy: str, out: str | Path, config: Trai
     rng = np.random.default_rng(config.seed)
     state = train.state.numpy()
     scorer_config = ScorerConfig(token_dim=train.tokens.shape[2], num_tokens=max(lengths), min_tokens=min(lengths),
-                                 model_dim=config.model_dim, heads=config.heads,
+                                 model_dim=config.model_dim, heads=config.heads, fourier_bands=config.fourier_bands,
+                                 dropout=config.dropout,
                                  state_mean=state.mean(0).tolist(), state_std=(state.std(0) + 1e-3).tolist())
     model = TargetScorer(scorer_config)
     opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
@@ -377,6 +380,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                             ("val_fraction", "share of each task's episodes held out for validation"),
                             ("seed", "seed of the split, the initialisation and the batches"),
                             ("model_dim", "d_k of the scorer"), ("heads", "attention heads"),
+                            ("fourier_bands", "Fourier bands of the box centroid"),
+                            ("dropout", "dropout in the cross-attention"),
                             ("torch_threads", "torch threads (0: torch's default)")):
         default = getattr(d, name)
         parser.add_argument(f"--{name.replace('_', '-')}", type=type(default), default=default,
