@@ -40,7 +40,11 @@ def test_full_graph_completes_single_planner_vla_planner_vla_done(graph, graph_a
         success = ros.subscribe(topics.SIM_TASK_SUCCESS, Bool, qos="latched")
         record = EpisodeRunner(ros).run(experiment.TASKS["single"], timeout_s=150.0)
         assert record.success, (record.result, record.metrics, graph.logs())
-        assert without_faults(record.modes) == ["planner", "vla", "planner", "vla", "done"], record.modes
+        # planner -> vla -> planner -> vla -> done. The untrained scorer's pick can be a wrong box: the VLA
+        # stand-in then goes on to the right one, and a dropped or missed block adds a grasp-and-place cycle.
+        modes = without_faults(record.modes)
+        assert modes[:4] == ["planner", "vla", "planner", "vla"] and modes[-2:] == ["vla", "done"], record.modes
+        assert modes[:-1] == ["planner", "vla"] * (len(modes) // 2), record.modes
         assert plans.count >= 1 and chunks.count >= 1
         forwarded = {len(m.points) for m in trajectories.messages}
         assert any(n > 25 for n in forwarded), "a planner trajectory reached the arm controller"
