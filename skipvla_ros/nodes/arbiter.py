@@ -39,10 +39,10 @@ Safety (JTC- and MoveIt-style execution monitoring; nothing here stops a healthy
 
 from __future__ import annotations
 
-import sys
-import time
 import itertools
+import sys
 import threading
+import time
 from collections import Counter
 from dataclasses import dataclass, field
 
@@ -140,7 +140,6 @@ class Episode:
     result: str = "running"
     reason: str = ""
     end: float | None = None
-
 
 
 class Arbiter(Node):
@@ -735,8 +734,9 @@ class Arbiter(Node):
                 "planner_compute_ms": ep.planner_compute_ms, "vla_latency_last_s": self.vla_latency_s,
             }
         level = DiagnosticStatus.ERROR if self.mode in (FAULT, ESTOP) else DiagnosticStatus.OK
-        array = conversions.diagnostic_array(self.get_clock().now().to_msg(), DiagnosticStatus(level=level, name="skipvla: episode", message=values["result"],
-                                             hardware_id="arbiter", values=conversions.key_values(values)))
+        status = DiagnosticStatus(level=level, name="skipvla: episode", message=values["result"], hardware_id="arbiter",
+                                  values=conversions.key_values(values))
+        array = conversions.diagnostic_array(self.get_clock().now().to_msg(), status)
         self.metrics_pub.publish(array)
 
     def _publish_diagnostics(self) -> None:
@@ -756,8 +756,9 @@ class Arbiter(Node):
             else:
                 level, message = DiagnosticStatus.OK, self.mode
             self._reported = total
-        array = conversions.diagnostic_array(self.get_clock().now().to_msg(), DiagnosticStatus(level=level, name="arbiter", message=message, hardware_id="arbiter",
-                                             values=conversions.key_values(values)))
+        status = DiagnosticStatus(level=level, name="arbiter", message=message, hardware_id="arbiter",
+                                  values=conversions.key_values(values))
+        array = conversions.diagnostic_array(self.get_clock().now().to_msg(), status)
         self.diag_pub.publish(array)
 
 

@@ -102,7 +102,6 @@ class PlannerParams(robot_model.LimitParams):
 CORE_FIELDS = tuple(f.name for f in fields(planning.PlannerConfig) if f.name in {g.name for g in fields(PlannerParams)})
 
 
-
 class InputError(Exception):
     """A request that cannot be planned for lack of an input: the result and the reason."""
 
@@ -397,8 +396,9 @@ class PlannerNode(Node):
         if self.total_ms:
             values["total_ms_p50"] = f"{np.percentile(self.total_ms, 50):.1f}"
             values["total_ms_max"] = f"{max(self.total_ms):.1f}"
-        array = conversions.diagnostic_array(self.get_clock().now().to_msg(), DiagnosticStatus(level=DiagnosticStatus.OK, name="planner", message="running",
-                                             hardware_id="planner", values=conversions.key_values(values)))
+        status = DiagnosticStatus(level=DiagnosticStatus.OK, name="planner", message="running", hardware_id="planner",
+                                  values=conversions.key_values(values))
+        array = conversions.diagnostic_array(self.get_clock().now().to_msg(), status)
         self.diag_pub.publish(array)
 
     def destroy_node(self):

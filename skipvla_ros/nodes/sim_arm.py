@@ -293,7 +293,8 @@ class SimArm(Node):
                   **{f"rejected_{k}": v for k, v in sorted(self.rejected_kinds.items())},
                   "last_rejection": self.last_rejection, "seed": self.seed,
                   "task": self.sim.task_text()}
-        array = conversions.diagnostic_array(self.get_clock().now().to_msg(), _status("sim_arm: PyBullet YAM stand-in", level, message, values))
+        status = _status("sim_arm: PyBullet YAM stand-in", level, message, values)
+        array = conversions.diagnostic_array(self.get_clock().now().to_msg(), status)
         self.diag_pub.publish(array)
 
     def destroy_node(self):

@@ -95,7 +95,6 @@ def parse_feature_map(entries: list[str]) -> dict[str, str]:
     return out
 
 
-
 @dataclass
 class Request:
     kind: str  # CHUNK or FEATURES
@@ -360,8 +359,9 @@ class VlaNode(Node):
                     values[f"{kind}_latency_ms_p50"] = f"{np.percentile(samples, 50):.1f}"
                     values[f"{kind}_latency_ms_max"] = f"{max(samples):.1f}"
         values.update(backend=self.backend.describe(), K=self.k, A=self.backend.action_dim, task=self.task)
-        array = conversions.diagnostic_array(self.get_clock().now().to_msg(), DiagnosticStatus(level=DiagnosticStatus.OK, name="vla", message="running",
-                                             hardware_id=self.p.backend, values=conversions.key_values(values)))
+        status = DiagnosticStatus(level=DiagnosticStatus.OK, name="vla", message="running", hardware_id=self.p.backend,
+                                  values=conversions.key_values(values))
+        array = conversions.diagnostic_array(self.get_clock().now().to_msg(), status)
         self.diag_pub.publish(array)
 
     def destroy_node(self):
