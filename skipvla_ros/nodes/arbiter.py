@@ -209,7 +209,8 @@ class Arbiter(Node):
         # The e-stop on its own node and executor thread: the main executor's dispatch, shared by 100 Hz joint
         # states, the control tick and the planner and VLA traffic, was seen to hold a ready e-stop for 100-800 ms
         # on a loaded 2-core machine; a thread that waits on nothing else wakes within milliseconds.
-        self.estop_node = Node(f"{self.get_name()}_estop")
+        # Without the process's global arguments: its `__node:=` remap would name this node after the arbiter.
+        self.estop_node = Node(f"{self.get_name()}_estop", namespace=self.get_namespace(), use_global_arguments=False)
         self.estop_node.create_subscription(Bool, topics.ESTOP, self._on_estop, topics.qos("events"))
         self.estop_executor = SingleThreadedExecutor()
         self.estop_executor.add_node(self.estop_node)
