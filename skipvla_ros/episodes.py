@@ -63,5 +63,9 @@ class EpisodeRunner:
             values = metrics_values(msg)
             if values and int(values["episode"]) > previous and values["result"] != RUNNING:
                 modes = [m.data for m in self.modes.messages]
+                # From the episode's first phase: a mode still in flight from before it (the last episode's
+                # "done", the latched "idle") is not this episode's.
+                first = next((k for k, m in enumerate(modes) if m in ("planner", "vla")), len(modes))
+                modes = modes[first:]
                 return EpisodeRecord(values["result"] == "success", values["result"], values, modes, layout)
         raise TimeoutError(f"episode of {task!r} not finished within {timeout_s:.0f} s")
