@@ -51,29 +51,42 @@ def status(request_id, result, message="", level=DiagnosticStatus.OK):
                             values=[KeyValue(key="result", value=result), KeyValue(key="total_ms", value="5.0")])
 
 
+def play_planner(ros, request, hover):
+    """Answer a plan request with a 1.5 s straight-in-joints trajectory to a top-down pose at ``hover``;
+    returns the goal joints."""
+    q0 = q_now(ros)
+    goal = Kinematics().ik(np.asarray(hover, float), top_down_quat(0.0), seeds=[q0[:6]])
+    times = np.linspace(0.1, 1.5, 15)
+    path = q0[:6] + (goal - q0[:6]) * (times / times[-1])[:, None]
+    ros.status_pub.publish(status(request.frame_id, "success"))
+    ros.plan_pub.publish(conversions.trajectory_msg(ARM, times, path, frame_id=request.frame_id))
+    forwarded = ros.arm_commands.wait(lambda m: len(m.points) == 15 and np.allclose(m.points[-1].positions, goal),
+                                      timeout=5)
+    assert forwarded is not None
+    return goal
+
+
+def play_vla(ros, chunk_request, arm, grip_to):
+    """Answer a chunk request: 30 actions holding ``arm`` while the gripper moves to ``grip_to``."""
+    q = q_now(ros)
+    actions = np.repeat(np.r_[arm, q[6]][None, :], 30, axis=0)
+    actions[:, 6] = np.linspace(q[6], grip_to, 30)
+    ros.chunk_pub.publish(conversions.trajectory_msg(ALL, (np.arange(30) + 1) / 30.0, actions,
+                                                     frame_id=chunk_request.frame_id))
+
+
 def test_planner_then_vla_then_planner_on_a_gripper_toggle(wired):
     ros = wired
     ros.task_pub.publish(String(data="put the red block in the box"))
     request = ros.plan_requests.wait(timeout=5)
     assert ros.modes.wait(lambda m: m.data == "planner", timeout=5)
     # Play the planner: a 1.5 s trajectory to a hover pose.
-    q0 = q_now(ros)
-    goal = Kinematics().ik(np.array([0.3, 0.05, 0.15]), top_down_quat(0.0), seeds=[q0[:6]])
-    times = np.linspace(0.1, 1.5, 15)
-    path = q0[:6] + (goal - q0[:6]) * (times / times[-1])[:, None]
-    ros.status_pub.publish(status(request.frame_id, "success"))
-    ros.plan_pub.publish(conversions.trajectory_msg(ARM, times, path, frame_id=request.frame_id))
-    forwarded = ros.arm_commands.wait(lambda m: len(m.points) == 15, timeout=5)
-    assert np.allclose(forwarded.points[-1].positions, goal)
+    play_planner(ros, request, [0.3, 0.05, 0.15])
     # Arrival within eps_d switches to the VLA, which is asked for a chunk.
     ros.modes.wait(lambda m: m.data == "vla", timeout=6)
     chunk_request = ros.vla_requests.wait(timeout=5)
     # Play the VLA: a chunk that closes the gripper in place.
-    q = q_now(ros)
-    actions = np.repeat(q[None, :], 30, axis=0)
-    actions[:, 6] = np.linspace(q[6], 0.0, 30)
-    ros.chunk_pub.publish(conversions.trajectory_msg(ALL, (np.arange(30) + 1) / 30.0, actions,
-                                                     frame_id=chunk_request.frame_id))
+    play_vla(ros, chunk_request, q_now(ros)[:6], 0.0)
     # The gripper closing is a toggle: back to the planner, with a new plan request.
     ros.modes.wait(lambda m: m.data == "planner" and ros.modes.count > 3, timeout=6)
     second = ros.plan_requests.wait(lambda m: m.frame_id != request.frame_id, timeout=5)
@@ -121,3 +134,29 @@ def test_bad_chunk_is_never_forwarded(wired):
         for point in cmd.points:
             assert np.all(np.isfinite(point.positions))
             assert point.positions[1] <= hi[1] + 1e-9
+
+
+def test_latency_hiding_asks_for_the_chunk_before_the_arrival(graph, wired):
+    """latency_hiding: once a VLA latency was measured, the first chunk of a skill is requested while the
+    planner trajectory has that long to go, and executed on the arrival without a further request."""
+    ros = wired
+    graph.stop("arbiter")
+    graph.start("arbiter", params={"mode": "skipvla", "timeout_s": 60.0, "latency_hiding": True})
+    ros.modes.wait(lambda m: m.data == "idle", timeout=10, new=True)
+    ros.task_pub.publish(String(data="put the red block in the box"))
+    request = ros.plan_requests.wait(timeout=10)
+    play_planner(ros, request, [0.3, 0.05, 0.15])
+    chunk_request = ros.vla_requests.wait(timeout=8)      # no latency measured yet: asked for on the arrival
+    time.sleep(0.6)                                      # a VLA of 0.6 s latency
+    play_vla(ros, chunk_request, q_now(ros)[:6], 0.0)    # closes the gripper: back to the planner
+    second = ros.plan_requests.wait(lambda m: m.frame_id != request.frame_id, timeout=8)
+    goal = play_planner(ros, second, [0.32, -0.08, 0.2])
+    early = ros.vla_requests.wait(lambda m: m.frame_id != chunk_request.frame_id, timeout=5)
+    assert ros.modes.messages[-1].data == "planner", "the chunk was asked for before the arrival"
+    ros.arm_commands.clear()
+    seen = ros.modes.count
+    play_vla(ros, early, goal, 0.0)
+    ros.modes.wait(lambda m: m.data == "vla" and ros.modes.count > seen, timeout=6)
+    forwarded = ros.arm_commands.wait(lambda m: len(m.points) == 25, timeout=2)
+    assert np.allclose(forwarded.points[0].positions, goal, atol=1e-6)
+    assert ros.vla_requests.messages[-1].frame_id == early.frame_id, "executed without a second request"

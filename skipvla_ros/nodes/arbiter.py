@@ -176,6 +176,7 @@ class Arbiter(Node):
         self.chunk_retry = 0
         self.next_chunk_at = 0.0
         self.chunk_error: str | None = None  # why the outstanding request failed (the VLA's error status)
+        self.early_chunk: JointTrajectory | None = None  # latency hiding: the chunk that came in planner mode
         self.vla_latency_s = 0.0
         # safety
         self.js_stamp = 0.0                    # header stamp of the last accepted joint state
@@ -415,7 +416,10 @@ class Arbiter(Node):
             self.episode.planner_fallbacks += 1
             self.indicator.force(ind.Source.VLA)
         self._set_mode(VLA, reason)
-        if self.chunk_id is None:
+        early, self.early_chunk = self.early_chunk, None
+        if early is not None and early.header.frame_id == self.chunk_id:
+            self._execute_chunk(early)
+        elif self.chunk_id is None:
             self._request_chunk()
 
     def _request_chunk(self) -> None:
@@ -483,46 +487,53 @@ class Arbiter(Node):
     def _on_chunk(self, msg: JointTrajectory) -> None:
         with self.lock:
             probing = self.mode == FAULT and self.fault_cause == "vla"
-            if msg.header.frame_id != self.chunk_id or not (self.mode == VLA or probing) or self.q is None:
+            if msg.header.frame_id != self.chunk_id or self.q is None:
                 return
-            now = self._now()
-            self.vla_latency_s = now - self.chunk_sent
-            try:
-                if not 0 < len(msg.points) <= MAX_CHUNK_POINTS:
-                    raise conversions.ConversionError(f"{len(msg.points)} points: 1 to {MAX_CHUNK_POINTS} expected")
-                times, positions, _ = conversions.trajectory_arrays(msg)
-                names = list(msg.joint_names)
-                if set(names) != set(robot_model.ALL_JOINTS):
-                    raise conversions.ConversionError(f"chunk joints {names}, expected {list(robot_model.ALL_JOINTS)}")
-                actions = np.asarray(positions, dtype=float)[: self.p.n_action_steps]
-                actions = actions[:, [names.index(n) for n in robot_model.ALL_JOINTS]]
-                steps = (np.arange(len(actions)) + 1) / self.p.control_rate_hz
-                arm = self._validate(self.arm_limits, robot_model.ARM_JOINTS, steps, actions[:, :6], self.q[:6])
-                grip = self._validate(self.grip_limits, (robot_model.GRIPPER_JOINT,), steps, actions[:, 6:],
-                                      self.q[6:])
-            except traj.TrajectoryRejected as exc:
-                self._hold()
-                if exc.kind != "start":
-                    self._chunk_rejected(exc)
-                    return
-                # Sound in itself, but it starts where the arm was when the observation was taken, not where it
-                # is: the arm is stopped and a new chunk requested (no VLA failure: not counted towards a fault).
-                self._reject("chunk_start", f"{self.chunk_id}: {exc}")
-                self.episode.chunks_out_of_reach += 1
-                self.chunk_id, self.chunk_error = None, None
-                self.next_chunk_at = now + self.p.chunk_retry_delay_s
-                return
-            except (conversions.ConversionError, ValueError, IndexError) as exc:
-                self._hold()
+            self.vla_latency_s = self._now() - self.chunk_sent
+            if self.mode == PLANNER:  # latency hiding: asked for before the arrival, executed on it (_enter_vla)
+                self.early_chunk = msg
+            elif self.mode == VLA or probing:
+                self._execute_chunk(msg, probing)
+
+    def _execute_chunk(self, msg: JointTrajectory, probing: bool = False) -> None:
+        """The requested chunk, validated: its first ``n_action_steps`` actions to the controllers."""
+        now = self._now()
+        try:
+            if not 0 < len(msg.points) <= MAX_CHUNK_POINTS:
+                raise conversions.ConversionError(f"{len(msg.points)} points: 1 to {MAX_CHUNK_POINTS} expected")
+            times, positions, _ = conversions.trajectory_arrays(msg)
+            names = list(msg.joint_names)
+            if set(names) != set(robot_model.ALL_JOINTS):
+                raise conversions.ConversionError(f"chunk joints {names}, expected {list(robot_model.ALL_JOINTS)}")
+            actions = np.asarray(positions, dtype=float)[: self.p.n_action_steps]
+            actions = actions[:, [names.index(n) for n in robot_model.ALL_JOINTS]]
+            steps = (np.arange(len(actions)) + 1) / self.p.control_rate_hz
+            arm = self._validate(self.arm_limits, robot_model.ARM_JOINTS, steps, actions[:, :6], self.q[:6])
+            grip = self._validate(self.grip_limits, (robot_model.GRIPPER_JOINT,), steps, actions[:, 6:],
+                                  self.q[6:])
+        except traj.TrajectoryRejected as exc:
+            self._hold()
+            if exc.kind != "start":
                 self._chunk_rejected(exc)
                 return
-            self.chunk_id = None
-            self.chunk_retry = 0
-            if probing:
-                self._resume("the VLA answered again", have_chunk=True)
-            self.arm_pub.publish(conversions.trajectory_msg(robot_model.ARM_JOINTS, steps, arm))
-            self.grip_pub.publish(conversions.trajectory_msg((robot_model.GRIPPER_JOINT,), steps, grip))
-            self.next_chunk_at = now + len(actions) / self.p.control_rate_hz
+            # Sound in itself, but it starts where the arm was when the observation was taken, not where it
+            # is: the arm is stopped and a new chunk requested (no VLA failure: not counted towards a fault).
+            self._reject("chunk_start", f"{self.chunk_id}: {exc}")
+            self.episode.chunks_out_of_reach += 1
+            self.chunk_id, self.chunk_error = None, None
+            self.next_chunk_at = now + self.p.chunk_retry_delay_s
+            return
+        except (conversions.ConversionError, ValueError, IndexError) as exc:
+            self._hold()
+            self._chunk_rejected(exc)
+            return
+        self.chunk_id = None
+        self.chunk_retry = 0
+        if probing:
+            self._resume("the VLA answered again", have_chunk=True)
+        self.arm_pub.publish(conversions.trajectory_msg(robot_model.ARM_JOINTS, steps, arm))
+        self.grip_pub.publish(conversions.trajectory_msg((robot_model.GRIPPER_JOINT,), steps, grip))
+        self.next_chunk_at = now + len(actions) / self.p.control_rate_hz
 
     def _chunk_rejected(self, exc: Exception) -> None:
         """A malformed chunk: a failed request (the tick retries, then faults)."""
