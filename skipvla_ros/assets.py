@@ -16,7 +16,7 @@ import os
 import shutil
 from pathlib import Path
 
-DEMO_VERSION = "1"
+DEMO_VERSION = "2"
 DEMO_CACHE = "~/.cache/skipvla_ros/demo"
 MARKER = ".skipvla_built.json"
 
@@ -26,8 +26,8 @@ MARKER = ".skipvla_built.json"
 # colour (a linear probe's held-out R^2 ~0.1, against ~0.55 at 256 px).
 DEMO_POLICY_SPEC = {"vision_image_size": 256}
 DEMO_TASKS = ("single",)
-DEMO_EPISODES = 24
-DEMO_FRAME_STRIDE = 3      # 10 fps
+DEMO_EPISODES = 60         # recorded in about 12 min here; the scorer's held-out accuracy grows with them
+DEMO_FRAME_STRIDE = 10     # 3 fps: neighbouring frames of a segment add little
 DEMO_EPOCHS = 40
 
 

@@ -101,12 +101,27 @@ def wait_ready(graph: Graph, nodes=("vla", "box_detector", "planner"), timeout: 
             waiting -= {s.name.split(":")[0].strip() for s in msg.status}
 
 
+def arbiter_params(mode: str) -> dict:
+    """The arbiter's parameters of an experiment mode: an indicator mode (``skipvla``, ``vla_only``,
+    ``height``), with ``+hiding`` for latency hiding on or ``-hiding`` for it off (else the default)."""
+    from skipvla_ros.core.indicator import KINDS
+
+    for suffix, on in (("+hiding", True), ("-hiding", False)):
+        if mode.endswith(suffix) and mode[: -len(suffix)] in KINDS:
+            return {"mode": mode[: -len(suffix)], "latency_hiding": on}
+    if mode not in KINDS:
+        raise ValueError(f"unknown mode {mode!r}: one of {KINDS}, optionally with +hiding or -hiding")
+    return {"mode": mode}
+
+
 def run_modes(graph: Graph, task: str, modes: list[str], episodes: int, latency_s: float, log=print) -> list[Row]:
-    """Episodes of ``task`` in each mode on a running graph; the arbiter is restarted per mode."""
+    """Episodes of ``task`` in each mode (:func:`arbiter_params`) on a running graph; the arbiter is
+    restarted per mode."""
     rows = []
     for mode in modes:
+        params = arbiter_params(mode)
         graph.stop("arbiter")
-        graph.start("arbiter", params={"mode": mode})
+        graph.start("arbiter", params=params)
         with graph.client(f"experiment_{mode}") as ros:
             runner = EpisodeRunner(ros)
             records = []

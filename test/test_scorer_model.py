@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from skipvla_ros.core.scorer import ScorerConfig, TargetScorer
+from skipvla_ros.core.scorer import ScorerConfig, TargetScorer, grid_coordinates, grid_spec
 
 
 def make(t=41, d=32):
@@ -17,8 +17,8 @@ def test_scores_per_box_with_padding_masked():
     model = make()
     boxes = torch.randn(2, 5, 6)
     mask = torch.tensor([[True] * 5, [True, True, False, False, False]])
-    scores, aux = model(boxes, mask, torch.randn(2, 41, 32), torch.randn(2, 7))
-    assert scores.shape == (2, 5) and aux.shape == (2, 5, 3)
+    scores, aux, wanted = model(boxes, mask, torch.randn(2, 41, 32), torch.randn(2, 7))
+    assert scores.shape == (2, 5) and aux.shape == (2, 5, 3) and wanted.shape == (2, 3)
     assert torch.isinf(scores[1, 2:]).all() and torch.isfinite(scores[0]).all()
 
 
@@ -72,7 +72,7 @@ def test_learns_a_toy_problem_where_one_token_decides_the_target():
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     for _ in range(300):
         boxes, mask, tokens, state, label = batch(64)
-        scores, _ = model(boxes, mask, tokens, state)
+        scores, _, _ = model(boxes, mask, tokens, state)
         loss = torch.nn.functional.cross_entropy(scores, label)
         opt.zero_grad()
         loss.backward()
@@ -81,3 +81,17 @@ def test_learns_a_toy_problem_where_one_token_decides_the_target():
     with torch.no_grad():
         accuracy = (model(boxes, mask, tokens, state)[0].argmax(-1) == label).float().mean().item()
     assert accuracy > 0.95, accuracy
+
+
+def test_grid_prior_places_a_box_on_its_image_tokens():
+    """A point on the optical axis lands in the middle of the picture: 320x240 resized to 256x192 and padded
+    at the top to 256x256, on an 8x8 token grid, that is column 4, row 5; the box's attention peaks there."""
+    camera = {"width": 320, "height": 240, "fx": 200.0, "fy": 200.0, "cx": 159.5, "cy": 119.5}
+    grid = grid_spec(2, 8, 8, (320, 240), (256, 256), camera, np.eye(4))
+    where = grid_coordinates(grid, torch.tensor([[0.0, 0.0, 1.0], [0.2, 0.0, 1.0]]))
+    assert torch.allclose(where[0], torch.tensor([4.0, 5.0]), atol=1e-4)
+    assert torch.allclose(where[1], torch.tensor([4.0 + 40 / 1.25 / 32, 5.0]), atol=1e-4)  # 40 px right
+    model = TargetScorer(ScorerConfig(token_dim=8, num_tokens=70, grid=grid))
+    bias = model._grid_bias(torch.tensor([[[0.0, 0.0, 1.0, 0.1, 0.1, 0.1]]]), 70, None)   # [heads, 1, 70]
+    assert int(bias[0, 0].argmax()) == 2 + 4 * 8 + 3       # row 4 (centre 4.5), column 3 (centre 3.5): nearest cells
+    assert bias.shape == (model.config.heads, 1, 70)

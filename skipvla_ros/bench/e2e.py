@@ -25,6 +25,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true")
     parser.add_argument("--episodes", type=int, default=None, help="episodes per task and mode at 0.25 s")
     parser.add_argument("--sweep-episodes", type=int, default=5, help="episodes per task and mode at 0.05 / 1.0 s")
+    parser.add_argument("--tasks", default=None, help="only these tasks (comma-separated; a partial run)")
+    parser.add_argument("--modes", default=None, help="these modes instead (comma-separated; e.g. skipvla+hiding,"
+                        "skipvla-hiding measures latency hiding)")
+    parser.add_argument("--latencies", default=None, help="only these emulated latencies [s] (comma-separated)")
     parser.add_argument("--out", default="out/bench_e2e", help="CDF plots and node logs")
     parser.add_argument("--cache", default=None, help="asset cache (default ~/.cache/skipvla_ros/demo)")
     args = parser.parse_args(argv)
@@ -40,6 +44,13 @@ def main(argv: list[str] | None = None) -> int:
         plan = [(0.25, ("single", "multi", "stack"), MODES, n),
                 (0.05, ("single", "multi"), MODES, args.sweep_episodes),
                 (1.0, ("single", "multi"), MODES, args.sweep_episodes)]
+    if args.tasks or args.modes or args.latencies:     # a partial run
+        tasks_only = args.tasks.split(",") if args.tasks else None
+        latencies = [float(x) for x in args.latencies.split(",")] if args.latencies else None
+        plan = [(latency, tuple(t for t in tasks if tasks_only is None or t in tasks_only),
+                 tuple(args.modes.split(",")) if args.modes else modes, n)
+                for latency, tasks, modes, n in plan if latencies is None or latency in latencies]
+        plan = [step for step in plan if step[1]]
     assets = ensure_demo_assets(args.cache)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

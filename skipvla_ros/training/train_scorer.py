@@ -6,9 +6,10 @@
   ``DIR/meta/skipvla_tokens/<key>.npz`` (float16), the key made of the dataset's and the policy's
   fingerprints, per frame: a second run, or a run over more labelled frames, computes only what is
   missing.
-- Loss: the cross-entropy over the frame's boxes (Eq. 12) plus ``aux_weight`` x the mean squared error
-  of the auxiliary head's colour of each box (the labels' ``box_rgb``; the probe in
-  shared/notes/scorer-probe.md found cross-entropy alone stalls).
+- Loss: the cross-entropy over the frame's boxes (Eq. 12) plus ``aux_weight`` x the mean squared errors
+  of the auxiliary heads: each box's colour (the labels' ``box_rgb``; the probe in
+  shared/notes/scorer-probe.md found cross-entropy alone stalls) and the target box's colour read from
+  the context (the ``box_rgb`` of the label).
 - Held-out episodes (``val_fraction`` of each task's, drawn with ``seed``) for validation; the weights
   of the epoch with the best validation accuracy are kept. Fixed seed, Adam with a cosine schedule.
 - Output folder: ``scorer.pt`` + ``scorer.json`` (``TargetScorer.save``; ``extra``: the feature source,
@@ -18,6 +19,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import json
 import os
@@ -97,17 +99,38 @@ class TokenCache:
         os.replace(tmp, self.path)
 
 
+@functools.lru_cache(maxsize=1)
+def _backend(policy_path: str, torch_threads: int):
+    from skipvla_ros.vla.backends import LeRobotBackend
+
+    return LeRobotBackend(policy_path, torch_threads=torch_threads)
+
+
+def token_grid(ds, policy_path: str, torch_threads: int = 0) -> dict | None:
+    """``ScorerConfig.grid`` of the dataset's workspace camera under the policy (None: layout not known)."""
+    import dataclasses
+
+    from skipvla_ros.core.scorer import grid_spec
+
+    from skipvla_ros.vla.backends import WORKSPACE
+
+    layout = _backend(policy_path, torch_threads).token_grid(WORKSPACE)
+    if layout is None:
+        return None
+    return grid_spec(camera=dataclasses.asdict(ds.workspace_camera), T_base_camera=ds.T_base_camera, **layout)
+
+
 def vl_tokens(ds, indices, policy_path: str, progress: bool = True, torch_threads: int = 0):
     """{frame index: tokens [T, d] float32} of the frames, from the cache or the frozen policy; and the
     feature source text."""
     from tqdm import tqdm
 
-    from skipvla_ros.vla.backends import LeRobotBackend, Observation
+    from skipvla_ros.vla.backends import Observation
 
     key = hashlib.sha256(f"{ds.fingerprint()}:{policy_fingerprint(policy_path)}".encode()).hexdigest()[:16]
     cache = TokenCache(ds.root / TOKENS_DIR / f"{key}.npz")
     todo = cache.missing(indices)
-    backend = LeRobotBackend(policy_path, torch_threads=torch_threads)
+    backend = _backend(policy_path, torch_threads)
     source = feature_source(policy_path, backend)
     if todo:
         last_save = time.perf_counter()
@@ -200,10 +223,16 @@ def losses(model, s: Samples, aux_weight: float):
     import torch
     import torch.nn.functional as F
 
-    scores, aux = model(s.boxes, s.box_mask, s.tokens, s.state, s.token_mask)
+    scores, aux, wanted = model(s.boxes, s.box_mask, s.tokens, s.state, s.token_mask)
     ce = F.cross_entropy(scores, s.target)
     known = s.box_mask & torch.isfinite(s.rgb).all(-1)
-    aux_loss = F.mse_loss(aux[known], s.rgb[known]) if known.any() else scores.new_zeros(())
+    target_rgb = s.rgb[torch.arange(len(s.target)), s.target]
+    known_target = torch.isfinite(target_rgb).all(-1)
+    aux_loss = scores.new_zeros(())
+    if known.any():
+        aux_loss = aux_loss + F.mse_loss(aux[known], s.rgb[known])
+    if known_target.any():
+        aux_loss = aux_loss + F.mse_loss(wanted[known_target], target_rgb[known_target])
     correct = int((scores.argmax(-1) == s.target).sum())
     return ce + aux_weight * aux_loss, ce.item(), aux_loss.item(), correct
 
@@ -218,7 +247,7 @@ def evaluate(model, s: Samples, batch_size: int = 512) -> dict:
     with torch.no_grad():
         for a in range(0, len(s), batch_size):
             b = s.take(slice(a, a + batch_size))
-            scores, _ = model(b.boxes, b.box_mask, b.tokens, b.state, b.token_mask)
+            scores, _, _ = model(b.boxes, b.box_mask, b.tokens, b.state, b.token_mask)
             hits[a:a + batch_size] = (scores.argmax(-1) == b.target).numpy()
     out = {"accuracy": float(hits.mean()) if len(s) else float("nan"), "frames": int(len(s)),
            "per_task": {k: float(hits[s.kind == k].mean()) for k in sorted(set(s.kind))},
@@ -293,7 +322,7 @@ def train_scorer(dataset: str | Path, policy: str, out: str | Path, config: Trai
     state = train.state.numpy()
     scorer_config = ScorerConfig(token_dim=train.tokens.shape[2], num_tokens=max(lengths), min_tokens=min(lengths),
                                  model_dim=config.model_dim, heads=config.heads, fourier_bands=config.fourier_bands,
-                                 dropout=config.dropout,
+                                 dropout=config.dropout, grid=token_grid(ds, policy, config.torch_threads),
                                  state_mean=state.mean(0).tolist(), state_std=(state.std(0) + 1e-3).tolist())
     model = TargetScorer(scorer_config)
     opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)

@@ -281,6 +281,30 @@ class LeRobotBackend(Backend):
         tokens = self.tap.tokens if self.tap is not None else None
         return ChunkResult(actions, tokens, Timing(time.perf_counter() - t0))
 
+    def token_grid(self, camera: str) -> dict | None:
+        """Where ``camera``'s image tokens sit in the VL tokens: {offset, rows, cols, policy_input [w, h],
+        padded [w, h]} (see ``core.scorer.grid_spec``); None where not known: policies other than SmolVLA
+        (PI0/PI05 are not built here to check their layout), image special tokens on, a camera the policy
+        does not read."""
+        import torch
+
+        config = self.policy.config
+        if self.policy_type != "smolvla" or getattr(config, "add_image_special_tokens", False) \
+                or not config.resize_imgs_with_padding:
+            return None
+        images = [(key, shape) for key, shape, is_image in self.inputs.values() if is_image]
+        index = [key for key, _ in images].index(camera) if camera in [key for key, _ in images] else None
+        if index is None:
+            return None
+        width, height = config.resize_imgs_with_padding
+        with torch.inference_mode():
+            n = int(self.policy.model.vlm_with_expert.embed_image(torch.zeros(1, 3, height, width)).shape[1])
+        side = int(round(n ** 0.5))
+        if side * side != n or width != height:
+            return None
+        _, h, w = images[index][1]
+        return {"offset": index * n, "rows": side, "cols": side, "policy_input": [w, h], "padded": [width, height]}
+
     def features(self, obs: Observation, task: str) -> FeaturesResult:
         import torch
 
