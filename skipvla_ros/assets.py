@@ -20,11 +20,12 @@ DEMO_VERSION = "2"
 DEMO_CACHE = "~/.cache/skipvla_ros/demo"
 MARKER = ".skipvla_built.json"
 
-# The demo's sizes: modest, so that the first `make demo` builds in a few minutes on 2 cores.
-# The tiny SmolVLA sees 256 px images (64 VL tokens per camera, as many as a real SmolVLA has per image):
-# at make-tiny-policy's default 128 px (16 tokens per camera) its random tokens hardly tell a block's
-# colour (a linear probe's held-out R^2 ~0.1, against ~0.55 at 256 px).
-DEMO_POLICY_SPEC = {"vision_image_size": 256}
+# The demo's sizes: modest, so that the first `make demo` builds in about 15 min on 2 cores.
+# The tiny SmolVLA sees 512 px images (a 16 x 16 grid of 256 VL tokens per camera): its random tokens tell
+# a block's colour only at a fine grid. At 128 px (16 tokens per camera) a linear probe's held-out R^2 of
+# the colour was ~0.1, at 256 px (8 x 8) ~0.55; the scorer picked the reach target at a segment's start
+# in 0.5 of held-out frames at 256 px, 1.0 at 512 px (README, Benchmarks).
+DEMO_POLICY_SPEC = {"vision_image_size": 512}
 DEMO_TASKS = ("single",)
 DEMO_EPISODES = 60         # recorded in about 12 min here; the scorer's held-out accuracy grows with them
 DEMO_FRAME_STRIDE = 10     # 3 fps: neighbouring frames of a segment add little

@@ -1,17 +1,16 @@
-"""``skipvla demo`` (README's first command, via ``make demo``): the graph on the PyBullet stand-in, and what
-happened.
+"""``skipvla demo`` (README's first command, via ``make demo``): SkipVLA against the VLA alone on the whole
+graph on the PyBullet stand-in, and what happened.
 
-By default it starts ``sim_arm`` (the PyBullet YAM stand-in) and drives it with the scripted sim expert (a
-stand-in for a VLA) through the topics only, episode after episode, printing each and a summary.
-
-``--full`` is SkipVLA against the VLA alone on the whole graph (being completed: the scorer's training does
-not reach its accuracy goal yet, see README "Status"). It brings up ``sim_arm`` (the PyBullet YAM stand-in), ``camera_bridge``, ``box_detector``, ``vla`` (the
+It brings up ``sim_arm`` (the PyBullet YAM stand-in), ``camera_bridge``, ``box_detector``, ``vla`` (the
 ``scripted`` backend: the scripted sim expert as a STAND-IN for the VLA's actions, with an emulated
 latency, and VL tokens from a tiny SmolVLA built offline), ``planner`` (with a scorer trained on recorded
 stand-in demonstrations) and ``arbiter``; runs episodes of ``single`` in ``skipvla`` mode and in
 ``vla_only`` mode; prints a table like the paper's and writes a CDF plot of success against wall-clock
 budget. The first run builds the tiny policy, records demonstrations, labels and trains the scorer (with
-progress bars) and caches them; later runs reuse the cache.
+progress bars; about 15 min on 2 cores) and caches them; later runs reuse the cache.
+
+``--expert``: only ``sim_arm``, driven by the scripted sim expert (a stand-in for a VLA) through the
+topics, episode after episode (no assets to build).
 """
 
 from __future__ import annotations
@@ -22,7 +21,7 @@ from pathlib import Path
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--full", action="store_true", help="the whole graph, SkipVLA against VLA-only")
+    parser.add_argument("--expert", action="store_true", help="only the stand-in arm, driven by the scripted expert")
     parser.add_argument("--task", default="single", choices=("single", "multi", "stack"))
     parser.add_argument("--episodes", type=int, default=3, help="episodes per mode")
     parser.add_argument("--modes", default="skipvla,vla_only", help="arbiter modes to compare")
@@ -33,7 +32,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_cli(args) -> int:
-    return run_full(args) if args.full else run_expert(args)
+    return run_expert(args) if args.expert else run_full(args)
 
 
 def run_expert(args) -> int:

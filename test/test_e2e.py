@@ -62,3 +62,12 @@ def test_with_the_planner_failing_the_vla_takes_every_transit(graph, graph_asset
     assert record.success, (record.result, record.metrics)
     assert int(record.metrics["planner_fallbacks"]) >= 1
     assert "vla" in record.modes and float(record.metrics["time_vla_s"]) > 0
+
+
+def test_experiment_modes_name_the_arbiter_parameters():
+    assert experiment.arbiter_params("vla_only") == {"mode": "vla_only"}
+    assert experiment.arbiter_params("skipvla+hiding") == {"mode": "skipvla", "latency_hiding": True}
+    assert experiment.arbiter_params("height-hiding") == {"mode": "height", "latency_hiding": False}
+    for bad in ("fast", "skipvla+fast", "+hiding"):
+        with pytest.raises(ValueError, match="unknown mode"):
+            experiment.arbiter_params(bad)

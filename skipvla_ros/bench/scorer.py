@@ -1,13 +1,13 @@
 """``skipvla bench scorer``: top-1 target accuracy of the trained scorer on held-out sim episodes, and its
 inference time.
 
-Training data: scripted sim expert (STAND-IN) demonstrations of ``--tasks`` (``skipvla record``, layout
-seeds from 0), labelled (``skipvla label``), a scorer trained on the VL tokens of ``--policy`` (default:
-the tiny SmolVLA with random weights, built offline). Test data: fresh episodes of each task with
-layout seeds from 100000 (never trained on), labelled the same way. Accuracy: the share of labelled
+Training data, per task: scripted sim expert (STAND-IN) demonstrations (``skipvla record``, layout seeds
+from 0), labelled (``skipvla label``); one scorer per task trained on the VL tokens of ``--policy``
+(default: the tiny SmolVLA with random weights, built offline). Test data: fresh episodes of each task
+with layout seeds from 100000 (never trained on), labelled the same way. Accuracy: the share of labelled
 test frames whose argmax box is the label, per task (all frames of every reach-and-place segment), and
-at segment starts (where the planner queries it online). Everything is built once under ``--work`` and
-reused. Timing: ``TargetScorer.select`` with ``--boxes`` boxes at the scorer's token count and width,
+at segment starts (where the planner queries it online: the figure that decides a transit's target).
+Everything is built once under ``--work`` and reused. Timing: ``TargetScorer.select`` with ``--boxes`` boxes at the scorer's token count and width,
 one torch thread. Goal: >= 95 % on ``single`` and ``multi``; p95 <= 5 ms for 16 boxes. Last line:
 ``{"bench": "scorer", "accuracy": {"single": ..., "multi": ..., "stack": ...}, "ms_p95": ..., "features": "..."}``.
 """
@@ -53,14 +53,15 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="skipvla bench scorer", description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="fewer episodes (minutes, from a cold cache)")
     parser.add_argument("--tasks", default=",".join(TASKS))
-    parser.add_argument("--train-episodes", type=int, default=None, help="training episodes per task (default 80;"
+    parser.add_argument("--train-episodes", type=int, default=None, help="training episodes per task (default 120;"
                         " --quick 24)")
     parser.add_argument("--test-episodes", type=int, default=None, help="test episodes per task (default 20; --quick 5)")
-    parser.add_argument("--frame-stride", type=int, default=3, help="record a frame every N control steps (3: 10 fps)")
+    parser.add_argument("--frame-stride", type=int, default=10, help="record a frame every N control steps (10: 3 fps)")
     parser.add_argument("--policy", default=None, help="lerobot checkpoint (default: the tiny SmolVLA, built in --work)")
-    parser.add_argument("--tiny-image-size", type=int, default=256,
-                        help="the tiny SmolVLA's vision input side [px] (256: 64 tokens per camera; 128: 16)")
-    parser.add_argument("--scorer", default=None, help="a trained scorer to test instead of training one")
+    parser.add_argument("--tiny-image-size", type=int, default=512,
+                        help="the tiny SmolVLA's vision input side [px] (512: 256 tokens per camera; 256: 64)")
+    parser.add_argument("--scorer", default=None, help="a trained scorer to test on every task instead of training"
+                        " one per task")
     parser.add_argument("--epochs", type=int, default=40)
     parser.add_argument("--work", default="~/.cache/skipvla_ros/bench_scorer", help="datasets, policy and scorer")
     parser.add_argument("--boxes", type=int, default=16, help="boxes per timed call")
@@ -71,20 +72,22 @@ def main(argv: list[str] | None = None) -> int:
     from skipvla_ros.training.train_scorer import evaluate_dataset
 
     tasks = [t for t in args.tasks.split(",") if t]
-    n_train = args.train_episodes or (24 if args.quick else 80)
+    n_train = args.train_episodes or (24 if args.quick else 120)
     n_test = args.test_episodes or (5 if args.quick else 20)
     work = Path(args.work).expanduser().resolve()
     policy = (Path(args.policy).expanduser() if args.policy else
               assets.ensure_policy(work / f"tiny_smolvla_{args.tiny_image_size}",
                                    {"vision_image_size": args.tiny_image_size}))
-    scorer = Path(args.scorer).expanduser() if args.scorer else None
-    if scorer is None:
-        train = assets.ensure_dataset(work / f"train-{'-'.join(tasks)}-{n_train}-x{args.frame_stride}", tasks,
-                                      n_train, seed=0, frame_stride=args.frame_stride)
-        scorer = assets.ensure_scorer(work / f"scorer-{train.name}-{assets.policy_key(policy)}", train, policy,
-                                      epochs=args.epochs)
-    accuracy, at_start, frames, features = {}, {}, {}, ""
+    accuracy, at_start, frames, features, scorers = {}, {}, {}, "", {}
     for task in tasks:
+        if args.scorer:
+            scorer = Path(args.scorer).expanduser()
+        else:
+            train = assets.ensure_dataset(work / f"train-{task}-{n_train}-x{args.frame_stride}", [task], n_train,
+                                          seed=0, frame_stride=args.frame_stride)
+            scorer = assets.ensure_scorer(work / f"scorer-{train.name}-{assets.policy_key(policy)}", train, policy,
+                                          epochs=args.epochs)
+        scorers[task] = str(scorer)
         test = assets.ensure_dataset(work / f"test-{task}-{n_test}-x{args.frame_stride}", [task], n_test,
                                      seed=TEST_SEED, frame_stride=args.frame_stride)
         result = evaluate_dataset(scorer, test, str(policy))
@@ -95,12 +98,12 @@ def main(argv: list[str] | None = None) -> int:
         print(f"[bench scorer] {task}: top-1 {result['accuracy']:.3f} over {result['frames']} held-out frames,"
               f" {result['at_segment_start']:.3f} at {result['segment_starts']} segment starts", file=sys.stderr,
               flush=True)
-    timing = time_select(scorer, args.boxes, args.calls)
+    timing = time_select(scorers[tasks[0]], args.boxes, args.calls)
     print(json.dumps({"bench": "scorer", "accuracy": accuracy, "ms_p95": round(timing["ms_p95"], 3),
                       "features": features, "accuracy_at_segment_start": at_start, "test_frames": frames,
                       "test_episodes": n_test, "train_episodes": None if args.scorer else n_train,
                       "ms_p50": round(timing["ms_p50"], 3), "timed": {k: timing[k] for k in ("boxes", "tokens", "torch_threads")},
-                      "scorer": str(scorer),
+                      "scorers": scorers,
                       "note": "scripted sim expert demonstrations and PyBullet scenes are stand-ins"}), flush=True)
     return 0
 

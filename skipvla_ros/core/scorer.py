@@ -14,13 +14,21 @@ stalled at chance on which block to pick:
   the box's image crop, which any dataset with camera intrinsics and extrinsics has), trained beside the
   cross-entropy of Eq. 12 by ``skipvla train-scorer``.
 
-One addition of ours: a context read of the tokens (a learned query plus the state embedding, attending
-over the same keys and values) that predicts, with its own head, the colour of the *target* box (known
-from the labels). The box query carries only geometry and state, so on its own the score head would have
-to find the instruction's colour word through each box's attention. The score head reads the attended
-feature, the box query, the context and the squared distance between the box's colour and the wanted
-colour. Measured on held-out sim episodes (README, Benchmarks), this moved the reach segments, where all
-the error was.
+Additions of ours, each measured on held-out sim episodes (README, Benchmarks), where all the error was in
+the reach segments (which block the instruction names), worst at a segment's start, where the planner
+queries the scorer:
+
+- a context read of the tokens (a learned query plus the state embedding, attending over the same keys
+  and values) that predicts, with its own head, the colour of the *target* box (known from the labels).
+  The score head reads the attended feature, the box query, the context and the squared distance between
+  the box's colour and the wanted colour;
+- the state is the gripper opening alone (``state_used``): with the arm joints the scorer learnt that the
+  target is where the arm heads, right mid-segment and useless at its start;
+- an attention prior (``grid``): where the policy's token layout is known (SmolVLA: a square grid of image
+  tokens per camera, in raster order, over the image resized and padded at the left and top), each box's
+  attention over the workspace camera's tokens is biased by a Gaussian of the distance from its centroid's
+  projection (the camera's intrinsics and extrinsics are in the dataset), of a learned width per head.
+  The box is then found in the tokens without learning the camera projection from a few thousand frames.
 
 Only this module trains; the VLA stays frozen. Weights and config are saved together in one folder.
 """
