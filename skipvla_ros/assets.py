@@ -27,7 +27,7 @@ MARKER = ".skipvla_built.json"
 # in 0.5 of held-out frames at 256 px, 1.0 at 512 px (README, Benchmarks).
 DEMO_POLICY_SPEC = {"vision_image_size": 512}
 DEMO_TASKS = ("single",)
-DEMO_EPISODES = 60         # recorded in about 12 min here; the scorer's held-out accuracy grows with them
+DEMO_EPISODES = 120        # recorded in about 20 min here; with 60 the scorer reached 0.82 held-out, with 120 1.0
 DEMO_FRAME_STRIDE = 10     # 3 fps: neighbouring frames of a segment add little
 DEMO_EPOCHS = 40
 

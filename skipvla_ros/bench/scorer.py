@@ -64,6 +64,8 @@ def main(argv: list[str] | None = None) -> int:
                         " one per task")
     parser.add_argument("--epochs", type=int, default=40)
     parser.add_argument("--work", default="~/.cache/skipvla_ros/bench_scorer", help="datasets, policy and scorer")
+    parser.add_argument("--torch-threads", type=int, default=1, help="torch threads of the training (0: torch's"
+                        " default; more than one was 10x slower here beside other work on 2 cores)")
     parser.add_argument("--boxes", type=int, default=16, help="boxes per timed call")
     parser.add_argument("--calls", type=int, default=500, help="timed calls")
     args = parser.parse_args(argv)
@@ -86,7 +88,7 @@ def main(argv: list[str] | None = None) -> int:
             train = assets.ensure_dataset(work / f"train-{task}-{n_train}-x{args.frame_stride}", [task], n_train,
                                           seed=0, frame_stride=args.frame_stride)
             scorer = assets.ensure_scorer(work / f"scorer-{train.name}-{assets.policy_key(policy)}", train, policy,
-                                          epochs=args.epochs)
+                                          epochs=args.epochs, torch_threads=args.torch_threads)
         scorers[task] = str(scorer)
         test = assets.ensure_dataset(work / f"test-{task}-{n_test}-x{args.frame_stride}", [task], n_test,
                                      seed=TEST_SEED, frame_stride=args.frame_stride)
