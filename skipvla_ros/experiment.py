@@ -4,7 +4,8 @@ figure). ``skipvla demo`` and ``skipvla bench e2e`` are thin over it.
 
 Fairness: every mode runs on the same graph with the same stand-in VLA (the scripted expert behind the
 ``vla`` node's ``scripted`` backend: same emulated latency, chunk size, n_action_steps, control rate and
-expert speed); only the arbiter's ``mode`` differs. A VLA query is any forward pass: chunk requests and
+expert speed) and the same layouts (the stand-in restarts at the same seed for each mode); only the
+arbiter's ``mode`` differs. A VLA query is any forward pass: chunk requests and
 features-only requests (the planner's) both count.
 """
 
@@ -116,11 +117,15 @@ def arbiter_params(mode: str) -> dict:
 
 def run_modes(graph: Graph, task: str, modes: list[str], episodes: int, latency_s: float, log=print) -> list[Row]:
     """Episodes of ``task`` in each mode (:func:`arbiter_params`) on a running graph; the arbiter is
-    restarted per mode."""
+    restarted per mode, and so is the stand-in arm (at its first seed again): every mode gets the same
+    layouts."""
     rows = []
-    for mode in modes:
+    for k, mode in enumerate(modes):
         params = arbiter_params(mode)
         graph.stop("arbiter")
+        if k:
+            graph.stop("sim_arm")
+            graph.start("sim_arm")
         graph.start("arbiter", params=params)
         with graph.client(f"experiment_{mode}") as ros:
             runner = EpisodeRunner(ros)

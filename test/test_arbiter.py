@@ -141,8 +141,9 @@ def test_latency_hiding_asks_for_the_chunk_before_the_arrival(graph, wired):
     planner trajectory has that long to go, and executed on the arrival without a further request."""
     ros = wired
     graph.stop("arbiter")
+    ros.modes.clear()
     graph.start("arbiter", params={"mode": "skipvla", "timeout_s": 60.0, "latency_hiding": True})
-    ros.modes.wait(lambda m: m.data == "idle", timeout=10, new=True)
+    ros.modes.wait(lambda m: m.data == "idle", timeout=10)
     ros.task_pub.publish(String(data="put the red block in the box"))
     request = ros.plan_requests.wait(timeout=10)
     play_planner(ros, request, [0.3, 0.05, 0.15])
