@@ -543,13 +543,14 @@ class Arbiter(Node):
 
     def _align(self, actions: np.ndarray) -> tuple[np.ndarray, float]:
         """A chunk is computed from an observation the arm has moved on from (by the VLA's latency and the
-        camera's): start it at its point nearest, in time at the velocity limits, to the measured arm joints
+        camera's): start it at its point nearest, in time at the velocity limits, to the measured joints
         among those of the first ``chunk_align_s``, reached no sooner than one control period and within
         ``chunk_align_s``. Returns (the actions from there, the time of the first); a chunk no point of which
         is that close is left as it is (and refused as out of reach)."""
         period = 1.0 / self.p.control_rate_hz
-        window = actions[: 1 + int(self.p.chunk_align_s / period), :6]
-        need = np.max(np.abs(window - self.q[:6]) / (0.95 * self.arm_limits.velocity), axis=1)
+        window = actions[: 1 + int(self.p.chunk_align_s / period)]
+        velocity = np.r_[self.arm_limits.velocity, self.grip_limits.velocity]
+        need = np.max(np.abs(window - self.q) / (0.95 * velocity), axis=1)
         k = int(np.argmin(need))
         if need[k] > self.p.chunk_align_s:
             return actions, period
