@@ -11,6 +11,7 @@ features-only requests (the planner's) both count.
 
 from __future__ import annotations
 
+import re
 import statistics
 from dataclasses import dataclass
 from pathlib import Path
@@ -127,7 +128,7 @@ def run_modes(graph: Graph, task: str, modes: list[str], episodes: int, latency_
             graph.stop("sim_arm")
             graph.start("sim_arm")
         graph.start("arbiter", params=params)
-        with graph.client(f"experiment_{mode}") as ros:
+        with graph.client("experiment_" + re.sub(r"\W", "_", mode)) as ros:
             runner = EpisodeRunner(ros)
             records = []
             for i in range(episodes):

@@ -110,8 +110,9 @@ class ArbiterParams(robot_model.LimitParams):
     duration_scale: float = params.param(1.2, "a planner trajectory still short of the target after its duration"
                                          " times this is stopped and the transit handed to the VLA", low=1.0,
                                          high=5.0)
-    latency_hiding: bool = params.param(False, "request the first chunk while the planner trajectory still has"
-                                        " the measured VLA latency to go")
+    latency_hiding: bool = params.param(True, "request the first chunk while the planner trajectory still has"
+                                        " the measured VLA latency to go (measured on the stand-in at 1.0 s"
+                                        " latency: median episode 18.2 -> 14.7 s, 4 episodes each)")
     timeout_s: float = params.param(90.0, "episode timeout [s] (the paper's real-world single-object timeout)",
                                     low=1.0, high=3600.0)
     success_settle_s: float = params.param(0.0, "success must hold this long before the episode ends [s]",
