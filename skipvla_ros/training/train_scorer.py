@@ -111,7 +111,6 @@ def token_grid(ds, policy_path: str, torch_threads: int = 0) -> dict | None:
     import dataclasses
 
     from skipvla_ros.core.scorer import grid_spec
-
     from skipvla_ros.vla.backends import WORKSPACE
 
     layout = _backend(policy_path, torch_threads).token_grid(WORKSPACE)

@@ -293,9 +293,10 @@ class LeRobotBackend(Backend):
                 or not config.resize_imgs_with_padding:
             return None
         images = [(key, shape) for key, shape, is_image in self.inputs.values() if is_image]
-        index = [key for key, _ in images].index(camera) if camera in [key for key, _ in images] else None
-        if index is None:
+        keys = [key for key, _ in images]
+        if camera not in keys:
             return None
+        index = keys.index(camera)
         width, height = config.resize_imgs_with_padding
         with torch.inference_mode():
             n = int(self.policy.model.vlm_with_expert.embed_image(torch.zeros(1, 3, height, width)).shape[1])
