@@ -66,6 +66,9 @@ IDLE, PLANNER, VLA, DONE, FAULT, ESTOP = "idle", "planner", "vla", "done", "faul
 PLANNER_FAILURES = ("no_target", "ik_failure", "planning_failure", "invalid_start")
 HOLD_S = 0.1  # a hold command reaches the held position after this [s]
 MAX_CHUNK_POINTS = 1000  # an action chunk longer than this is malformed (policies give tens)
+# An aligned chunk's first point is reached at this fraction of the velocity limits from the measured joints:
+# the driver checks the segment from its set-point, which lags or leads them (at 0.95, sim_arm refused some).
+ALIGN_SPEED = 0.5
 
 
 @dataclass
@@ -544,14 +547,14 @@ class Arbiter(Node):
 
     def _align(self, actions: np.ndarray) -> tuple[np.ndarray, float]:
         """A chunk is computed from an observation the arm has moved on from (by the VLA's latency and the
-        camera's): start it at its point nearest, in time at the velocity limits, to the measured joints
-        among those of the first ``chunk_align_s``, reached no sooner than one control period and within
-        ``chunk_align_s``. Returns (the actions from there, the time of the first); a chunk no point of which
+        camera's): start it at its point nearest, in time at ``ALIGN_SPEED`` of the velocity limits, to the
+        measured joints among those of the first ``chunk_align_s``, reached no sooner than one control period
+        and within ``chunk_align_s``. Returns (the actions from there, the time of the first); a chunk no point of which
         is that close is left as it is (and refused as out of reach)."""
         period = 1.0 / self.p.control_rate_hz
         window = actions[: 1 + int(self.p.chunk_align_s / period)]
         velocity = np.r_[self.arm_limits.velocity, self.grip_limits.velocity]
-        need = np.max(np.abs(window - self.q) / (0.95 * velocity), axis=1)
+        need = np.max(np.abs(window - self.q) / (ALIGN_SPEED * velocity), axis=1)
         k = int(np.argmin(need))
         if need[k] > self.p.chunk_align_s:
             return actions, period
