@@ -66,9 +66,6 @@ IDLE, PLANNER, VLA, DONE, FAULT, ESTOP = "idle", "planner", "vla", "done", "faul
 PLANNER_FAILURES = ("no_target", "ik_failure", "planning_failure", "invalid_start")
 HOLD_S = 0.1  # a hold command reaches the held position after this [s]
 MAX_CHUNK_POINTS = 1000  # an action chunk longer than this is malformed (policies give tens)
-# An aligned chunk's first point is reached at this fraction of the velocity limits from the measured joints:
-# the driver checks the segment from its set-point, which lags or leads them (at 0.95, sim_arm refused some).
-ALIGN_SPEED = 0.5
 
 
 @dataclass
@@ -91,10 +88,6 @@ class ArbiterParams(robot_model.LimitParams):
     chunk_timeout_s: float = params.param(5.0, "a chunk that has not arrived by then is requested again [s]",
                                           low=0.1, high=120.0)
     chunk_retries: int = params.param(2, "requests again before the mode goes to fault", low=0, high=100)
-    chunk_align_s: float = params.param(
-        0.25, "a chunk starts at its point nearest the measured joints among those of its first this-many"
-        " seconds, reached at the velocity limits within this long; a chunk none of whose points is that close"
-        " is refused as out of reach [s]", low=0.0, high=2.0)
     chunk_retry_delay_s: float = params.param(
         0.3, "a failed chunk request is made again after this [s]: the hold stops the arm and the cameras see it"
         " stopped (a chunk from an observation of the arm in motion starts behind it and is rejected)",
@@ -113,9 +106,10 @@ class ArbiterParams(robot_model.LimitParams):
     duration_scale: float = params.param(1.2, "a planner trajectory still short of the target after its duration"
                                          " times this is stopped and the transit handed to the VLA", low=1.0,
                                          high=5.0)
-    latency_hiding: bool = params.param(True, "request the first chunk while the planner trajectory still has"
+    latency_hiding: bool = params.param(False, "request the first chunk while the planner trajectory still has"
                                         " the measured VLA latency to go (measured on the stand-in at 1.0 s"
-                                        " latency: median episode 18.2 -> 14.7 s, 4 episodes each)")
+                                        " latency with chunk alignment, since removed: median episode 18.2 ->"
+                                        " 14.7 s, 4 episodes each)")
     timeout_s: float = params.param(90.0, "episode timeout [s] (the paper's real-world single-object timeout)",
                                     low=1.0, high=3600.0)
     success_settle_s: float = params.param(0.0, "success must hold this long before the episode ends [s]",
@@ -142,7 +136,6 @@ class Episode:
     planner_compute_ms: float = 0.0
     last_switch: str = ""
     chunks_out_of_reach: int = 0
-    chunks_realigned: int = 0
     faults: int = 0
     recoveries: int = 0
     last_fault: str = ""
@@ -514,10 +507,9 @@ class Arbiter(Node):
             names = list(msg.joint_names)
             if set(names) != set(robot_model.ALL_JOINTS):
                 raise conversions.ConversionError(f"chunk joints {names}, expected {list(robot_model.ALL_JOINTS)}")
-            actions = np.asarray(positions, dtype=float)[:, [names.index(n) for n in robot_model.ALL_JOINTS]]
-            actions, first = self._align(actions)
-            actions = actions[: self.p.n_action_steps]
-            steps = first + np.arange(len(actions)) / self.p.control_rate_hz
+            actions = np.asarray(positions, dtype=float)[: self.p.n_action_steps]
+            actions = actions[:, [names.index(n) for n in robot_model.ALL_JOINTS]]
+            steps = (np.arange(len(actions)) + 1) / self.p.control_rate_hz
             arm = self._validate(self.arm_limits, robot_model.ARM_JOINTS, steps, actions[:, :6], self.q[:6])
             grip = self._validate(self.grip_limits, (robot_model.GRIPPER_JOINT,), steps, actions[:, 6:],
                                   self.q[6:])
@@ -544,23 +536,6 @@ class Arbiter(Node):
         self.arm_pub.publish(conversions.trajectory_msg(robot_model.ARM_JOINTS, steps, arm))
         self.grip_pub.publish(conversions.trajectory_msg((robot_model.GRIPPER_JOINT,), steps, grip))
         self.next_chunk_at = now + len(actions) / self.p.control_rate_hz
-
-    def _align(self, actions: np.ndarray) -> tuple[np.ndarray, float]:
-        """A chunk is computed from an observation the arm has moved on from (by the VLA's latency and the
-        camera's): start it at its point nearest, in time at ``ALIGN_SPEED`` of the velocity limits, to the
-        measured joints among those of the first ``chunk_align_s``, reached no sooner than one control period
-        and within ``chunk_align_s``. Returns (the actions from there, the time of the first); a chunk no point of which
-        is that close is left as it is (and refused as out of reach)."""
-        period = 1.0 / self.p.control_rate_hz
-        window = actions[: 1 + int(self.p.chunk_align_s / period)]
-        velocity = np.r_[self.arm_limits.velocity, self.grip_limits.velocity]
-        need = np.max(np.abs(window - self.q) / (ALIGN_SPEED * velocity), axis=1)
-        k = int(np.argmin(need))
-        if need[k] > self.p.chunk_align_s:
-            return actions, period
-        if k > 0 or need[k] > period:
-            self.episode.chunks_realigned += 1
-        return actions[k:], max(period, float(need[k]))
 
     def _chunk_rejected(self, exc: Exception) -> None:
         """A malformed chunk: a failed request (the tick retries, then faults)."""
@@ -766,7 +741,7 @@ class Arbiter(Node):
                 "last_fault": ep.last_fault,
                 "planner_share": self._planner_share(ep, now), "vla_queries": ep.chunk_queries + ep.feature_queries,
                 "vla_chunk_queries": ep.chunk_queries, "vla_features_queries": ep.feature_queries,
-                "vla_chunks_out_of_reach": ep.chunks_out_of_reach, "vla_chunks_realigned": ep.chunks_realigned,
+                "vla_chunks_out_of_reach": ep.chunks_out_of_reach,
                 "planner_calls": ep.planner_calls, "planner_fallbacks": ep.planner_fallbacks,
                 "switches": ep.switches, "last_switch": ep.last_switch,
                 "vla_compute_s": ep.vla_compute_s, "vla_emulated_wait_s": ep.vla_wait_s,
