@@ -19,9 +19,7 @@ from vla_fixtures import graph_assets, tiny_policy  # noqa: F401  (pytest fixtur
 
 
 def start_graph(graph, assets, **overrides):
-    # Layout seed 2001 (the first reset moves to it). With 301 the scripted VLA stand-in put the block on the
-    # box's rim again and again, with the planner failing or not, until the timeout (two fresh-clone runs).
-    for node, params in experiment.graph_overrides(assets, "single", 0.25, seed=2000).items():
+    for node, params in experiment.graph_overrides(assets, "single", 0.25, seed=300).items():
         graph.overrides[node] = {**params, **overrides.get(node, {})}
     graph.start_all([n for n in experiment.NODES if n != "arbiter"], timeout=180.0)
     experiment.wait_ready(graph)
