@@ -20,7 +20,7 @@ DEMO_VERSION = "2"
 DEMO_CACHE = "~/.cache/skipvla_ros/demo"
 MARKER = ".skipvla_built.json"
 
-# The demo's sizes: modest, so that the first `make demo` builds in about 15 min on 2 cores.
+# The demo's sizes: the first `make demo` builds in about 30 min on 2 cores (recording about 20 of them).
 # The tiny SmolVLA sees 512 px images (a 16 x 16 grid of 256 VL tokens per camera): its random tokens tell
 # a block's colour only at a fine grid. At 128 px (16 tokens per camera) a linear probe's held-out R^2 of
 # the colour was ~0.1, at 256 px (8 x 8) ~0.55; the scorer picked the reach target at a segment's start

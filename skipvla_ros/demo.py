@@ -7,7 +7,7 @@ latency, and VL tokens from a tiny SmolVLA built offline), ``planner`` (with a s
 stand-in demonstrations) and ``arbiter``; runs episodes of ``single`` in ``skipvla`` mode and in
 ``vla_only`` mode; prints a table like the paper's and writes a CDF plot of success against wall-clock
 budget. The first run builds the tiny policy, records demonstrations, labels and trains the scorer (with
-progress bars; about 15 min on 2 cores) and caches them; later runs reuse the cache.
+progress bars; about 30 min on 2 cores) and caches them; later runs reuse the cache.
 
 ``--expert``: only ``sim_arm``, driven by the scripted sim expert (a stand-in for a VLA) through the
 topics, episode after episode (no assets to build).
