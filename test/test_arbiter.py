@@ -3,6 +3,7 @@ each switch is provoked on purpose and observed on the wire."""
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -161,3 +162,55 @@ def test_latency_hiding_asks_for_the_chunk_before_the_arrival(graph, wired):
     forwarded = ros.arm_commands.wait(lambda m: len(m.points) == 25, timeout=2)
     assert np.allclose(forwarded.points[0].positions, goal, atol=1e-6)
     assert ros.vla_requests.messages[-1].frame_id == early.frame_id, "executed without a second request"
+
+
+def test_a_hold_keeps_a_squeezing_gripper_closed(graph):
+    """A hold (here for a bad chunk) holds the gripper at its set-point when that squeezes (below the
+    measured opening: fingers stopped by a block), not at the measured opening, which would let the block
+    go. This test plays the arm driver: joint states with the fingers stuck at a block's width."""
+    graph.start("arbiter", params={"mode": "skipvla", "timeout_s": 60.0})
+    stuck = 0.044
+    q = np.r_[0.0, 1.0, 1.0, -np.pi / 2, 0.0, -np.pi / 2, stuck]
+    with graph.client("test_arbiter_grip") as ros:
+        js_pub = ros.publisher(topics.JOINT_STATES, JointState)
+        running = True
+
+        def drive():
+            while running:
+                msg = JointState(name=list(ALL), position=[float(x) for x in q], velocity=[0.0] * 7)
+                msg.header.stamp = ros.node.get_clock().now().to_msg()
+                js_pub.publish(msg)
+                time.sleep(0.01)
+
+        driver = threading.Thread(target=drive, daemon=True)
+        driver.start()
+        try:
+            grips = ros.subscribe(topics.GRIPPER_COMMAND, JointTrajectory)
+            plan_requests = ros.subscribe(topics.PLANNER_REQUEST, Header, qos="events")
+            vla_requests = ros.subscribe(topics.VLA_REQUEST, Header, qos="events")
+            status_pub = ros.publisher(topics.PLANNER_STATUS, DiagnosticStatus, qos="events")
+            chunk_pub = ros.publisher(topics.VLA_ACTION_CHUNK, JointTrajectory, qos="events")
+            task_pub = ros.publisher(topics.TASK, String, qos="latched")
+            for pub in (status_pub, chunk_pub, task_pub):
+                ros.wait_for_subscribers(pub)
+            task_pub.publish(String(data="put the red block in the box"))
+            request = plan_requests.wait(timeout=10)
+            status_pub.publish(status(request.frame_id, "no_target", "no boxes", DiagnosticStatus.ERROR))
+            first = vla_requests.wait(timeout=5)
+            squeeze = np.repeat(q[None, :], 10, axis=0)
+            squeeze[:, 6] = np.maximum(stuck - 0.006 * np.arange(1, 11), 0.0)   # closing on the block
+            chunk_pub.publish(conversions.trajectory_msg(ALL, (np.arange(10) + 1) / 30.0, squeeze,
+                                                         frame_id=first.frame_id))
+            assert grips.wait(lambda m: len(m.points) == 10, timeout=5)
+            grips.clear()
+            second = vla_requests.wait(lambda m: m.frame_id != first.frame_id, timeout=5)
+            bad = squeeze.copy()
+            bad[3, 0] = np.nan
+            chunk_pub.publish(conversions.trajectory_msg(ALL, (np.arange(10) + 1) / 30.0, bad,
+                                                         frame_id=second.frame_id))
+            hold = grips.wait(lambda m: len(m.points) == 1, timeout=5)
+            assert hold is not None
+            assert hold.points[0].positions[0] < 0.01, hold.points[0].positions   # the squeeze, not 0.044
+        finally:
+            running = False
+            driver.join(timeout=1)

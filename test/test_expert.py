@@ -98,3 +98,37 @@ def test_done_after_success(make):
     assert expert.done and sim.task_success()
     held = expert.chunk(sim.joint_positions(), sim.objects(), 5)
     assert np.allclose(held, held[0])
+
+
+def test_a_carried_block_stays_in_the_grasp_when_taking_over_from_another_controller(make):
+    """The graph's hand-over: the planner carries the grasped block to a hover pose, then the expert plans
+    anew from there. Its references must keep squeezing the block (a reference at the measured opening
+    lets it slip out)."""
+    sim, expert = make("single", 9)
+    for _ in range(100):                                           # the expert's own grasp and lift
+        if sim.objects()[0].position[2] > 0.06:
+            break
+        for a in expert.chunk(sim.joint_positions(), sim.objects(), 50)[:10]:
+            sim.set_arm_target(a[:6])
+            sim.set_gripper_target(a[6])
+            sim.step(8)
+    block = next(o for o in sim.objects() if o.name == "red_block")
+    assert block.position[2] > 0.06, "lifted"
+    q0 = sim.joint_positions()[:6]
+    for s in np.linspace(0.0, 1.0, 240):                          # another controller turns the base
+        sim.set_arm_target(q0 + s * np.array([0.3, 0, 0, 0, 0, 0]))
+        sim.step()
+    taken_over = ScriptedExpert("single")
+    lowest = 1.0
+    for _ in range(60):
+        for a in taken_over.chunk(sim.joint_positions(), sim.objects(), 50)[:10]:
+            sim.set_arm_target(a[:6])
+            sim.set_gripper_target(a[6])
+            sim.step(8)
+        block = next(o for o in sim.objects() if o.name == "red_block")
+        tcp, _ = sim.tcp_pose()
+        if sim.task_success():
+            break
+        assert np.linalg.norm(block.position - tcp) < 0.03, "the block slipped out of the grasp"
+    assert sim.task_success()
+    taken_over.close()

@@ -17,7 +17,10 @@ carries the episode's counts and times, units in the keys (``result`` is ``runni
 
 Safety (JTC- and MoveIt-style execution monitoring; nothing here stops a healthy episode):
 
-- Watchdogs, each a hold (the measured position, zero velocity) and mode ``fault`` with the reason:
+- A hold: the arm at its measured position, zero velocity; the gripper at its measured opening, or at its
+  set-point where that is smaller (squeezing a grasped object: holding at the measured opening would
+  release the grip and drop it).
+- Watchdogs, each a hold and mode ``fault`` with the reason:
   ``/joint_states`` older than ``joint_state_timeout_s``; a VLA chunk that does not come (``chunk_timeout_s``,
   an error status or a rejected chunk) after ``chunk_retries`` further requests. A fault clears on its own:
   fresh joint states again, or a valid chunk answering a probe request (one each ``fault_probe_period_s``);
@@ -161,6 +164,7 @@ class Arbiter(Node):
         self.episodes = 0
         self.q: np.ndarray | None = None
         self.q_stamp = 0.0
+        self.grip_command: tuple[float, np.ndarray, np.ndarray] | None = None  # last sent: (start, times, openings)
         self.success = False
         self.success_since: float | None = None
         self.objects: MarkerArray | None = None
@@ -534,7 +538,7 @@ class Arbiter(Node):
         if probing:
             self._resume("the VLA answered again", have_chunk=True)
         self.arm_pub.publish(conversions.trajectory_msg(robot_model.ARM_JOINTS, steps, arm))
-        self.grip_pub.publish(conversions.trajectory_msg((robot_model.GRIPPER_JOINT,), steps, grip))
+        self._command_gripper(now, steps, grip)
         self.next_chunk_at = now + len(actions) / self.p.control_rate_hz
 
     def _chunk_rejected(self, exc: Exception) -> None:
@@ -707,10 +711,21 @@ class Arbiter(Node):
 
     # ---- commands ----
     def _hold(self) -> None:
+        """Hold the arm, and the gripper where it is; a gripper squeezing an object (its set-point below
+        the measured opening) keeps its set-point, so that a grasped block does not slip out."""
         self._hold_arm()
         if self.q is not None:
-            self.grip_pub.publish(conversions.trajectory_msg((robot_model.GRIPPER_JOINT,), [HOLD_S],
-                                                             [self.grip_limits.clip(self.q[6:])], [[0.0]]))
+            now = self._now()
+            opening = float(self.q[6])
+            if self.grip_command is not None:
+                start, times, openings = self.grip_command
+                opening = min(opening, float(np.interp(now - start, times, openings)))
+            self._command_gripper(now, [HOLD_S], self.grip_limits.clip(np.array([[opening]])), [[0.0]])
+
+    def _command_gripper(self, now: float, times, openings, velocities=None) -> None:
+        openings = np.asarray(openings, dtype=float)
+        self.grip_pub.publish(conversions.trajectory_msg((robot_model.GRIPPER_JOINT,), times, openings, velocities))
+        self.grip_command = (now, np.asarray(times, dtype=float), openings[:, 0])
 
     def _hold_arm(self) -> None:
         """Stay where the joints are, at zero velocity (clipped into the limits: a reading may sit a hair

@@ -65,7 +65,8 @@ class SimArmParams(robot_model.LimitParams):
         0.02, "fraction by which a command's implied velocity may exceed the limit", low=0.0, high=1.0)
     start_tolerance: float = params.param(
         0.01, "a point at time 0 may be this far from the current position [rad or m] (as JTC)", low=0.0)
-    ground_truth_rate_hz: float = params.param(10.0, "/sim/objects publish rate [Hz] (evaluation only)",
+    ground_truth_rate_hz: float = params.param(30.0, "/sim/objects publish rate [Hz] (evaluation and the"
+                                               " scripted VLA stand-in, which matches them to its observation)",
                                                low=0.1, high=100.0)
     rtf_warn_below: float = params.param(0.9, "warn when the real-time factor falls below this", low=0.0, high=1.0)
 

@@ -119,7 +119,7 @@ class VlaNode(Node):
         self.images = {cam: deque(maxlen=8) for cam in self.backend.cameras}
         self.joint_states: deque[tuple[float, JointState]] = deque(maxlen=self.p.joint_state_buffer)
         self.task = self.p.task
-        self.objects = None
+        self.objects: deque[MarkerArray] = deque(maxlen=64)  # scripted stand-in: /sim/objects, newest last
         self.counts = {"chunk_queries": 0, "features_queries": 0, "errors": 0, "refused": 0}
         self.rejected: Counter = Counter()
         self.last_rejection = ""
@@ -211,8 +211,9 @@ class VlaNode(Node):
             self.get_logger().info(f"task: {msg.data!r}")
 
     def _on_objects(self, msg: MarkerArray) -> None:
-        with self.lock:
-            self.objects = msg
+        if msg.markers:
+            with self.lock:
+                self.objects.append(msg)
 
     def _on_request(self, kind: str, msg: Header) -> None:
         if not msg.frame_id:
@@ -240,7 +241,7 @@ class VlaNode(Node):
         with self.lock:
             images = {cam: list(buf) for cam, buf in self.images.items()}
             states = list(self.joint_states)
-            task, objects = self.task, self.objects
+            task, objects = self.task, list(self.objects)
         if not task:
             raise backends.ObservationError("no task: publish one on /skipvla/task or set the task parameter")
         ref = self.backend.cameras[0]
@@ -273,10 +274,13 @@ class VlaNode(Node):
             raise backends.ObservationError(f"joint state lacks {e} (needs {', '.join(robot_model.ALL_JOINTS)})") \
                 from None
         sim_objects = None
-        if self.p.backend == "scripted" and objects is not None:
+        if self.p.backend == "scripted" and objects:
             from skipvla_ros.standins.ground_truth import objects_from_markers
 
-            sim_objects = objects_from_markers(objects)
+            # The objects as they were at the observation's stamp, like its joint state: the newest ones
+            # with an older state would put a carried block away from the gripper.
+            sim_objects = objects_from_markers(
+                min(objects, key=lambda m: abs(conversions.from_time(m.markers[0].header.stamp) - stamp)))
         return backends.Observation(arrays, state, stamp, sim_objects), task, ref_msg.header.stamp
 
     # ---- inference (worker thread) ----

@@ -372,6 +372,9 @@ class ScriptedExpert:
         else:
             grasp_offset = block.position - tcp
             grasp_offset[2] = min(grasp_offset[2], 0.0)
+            # Keep squeezing (the close phase's reference): one at the measured opening, where the
+            # fingers meet the block, holds it with no force and it slips out.
+            q = np.append(q[:6], 0.0)
             if tcp[2] < carry - 0.01:
                 segs.append(("lift", self._vertical(q, carry, _yaw(tcp_quat))))
         q_now = segs[-1][1][-1] if segs else q
