@@ -55,7 +55,10 @@ def test_a_killed_writer_keeps_everything_up_to_its_last_flush(tmp_path):
 def live(graph, tmp_path):
     out = tmp_path / "episodes"
     graph.start("sim_arm", params={"camera_rate_hz": 0.0, "seed": 4})
-    graph.start("arbiter", params={"mode": "vla_only", "timeout_s": 60.0})
+    # No VLA answers: the arbiter asks again every second (a first request can precede the discovery match of
+    # its writer with the recorder on a loaded machine), and never gives up (no fault in these episodes).
+    graph.start("arbiter", params={"mode": "vla_only", "timeout_s": 60.0, "chunk_timeout_s": 1.0,
+                                   "chunk_retries": 100})
     graph.start("recorder", params={"output_dir": str(out)})
     with graph.client("test_recorder") as ros:
         ros.task_pub = ros.publisher(topics.TASK, String, qos="latched")
