@@ -55,10 +55,12 @@ class VlaClient:
         time.sleep(0.1)
         return stamp
 
-    def request(self, features: bool = False) -> str:
+    def request(self, features: bool = False, not_before=None) -> str:
         self.n += 1
         request_id = f"{'f' if features else 'c'}{self.n}"
-        header = Header(frame_id=request_id, stamp=self.ros.now().to_msg())
+        header = Header(frame_id=request_id)   # stamp zero: the newest observation
+        if not_before is not None:
+            header.stamp = not_before
         (self.features_pub if features else self.request_pub).publish(header)
         return request_id
 
@@ -109,6 +111,17 @@ def test_request_gives_a_chunk_and_the_latent_with_its_id(vla, reference):
     assert status.level == DiagnosticStatus.OK
     values = {kv.key: kv.value for kv in status.values}
     assert float(values["compute_ms"]) > 0 and float(values["emulated_wait_ms"]) == 0
+
+
+def test_a_request_waits_for_an_observation_at_or_after_its_stamp(vla):
+    """The arbiter asks for the arm at rest, e.g. where the planner trajectory ends: header.stamp in the future."""
+    vla.publish_obs(make_observation(seed=5))
+    later = conversions.to_time(conversions.from_time(vla.ros.now().to_msg()) + 0.3)
+    request_id = vla.request(not_before=later)
+    time.sleep(0.5)
+    fresh = vla.publish_obs(make_observation(seed=6))
+    chunk = vla.chunks.wait(lambda m: m.header.frame_id == request_id, timeout=20)
+    assert chunk.header.stamp == fresh
 
 
 def test_features_request_gives_the_latent_only(vla):

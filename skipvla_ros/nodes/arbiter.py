@@ -5,7 +5,9 @@ the arm controller, and switch to VLA mode once the end-effector (forward kinema
 is within ``eps_d`` of the target (the hover pose: the forward kinematics of the trajectory's last point).
 VLA mode (I = 0): request action chunks on ``/skipvla/vla/request`` and execute ``n_action_steps`` of each
 at the control rate (arm part to the arm controller, gripper part to the gripper controller), asking for
-the next chunk after them; a gripper toggle (with hysteresis) switches back to planner mode. Fallback
+the next chunk after them, once the arm has settled (``settle_speed``), for an observation taken then (the
+request's ``header.stamp``: an observation of the arm in motion would start the chunk behind it, and the
+start check would reject it); a gripper toggle (with hysteresis) switches back to planner mode. Fallback
 (beyond the paper): a planner that reports no target, an IK or planning failure, or does not answer in
 time hands that transit to the VLA, which is counted; the arbiter never stalls.
 
@@ -95,6 +97,12 @@ class ArbiterParams(robot_model.LimitParams):
         0.3, "a failed chunk request is made again after this [s]: the hold stops the arm and the cameras see it"
         " stopped (a chunk from an observation of the arm in motion starts behind it and is rejected)",
         low=0.0, high=10.0)
+    settle_speed: float = params.param(
+        0.05, "a chunk is asked for once the fastest arm joint is slower than this [rad/s], from an observation"
+        " taken then: one of the arm in motion starts the chunk where the arm has since left, and it is rejected",
+        low=0.0, high=10.0)
+    settle_timeout_s: float = params.param(1.0, "... or once this long has passed [s]; 0: at once", low=0.0,
+                                           high=10.0)
     joint_state_timeout_s: float = params.param(0.1, "/joint_states older than this: hold, mode fault [s]",
                                                 low=0.01, high=10.0)
     joint_state_wait_s: float = params.param(
@@ -165,6 +173,8 @@ class Arbiter(Node):
         self.q: np.ndarray | None = None
         self.q_stamp = 0.0
         self.grip_command: tuple[float, np.ndarray, np.ndarray] | None = None  # last sent: (start, times, openings)
+        self.speed = 0.0            # fastest arm joint [rad/s], from the last two joint states
+        self.settle_since: float | None = None   # VLA mode: waiting for the arm to settle before a request
         self.success = False
         self.success_since: float | None = None
         self.objects: MarkerArray | None = None
@@ -260,6 +270,8 @@ class Arbiter(Node):
             if 0.0 < stamp < self.js_stamp and self.js_stamp - stamp < 1.0:
                 self._reject("joint_state_out_of_order", f"stamp {stamp:.3f} before the last {self.js_stamp:.3f}")
                 return
+            if self.q is not None and stamp - self.js_stamp > 1e-3:
+                self.speed = float(np.max(np.abs(q[:6] - self.q[:6]))) / (stamp - self.js_stamp)
             self.q, self.q_stamp, self.js_stamp = q, self._now(), stamp
 
     def _on_success(self, msg: Bool) -> None:
@@ -407,7 +419,7 @@ class Arbiter(Node):
             ep.mode_since = now
 
     def _enter_planner(self, reason: str) -> None:
-        self.chunk_id = None
+        self.chunk_id, self.settle_since = None, None
         self._hold_arm()
         self._set_mode(PLANNER, reason)
         self.target, self.plan_end = None, None
@@ -417,6 +429,8 @@ class Arbiter(Node):
         self.plan_req_pub.publish(Header(stamp=self.get_clock().now().to_msg(), frame_id=self.plan_id))
 
     def _enter_vla(self, reason: str, fallback: bool = False) -> None:
+        """To VLA mode; the chunk is asked for once the arm has settled (the indicator switches within eps_d
+        of the planner trajectory's end, which still runs; see _tick_vla)."""
         self.plan_id = None
         if fallback:
             self.episode.planner_fallbacks += 1
@@ -426,13 +440,17 @@ class Arbiter(Node):
         if early is not None and early.header.frame_id == self.chunk_id:
             self._execute_chunk(early)
         elif self.chunk_id is None:
-            self._request_chunk()
+            self.next_chunk_at = self._now()
 
-    def _request_chunk(self) -> None:
+    def _request_chunk(self, not_before: float | None = None) -> None:
+        """Ask for a chunk; ``header.stamp`` is the earliest observation time the VLA may use (zero: any)."""
         self.chunk_id = f"chunk-{self.episode.number}-{next(self.ids)}"
         self.chunk_sent = self._now()
         self.episode.chunk_queries += 1
-        self.vla_req_pub.publish(Header(stamp=self.get_clock().now().to_msg(), frame_id=self.chunk_id))
+        header = Header(frame_id=self.chunk_id)
+        if not_before is not None:
+            header.stamp = conversions.to_time(not_before)
+        self.vla_req_pub.publish(header)
 
     # ---- planner results ----
     def _on_plan_status(self, msg: DiagnosticStatus) -> None:
@@ -527,7 +545,7 @@ class Arbiter(Node):
             self._reject("chunk_start", f"{self.chunk_id}: {exc}")
             self.episode.chunks_out_of_reach += 1
             self.chunk_id, self.chunk_error = None, None
-            self.next_chunk_at = now + self.p.chunk_retry_delay_s
+            self.next_chunk_at = now
             return
         except (conversions.ConversionError, ValueError, IndexError) as exc:
             self._hold()
@@ -630,8 +648,14 @@ class Arbiter(Node):
             self._enter_planner(switch.reason)
             return
         if self.chunk_id is None:
-            if now >= self.next_chunk_at:
-                self._request_chunk()
+            # Stop and go: the next chunk is asked for once the arm has settled where the last one left it,
+            # from an observation taken then (one of the arm still moving starts the chunk behind it).
+            if self.settle_since is None and now >= self.next_chunk_at:
+                self.settle_since = now
+            if self.settle_since is not None and (self.speed <= self.p.settle_speed
+                                                  or now - self.settle_since >= self.p.settle_timeout_s):
+                self.settle_since = None
+                self._request_chunk(not_before=now)
             return
         failure = self._chunk_failure(now)
         if failure is None:

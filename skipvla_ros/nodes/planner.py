@@ -282,7 +282,8 @@ class PlannerNode(Node):
         if fresh(latent):
             return latent[1]
         features_id = f"{request_id}/features"
-        self.features_pub.publish(Header(stamp=self.get_clock().now().to_msg(), frame_id=features_id))
+        # stamp zero: the newest observation will do (the arm is at rest at a skill's end)
+        self.features_pub.publish(Header(frame_id=features_id))
         with self.cond:
             self.cond.wait_for(lambda: self.latent is not None and (self.latent[2] == features_id or fresh(self.latent)),
                                self.p.latent_wait_s)

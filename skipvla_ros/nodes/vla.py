@@ -2,7 +2,9 @@
 
 A request on ``/skipvla/vla/request`` (std_msgs/Header, ``frame_id`` = request id) runs the backend on
 the newest synchronised observation (workspace and wrist RGB from camera_bridge, the joint state nearest
-their stamp, the task) and publishes
+their stamp, the task) taken at or after the request's ``header.stamp`` (zero: any; the arbiter asks for
+the arm at rest where the chunk will start; it waits up to ``max_obs_wait_s`` for one, then takes the
+newest) and publishes
 
 - ``/skipvla/vla/action_chunk``: trajectory_msgs/JointTrajectory, K points over ``joint1..joint6,
   gripper``, point k at (k+1)/``control_rate_hz``; ``header.frame_id`` = the request id, ``header.stamp`` =
@@ -82,6 +84,9 @@ class VlaParams:
                                         low=0.0, high=3600.0)
     max_skew_s: float = params.param(0.02, "largest stamp difference between the two camera images [s]",
                                      low=0.0, high=1.0)
+    max_obs_wait_s: float = params.param(
+        1.0, "longest wait for an observation at or after a request's header.stamp; then the newest [s]",
+        low=0.0, high=10.0)
     joint_state_buffer: int = params.param(200, "joint states kept to match the image stamp", low=1, high=10000)
 
 
@@ -94,12 +99,15 @@ def parse_feature_map(entries: list[str]) -> dict[str, str]:
         out[name.strip()] = key.strip()
     return out
 
+INCOMPLETE_RETRY_S = 0.1  # a failing observation is tried again this long before its error is raised
+
 
 @dataclass
 class Request:
     kind: str  # CHUNK or FEATURES
     request_id: str
     received: float  # time.monotonic()
+    not_before: float = 0.0  # earliest observation stamp accepted [s, node clock]
 
 
 class VlaNode(Node):
@@ -220,7 +228,7 @@ class VlaNode(Node):
             self._reject("request", f"{kind} request without an id (header.frame_id): its answer could not be"
                                     " matched")
             return
-        request = Request(kind, msg.frame_id, time.monotonic())
+        request = Request(kind, msg.frame_id, time.monotonic(), conversions.from_time(msg.stamp))
         with self.lock:
             accept = self.pending < self.p.queue_size + 1
             if accept:
@@ -283,6 +291,32 @@ class VlaNode(Node):
                 min(objects, key=lambda m: abs(conversions.from_time(m.markers[0].header.stamp) - stamp)))
         return backends.Observation(arrays, state, stamp, sim_objects), task, ref_msg.header.stamp
 
+    def _observation_after(self, not_before: float):
+        """:meth:`_observation`, waiting up to ``max_obs_wait_s`` for one taken at or after ``not_before``,
+        then the newest, with a warning. A failing one is tried again for ``INCOMPLETE_RETRY_S`` (the wrist
+        image of the newest pair may not be in yet) before its error is raised."""
+        deadline = time.monotonic() + self.p.max_obs_wait_s
+        ref = self.backend.cameras[0]
+        failing_since = None
+        while True:
+            with self.lock:
+                newest = self.images[ref][-1].header.stamp if self.images[ref] else None
+            now = time.monotonic()
+            if newest is not None and conversions.from_time(newest) >= not_before:
+                try:
+                    return self._observation()
+                except backends.ObservationError:
+                    failing_since = failing_since or now
+                    if now - failing_since >= INCOMPLETE_RETRY_S:
+                        raise
+            elif now >= deadline:
+                break
+            time.sleep(0.005)
+        found = self._observation()
+        self.get_logger().warn(f"no observation at or after the request's stamp within {self.p.max_obs_wait_s} s;"
+                               f" the newest is {not_before - found[0].stamp:.3f} s older", throttle_duration_sec=5.0)
+        return found
+
     # ---- inference (worker thread) ----
     def _work(self) -> None:
         while True:
@@ -298,7 +332,7 @@ class VlaNode(Node):
     def _serve(self, request: Request) -> None:
         queued_ms = (time.monotonic() - request.received) * 1e3
         try:
-            obs, task, stamp_msg = self._observation()
+            obs, task, stamp_msg = self._observation_after(request.not_before)
             if request.kind == CHUNK:
                 result = self.backend.chunk(obs, task)
                 tokens, timing = result.tokens, result.timing
