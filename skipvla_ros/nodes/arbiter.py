@@ -94,8 +94,7 @@ class ArbiterParams(robot_model.LimitParams):
                                           low=0.1, high=120.0)
     chunk_retries: int = params.param(2, "requests again before the mode goes to fault", low=0, high=100)
     chunk_retry_delay_s: float = params.param(
-        0.3, "a failed chunk request is made again after this [s]: the hold stops the arm and the cameras see it"
-        " stopped (a chunk from an observation of the arm in motion starts behind it and is rejected)",
+        0.3, "a failed chunk request is made again after this [s] (and once the arm has settled)",
         low=0.0, high=10.0)
     settle_speed: float = params.param(
         0.05, "a chunk is asked for once the fastest arm joint is slower than this [rad/s], from an observation"
@@ -270,7 +269,13 @@ class Arbiter(Node):
             if 0.0 < stamp < self.js_stamp and self.js_stamp - stamp < 1.0:
                 self._reject("joint_state_out_of_order", f"stamp {stamp:.3f} before the last {self.js_stamp:.3f}")
                 return
-            if self.q is not None and stamp - self.js_stamp > 1e-3:
+            # The driver's velocities where it gives them (encoder noise makes differences of positions
+            # 10 ms apart a poor measure of rest), else the difference from the last state.
+            velocity = np.asarray(msg.velocity, dtype=float)
+            if len(velocity) == len(msg.name) and np.all(np.isfinite(velocity)):
+                named = dict(zip(msg.name, velocity))
+                self.speed = max(abs(named[n]) for n in robot_model.ARM_JOINTS)
+            elif self.q is not None and stamp - self.js_stamp > 1e-3:
                 self.speed = float(np.max(np.abs(q[:6] - self.q[:6]))) / (stamp - self.js_stamp)
             self.q, self.q_stamp, self.js_stamp = q, self._now(), stamp
 
