@@ -99,6 +99,7 @@ def parse_feature_map(entries: list[str]) -> dict[str, str]:
         out[name.strip()] = key.strip()
     return out
 
+
 INCOMPLETE_RETRY_S = 0.1  # a failing observation is tried again this long before its error is raised
 
 
