@@ -164,20 +164,20 @@ def test_latency_hiding_asks_for_the_chunk_before_the_arrival(graph, wired):
     assert ros.vla_requests.messages[-1].frame_id == early.frame_id, "executed without a second request"
 
 
-def test_a_hold_keeps_a_squeezing_gripper_closed(graph):
-    """A hold (here for a bad chunk) holds the gripper at its set-point when that squeezes (below the
-    measured opening: fingers stopped by a block), not at the measured opening, which would let the block
-    go. This test plays the arm driver: joint states with the fingers stuck at a block's width."""
+@pytest.fixture
+def fake_driver(graph):
+    """The arbiter in VLA mode (after a planner failure) with this test playing the arm driver: joint states at
+    ``ros.q`` (the fingers stuck at a block's width), 100 Hz. Yields the client with ``first`` (the first chunk
+    request), ``grips`` (gripper commands), ``vla_requests`` and ``chunk_pub``."""
     graph.start("arbiter", params={"mode": "skipvla", "timeout_s": 60.0})
-    stuck = 0.044
-    q = np.r_[0.0, 1.0, 1.0, -np.pi / 2, 0.0, -np.pi / 2, stuck]
     with graph.client("test_arbiter_grip") as ros:
+        ros.q = np.r_[0.0, 1.0, 1.0, -np.pi / 2, 0.0, -np.pi / 2, 0.044]
         js_pub = ros.publisher(topics.JOINT_STATES, JointState)
         running = True
 
         def drive():
             while running:
-                msg = JointState(name=list(ALL), position=[float(x) for x in q], velocity=[0.0] * 7)
+                msg = JointState(name=list(ALL), position=[float(x) for x in ros.q], velocity=[0.0] * 7)
                 msg.header.stamp = ros.node.get_clock().now().to_msg()
                 js_pub.publish(msg)
                 time.sleep(0.01)
@@ -185,32 +185,58 @@ def test_a_hold_keeps_a_squeezing_gripper_closed(graph):
         driver = threading.Thread(target=drive, daemon=True)
         driver.start()
         try:
-            grips = ros.subscribe(topics.GRIPPER_COMMAND, JointTrajectory)
+            ros.grips = ros.subscribe(topics.GRIPPER_COMMAND, JointTrajectory)
             plan_requests = ros.subscribe(topics.PLANNER_REQUEST, Header, qos="events")
-            vla_requests = ros.subscribe(topics.VLA_REQUEST, Header, qos="events")
+            ros.vla_requests = ros.subscribe(topics.VLA_REQUEST, Header, qos="events")
             status_pub = ros.publisher(topics.PLANNER_STATUS, DiagnosticStatus, qos="events")
-            chunk_pub = ros.publisher(topics.VLA_ACTION_CHUNK, JointTrajectory, qos="events")
+            ros.chunk_pub = ros.publisher(topics.VLA_ACTION_CHUNK, JointTrajectory, qos="events")
             task_pub = ros.publisher(topics.TASK, String, qos="latched")
-            for pub in (status_pub, chunk_pub, task_pub):
+            for pub in (status_pub, ros.chunk_pub, task_pub):
                 ros.wait_for_subscribers(pub)
             task_pub.publish(String(data="put the red block in the box"))
             request = plan_requests.wait(timeout=10)
             status_pub.publish(status(request.frame_id, "no_target", "no boxes", DiagnosticStatus.ERROR))
-            first = vla_requests.wait(timeout=5)
-            squeeze = np.repeat(q[None, :], 10, axis=0)
-            squeeze[:, 6] = np.maximum(stuck - 0.006 * np.arange(1, 11), 0.0)   # closing on the block
-            chunk_pub.publish(conversions.trajectory_msg(ALL, (np.arange(10) + 1) / 30.0, squeeze,
-                                                         frame_id=first.frame_id))
-            assert grips.wait(lambda m: len(m.points) == 10, timeout=5)
-            grips.clear()
-            second = vla_requests.wait(lambda m: m.frame_id != first.frame_id, timeout=5)
-            bad = squeeze.copy()
-            bad[3, 0] = np.nan
-            chunk_pub.publish(conversions.trajectory_msg(ALL, (np.arange(10) + 1) / 30.0, bad,
-                                                         frame_id=second.frame_id))
-            hold = grips.wait(lambda m: len(m.points) == 1, timeout=5)
-            assert hold is not None
-            assert hold.points[0].positions[0] < 0.01, hold.points[0].positions   # the squeeze, not 0.044
+            ros.first = ros.vla_requests.wait(timeout=5)
+            yield ros
         finally:
             running = False
             driver.join(timeout=1)
+
+
+def test_a_hold_keeps_a_squeezing_gripper_closed(fake_driver):
+    """A hold (here for a bad chunk) holds the gripper at its set-point when that squeezes (below the
+    measured opening: fingers stopped by a block), not at the measured opening, which would let the block
+    go."""
+    ros = fake_driver
+    stuck = ros.q[6]
+    squeeze = np.repeat(ros.q[None, :], 10, axis=0)
+    squeeze[:, 6] = np.maximum(stuck - 0.006 * np.arange(1, 11), 0.0)   # closing on the block
+    ros.chunk_pub.publish(conversions.trajectory_msg(ALL, (np.arange(10) + 1) / 30.0, squeeze,
+                                                     frame_id=ros.first.frame_id))
+    assert ros.grips.wait(lambda m: len(m.points) == 10, timeout=5)
+    ros.grips.clear()
+    second = ros.vla_requests.wait(lambda m: m.frame_id != ros.first.frame_id, timeout=5)
+    bad = squeeze.copy()
+    bad[3, 0] = np.nan
+    ros.chunk_pub.publish(conversions.trajectory_msg(ALL, (np.arange(10) + 1) / 30.0, bad,
+                                                     frame_id=second.frame_id))
+    hold = ros.grips.wait(lambda m: len(m.points) == 1, timeout=5)
+    assert hold is not None
+    assert hold.points[0].positions[0] < 0.01, hold.points[0].positions   # the squeeze, not 0.044
+
+
+def test_a_gripper_step_is_executed_as_a_ramp_from_the_measured_opening(fake_driver):
+    """A chunk whose gripper part starts away from the measured opening (the fingers drifted since the
+    observation) and steps shut, as a VLA's binary gripper does, is executed, not rejected: the gripper
+    command leaves the measured opening at the gripper's speed and reaches the chunk's opening."""
+    ros = fake_driver
+    actions = np.repeat(ros.q[None, :], 20, axis=0)
+    actions[:, 6] = 0.0
+    actions[0, 6] = ros.q[6] - 0.010                     # 10 mm from the fingers: beyond one step
+    ros.chunk_pub.publish(conversions.trajectory_msg(ALL, (np.arange(20) + 1) / 30.0, actions,
+                                                     frame_id=ros.first.frame_id))
+    grip = ros.grips.wait(lambda m: len(m.points) == 20, timeout=5)
+    openings = np.array([p.positions[0] for p in grip.points])
+    max_step = robot_model.joint_limits().velocity[6] / 30.0
+    assert np.all(np.abs(np.diff(np.r_[ros.q[6], openings])) <= max_step + 1e-9), openings
+    assert openings[0] < ros.q[6] and openings[-1] == pytest.approx(0.0), openings

@@ -34,11 +34,16 @@ def planner_graph(module_graph, tmp_path_factory):
     with module_graph.client() as ros:
         now_ns = lambda: ros.now().nanoseconds  # noqa: E731
         latent_pub = ros.publisher(topics.VLA_LATENT, Float32MultiArray, qos="events")
+        vla_status_pub = ros.publisher(topics.VLA_STATUS, DiagnosticStatus, qos="events")
         features = []
 
         def answer(msg: Header):                # the test as the VLA: a latent per features-only request
             features.append(msg.frame_id)
-            latent_pub.publish(conversions.latent_msg(TOKENS, msg.frame_id, now_ns()))
+            if msg.frame_id.startswith("vla-fails"):
+                vla_status_pub.publish(DiagnosticStatus(level=DiagnosticStatus.ERROR, name="vla: request",
+                                                        message="no wrist image", hardware_id=msg.frame_id))
+            else:
+                latent_pub.publish(conversions.latent_msg(TOKENS, msg.frame_id, now_ns()))
 
         ros.node.create_subscription(Header, topics.VLA_FEATURES_REQUEST, answer, topics.qos("events"))
         pubs = {"request": ros.publisher(topics.PLANNER_REQUEST, Header, qos="events"),
@@ -50,6 +55,7 @@ def planner_graph(module_graph, tmp_path_factory):
                  "box": ros.subscribe(topics.TARGET_BOX, Marker, qos="events")}
         ros.wait_for_subscribers(pubs["request"], timeout=60)
         ros.wait_for_subscribers(latent_pub, timeout=10)
+        ros.wait_for_subscribers(vla_status_pub, timeout=10)
 
         def request(request_id, boxes, ids):
             stamp = ros.now().to_msg()
@@ -105,3 +111,10 @@ def test_a_failing_request_gives_a_failure_status(planner_graph):
     assert values["result"] == "no_target" and "no boxes" in status.message
     with pytest.raises(TimeoutError):
         inbox["trajectory"].wait(lambda m: m.header.frame_id in ("plan-far", "plan-none"), timeout=0.5)
+
+
+def test_a_vla_error_on_the_features_request_fails_the_request_at_once_with_its_reason(planner_graph):
+    request, *_ = planner_graph
+    status, values = request("vla-fails-1", [box([0.30, -0.15, 0.02])], [1])
+    assert values["result"] == "no_target" and "no wrist image" in status.message, status.message
+    assert float(values["total_ms"]) < 2000.0          # not the latent_wait_s timeout (3 s)

@@ -84,3 +84,9 @@ def test_first_segment_checked_from_the_measured_position_when_given():
         traj.build(grip, np.zeros(1), 0.0, ["g"], [1 / 30], [[0.04]])
     t = traj.build(grip, np.zeros(1), 0.0, ["g"], [1 / 30], [[0.04]], measured=np.array([0.04]))
     assert t.sample(0.0)[0] == 0.0 and t.sample(1.0)[0] == 0.04
+
+
+def test_rate_limit_turns_a_step_into_a_ramp_and_keeps_nan():
+    out = traj.rate_limit(np.array([0.05]), np.array([[0.0], [0.0], [0.0], [0.0]]), np.array([0.02]))
+    assert np.allclose(out[:, 0], [0.03, 0.01, 0.0, 0.0])
+    assert np.isnan(traj.rate_limit(np.zeros(1), np.array([[np.nan], [0.0]]), np.array([0.1]))).all()

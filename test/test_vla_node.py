@@ -124,6 +124,21 @@ def test_a_request_waits_for_an_observation_at_or_after_its_stamp(vla):
     assert chunk.header.stamp == fresh
 
 
+def test_a_request_before_the_task_waits_for_it(graph, tiny_policy):
+    """The task reaches the arbiter and this node over separate connections; the arbiter's (or the
+    planner's) first request may come first. It is answered once the task is in, not failed."""
+    graph.start("vla", params={"backend": "lerobot", "policy_path": tiny_policy, "control_rate_hz": RATE})
+    with graph.client("test_vla_task") as ros:
+        client = VlaClient(ros)
+        client.publish_obs()
+        request_id = client.request(features=True)
+        time.sleep(0.3)
+        client.task.publish(String(data=TASK))
+        tokens, _, _ = latent_of(client.latents, request_id, timeout=20)
+        assert tokens.shape == (41, 128)
+        assert client.status_of(request_id).level == DiagnosticStatus.OK
+
+
 def test_features_request_gives_the_latent_only(vla):
     vla.publish_obs()
     request_id = vla.request(features=True)

@@ -101,6 +101,18 @@ def hold(start_time: float, q: np.ndarray) -> Trajectory:
     return Trajectory(start_time, np.array([1e-3]), np.stack([q, q]), None)
 
 
+def rate_limit(start: np.ndarray, positions: np.ndarray, max_step: np.ndarray) -> np.ndarray:
+    """``positions`` [P, J] moved no more than ``max_step`` [J] from ``start`` [J] and from each other, point by
+    point: what a position-controlled gripper does with a step in its set-point (a VLA's open / close
+    command), made explicit. NaN stays NaN (a later check rejects it)."""
+    out = np.empty_like(np.asarray(positions, dtype=float))
+    prev = np.asarray(start, dtype=float)
+    for i, p in enumerate(np.asarray(positions, dtype=float)):
+        prev = np.clip(p, prev - max_step, prev + max_step)
+        out[i] = prev
+    return out
+
+
 def build(limits: JointLimits, current: np.ndarray, start_time: float, joint_names, times, positions,
           velocities=None, *, velocity_tolerance: float = 0.02, start_tolerance: float = 1e-3,
           position_tolerance: float = 1e-3, max_points: int = 100_000,

@@ -32,7 +32,9 @@ Safety (JTC- and MoveIt-style execution monitoring; nothing here stops a healthy
   VLA (no fault). A planner trajectory still short of its target after its duration times
   ``duration_scale`` is stopped (hold) and the transit handed to the VLA.
 - Nothing is forwarded that a driver must reject (``_validate``: names, NaN/Inf, joint limits, velocity limits
-  between the points and from the measured joints to the first point; positions clipped into the limits).
+  between the points and from the measured joints to the first point; positions clipped into the limits). A
+  chunk's gripper part is rate-limited from the measured opening instead of rejected for its speed (a VLA's
+  open / close step becomes a ramp at the gripper's speed).
 - E-stop: ``/skipvla/estop`` (std_msgs/Bool) ``true`` holds the arm at once (first thing in its callback, before
   any lock; the time from the e-stop's publication to the hold is logged and on ``/diagnostics`` as
   ``estop_hold_ms``), drops every outstanding request, ends a running episode (result ``estop``) and puts the
@@ -71,6 +73,7 @@ IDLE, PLANNER, VLA, DONE, FAULT, ESTOP = "idle", "planner", "vla", "done", "faul
 PLANNER_FAILURES = ("no_target", "ik_failure", "planning_failure", "invalid_start")
 HOLD_S = 0.1  # a hold command reaches the held position after this [s]
 MAX_CHUNK_POINTS = 1000  # an action chunk longer than this is malformed (policies give tens)
+GRIPPER_RATE_MARGIN = 0.95  # gripper commands move at most this fraction of its velocity limit per step
 
 
 @dataclass
@@ -538,8 +541,12 @@ class Arbiter(Node):
             actions = actions[:, [names.index(n) for n in robot_model.ALL_JOINTS]]
             steps = (np.arange(len(actions)) + 1) / self.p.control_rate_hz
             arm = self._validate(self.arm_limits, robot_model.ARM_JOINTS, steps, actions[:, :6], self.q[:6])
-            grip = self._validate(self.grip_limits, (robot_model.GRIPPER_JOINT,), steps, actions[:, 6:],
-                                  self.q[6:])
+            # The gripper part is rate-limited from the measured opening, not rejected for its speed: a VLA
+            # may step it (open / close), and a gripper squeezing a block drifts between the observation and
+            # now while its fingers meet the block; the drivers take it from where the fingers are.
+            max_step = GRIPPER_RATE_MARGIN * self.grip_limits.velocity / self.p.control_rate_hz
+            grip = self._validate(self.grip_limits, (robot_model.GRIPPER_JOINT,), steps,
+                                  traj.rate_limit(self.q[6:], actions[:, 6:], max_step), self.q[6:])
         except traj.TrajectoryRejected as exc:
             self._hold()
             if exc.kind != "start":

@@ -141,6 +141,7 @@ class PlannerNode(Node):
         self.joint_state: tuple[float, JointState] | None = None     # (receipt monotonic, msg)
         self.boxes: tuple[float, MarkerArray] | None = None
         self.latent: tuple[float, np.ndarray, str, int] | None = None  # (receipt, tokens, id, stamp ns)
+        self.vla_errors: dict[str, str] = {}   # features request id -> the VLA's error status
         self.task = ""
         self.counts: Counter = Counter()
         self.rejected: Counter = Counter()
@@ -162,6 +163,7 @@ class PlannerNode(Node):
         self.create_subscription(JointState, topics.JOINT_STATES, self._on_joint_state, topics.qos("state"))
         self.create_subscription(MarkerArray, topics.BOXES, self._on_boxes, topics.qos("latched"))
         self.create_subscription(Float32MultiArray, topics.VLA_LATENT, self._on_latent, events)
+        self.create_subscription(DiagnosticStatus, topics.VLA_STATUS, self._on_vla_status, events)
         self.create_subscription(String, topics.TASK, self._on_task, topics.qos("latched"))
         self.create_timer(self.p.diagnostics_period_s, self._publish_diagnostics)
         self.worker = threading.Thread(target=self._work, name="planner", daemon=True)
@@ -194,6 +196,14 @@ class PlannerNode(Node):
         with self.cond:
             self.boxes = (time.monotonic(), msg)
             self.cond.notify_all()
+
+    def _on_vla_status(self, msg: DiagnosticStatus) -> None:
+        """An error (or a refusal) answering one of this node's features requests ends its wait at once, with
+        the reason."""
+        if msg.level in (DiagnosticStatus.WARN, DiagnosticStatus.ERROR) and msg.hardware_id.endswith("/features"):
+            with self.cond:
+                self.vla_errors = {msg.hardware_id: msg.message}
+                self.cond.notify_all()
 
     def _on_latent(self, msg: Float32MultiArray) -> None:
         try:
@@ -285,10 +295,12 @@ class PlannerNode(Node):
         # stamp zero: the newest observation will do (the arm is at rest at a skill's end)
         self.features_pub.publish(Header(frame_id=features_id))
         with self.cond:
-            self.cond.wait_for(lambda: self.latent is not None and (self.latent[2] == features_id or fresh(self.latent)),
-                               self.p.latent_wait_s)
-            latent = self.latent
+            self.cond.wait_for(lambda: features_id in self.vla_errors or self.latent is not None
+                               and (self.latent[2] == features_id or fresh(self.latent)), self.p.latent_wait_s)
+            latent, error = self.latent, self.vla_errors.get(features_id)
         if latent is None or not (latent[2] == features_id or fresh(latent)):
+            if error is not None:
+                raise InputError(planning.Result.NO_TARGET, f"no VL latent: features request {features_id!r}: {error}")
             raise InputError(planning.Result.NO_TARGET, f"no VL latent: features request {features_id!r} not answered"
                              f" on {topics.VLA_LATENT} within {self.p.latent_wait_s} s")
         return latent[1]

@@ -295,14 +295,20 @@ class VlaNode(Node):
     def _observation_after(self, not_before: float):
         """:meth:`_observation`, waiting up to ``max_obs_wait_s`` for one taken at or after ``not_before``,
         then the newest, with a warning. A failing one is tried again for ``INCOMPLETE_RETRY_S`` (the wrist
-        image of the newest pair may not be in yet) before its error is raised."""
+        image of the newest pair may not be in yet) before its error is raised. Without a task it waits up
+        to ``max_obs_wait_s`` for one: the operator's task reaches the arbiter, whose requests can come
+        first, and this node over separate connections."""
         deadline = time.monotonic() + self.p.max_obs_wait_s
         ref = self.backend.cameras[0]
         failing_since = None
         while True:
             with self.lock:
                 newest = self.images[ref][-1].header.stamp if self.images[ref] else None
+                waiting_for_task = not self.task
             now = time.monotonic()
+            if waiting_for_task and now < deadline:
+                time.sleep(0.005)
+                continue
             if newest is not None and conversions.from_time(newest) >= not_before:
                 try:
                     return self._observation()
