@@ -42,8 +42,9 @@ planner:
     box_margin: 0.015
     table_margin: 0.015
     check_resolution: 0.06      # margins >= check_resolution / 4
-    velocity_scale: 0.5
-    acceleration_scale: 0.5
+    # The stand-in arm's full joint limits (config/yam.yaml starts the real arm at half of them).
+    velocity_scale: 1.0
+    acceleration_scale: 1.0
     sample_period: 0.02
 
 arbiter:

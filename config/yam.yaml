@@ -86,7 +86,7 @@ planner:
     table_height: 0.0             # table top in the base frame [m]: MEASURE on your set-up
     table_margin: 0.02
     check_resolution: 0.06        # margins >= check_resolution / 4
-    # A first run on hardware: half speed, as the stand-in (the planner's transits are then ~0.7x the
+    # A first run on hardware: half speed (the planner's transits are then ~0.7x the
     # scripted expert's). Raise both once the trajectories are watched.
     velocity_scale: 0.5
     acceleration_scale: 0.5

@@ -81,6 +81,7 @@ class RosClient:
         self.node = rclpy.create_node(name, context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
         self.executor.add_node(self.node)
+        self._stop = threading.Event()
         self._thread = threading.Thread(target=self._spin, name=f"{name}_spin", daemon=True)
         self._thread.start()
 
@@ -88,7 +89,7 @@ class RosClient:
         from rclpy.executors import ExternalShutdownException
 
         try:
-            while self.context.ok():
+            while self.context.ok() and not self._stop.is_set():
                 self.executor.spin_once(timeout_sec=0.05)
         except (ExternalShutdownException, Exception):  # shutting down
             pass
@@ -127,9 +128,14 @@ class RosClient:
         return self.node.get_clock().now()
 
     def close(self) -> None:
-        self.context.try_shutdown()
+        """Gone from the graph when this returns: the node is destroyed before the context shuts down (a
+        context alone leaves its participant, and a latched publisher's last message, to garbage collection,
+        and a node started later would still receive it)."""
+        self._stop.set()
         self._thread.join(timeout=2.0)
         self.executor.shutdown()
+        self.node.destroy_node()
+        self.context.try_shutdown()
 
     def __enter__(self) -> "RosClient":
         return self

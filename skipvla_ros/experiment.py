@@ -67,12 +67,19 @@ class Row:
         shares = [float(r.metrics.get("planner_share", 0.0)) for r in self.successes]
         return statistics.mean(shares) if shares else None
 
+    def _median_of(self, key: str) -> float | None:
+        return self._stat([float(r.metrics.get(key, "nan")) for r in self.successes], statistics.median)
+
     def summary(self) -> dict:
         return {"sr": round(self.sr, 3), "n": len(self.records),
                 "wall_s_median": _round(self._stat(self.wall, statistics.median)),
                 "wall_s_mean": _round(self._stat(self.wall, statistics.mean)),
                 "queries_median": _round(self._stat(self.queries, statistics.median)),
-                "planner_share": _round(self.planner_share)}
+                "planner_share": _round(self.planner_share),
+                # the emulated latency plus the stand-in's real compute (its VL tokens) and the transport
+                "chunk_latency_s_median": _round(self._median_of("vla_chunk_latency_mean_s")),
+                "time_planner_s_median": _round(self._median_of("time_planner_s")),
+                "time_vla_s_median": _round(self._median_of("time_vla_s"))}
 
 
 def _round(x, n=3):

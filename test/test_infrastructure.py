@@ -67,3 +67,25 @@ def test_every_registered_node_has_a_module_with_main():
         module, func = target.split(":")
         assert module == f"skipvla_ros.nodes.{name}"
         assert callable(getattr(importlib.import_module(module), func))
+
+
+def test_a_closed_client_leaves_no_latched_message_behind():
+    """The benchmarks close one client and start a node, then another client: that node must not get the
+    closed client's latched task (it started a stray episode)."""
+    import time
+
+    from std_msgs.msg import String
+
+    from skipvla_ros.client import RosClient
+
+    domain = rosenv.free_domain_id()
+    try:
+        with RosClient(domain, "old_client") as old:
+            old.publisher("/skipvla/task", String, qos="latched").publish(String(data="stale task"))
+            time.sleep(0.2)
+        with RosClient(domain, "new_client") as new:
+            inbox = new.subscribe("/skipvla/task", String, qos="latched")
+            with pytest.raises(TimeoutError):
+                inbox.wait(timeout=2.0)
+    finally:
+        rosenv.release_domain_id(domain)

@@ -31,6 +31,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--latencies", default=None, help="only these emulated latencies [s] (comma-separated)")
     parser.add_argument("--out", default="out/bench_e2e", help="CDF plots and node logs")
     parser.add_argument("--cache", default=None, help="asset cache (default ~/.cache/skipvla_ros/demo)")
+    parser.add_argument("--policy", default=None, help="the VLA checkpoint the VL tokens come from, with --scorer"
+                        " (default: the demo's tiny SmolVLA)")
+    parser.add_argument("--scorer", default=None, help="a scorer trained on --policy's tokens (skipvla train-scorer;"
+                        " default: the demo's, trained on single)")
     args = parser.parse_args(argv)
 
     from skipvla_ros import experiment, rosenv
@@ -51,7 +55,10 @@ def main(argv: list[str] | None = None) -> int:
                  tuple(args.modes.split(",")) if args.modes else modes, n)
                 for latency, tasks, modes, n in plan if latencies is None or latency in latencies]
         plan = [step for step in plan if step[1]]
-    assets = ensure_demo_assets(args.cache)
+    if (args.policy is None) != (args.scorer is None):
+        parser.error("--policy and --scorer go together (a scorer reads the tokens of the policy it was trained on)")
+    assets = ({"policy": Path(args.policy).expanduser(), "scorer": Path(args.scorer).expanduser()} if args.policy
+              else ensure_demo_assets(args.cache))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     result: dict = {}
@@ -71,8 +78,11 @@ def main(argv: list[str] | None = None) -> int:
     from skipvla_ros.nodes.planner import PlannerParams
 
     section = read_params(rosenv.config_path("sim.yaml")).get("planner", {}).get("ros__parameters", {})
-    clearance = section.get("clearance", PlannerParams().clearance)
-    print(json.dumps({"bench": "e2e", "hover_clearance_m": clearance, "latency_s": result,
+    defaults = PlannerParams()
+    clearance = section.get("clearance", defaults.clearance)
+    scales = {k: section.get(k, getattr(defaults, k)) for k in ("velocity_scale", "acceleration_scale")}
+    print(json.dumps({"bench": "e2e", "hover_clearance_m": clearance, "planner": scales,
+                      "scorer": str(assets["scorer"]), "latency_s": result,
                       "note": "PyBullet YAM stand-in, scripted-expert VLA stand-in with emulated latency"}), flush=True)
     return 0
 

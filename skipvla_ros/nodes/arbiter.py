@@ -146,6 +146,8 @@ class Episode:
     switches: int = 0
     vla_compute_s: float = 0.0
     vla_wait_s: float = 0.0
+    chunk_latency_s: float = 0.0   # summed over the chunks received: request sent -> chunk here
+    chunks_received: int = 0
     planner_compute_ms: float = 0.0
     last_switch: str = ""
     chunks_out_of_reach: int = 0
@@ -206,6 +208,7 @@ class Arbiter(Node):
         self.estopped = False
         self.estops = 0
         self.pending: tuple[str, float] | None = None  # a task that came before the first joint state, and when
+        self.last_task: tuple[int, str] | None = None  # (source timestamp, text) of the last task publication
         self.estop_hold_ms: float | None = None  # e-stop message published -> hold published, last e-stop
         self.rejected: Counter = Counter()
         self.last_rejection = ""
@@ -291,10 +294,18 @@ class Arbiter(Node):
         with self.lock:
             self.objects = msg
 
-    def _on_task(self, msg: String) -> None:
+    def _on_task(self, msg: String, info: dict) -> None:
         if not msg.data.strip():
             self._reject("task", "empty task")
             return
+        # One publication delivered twice (seen when this node had just started and matched the latched
+        # publisher) would abort the episode it started: a task counts once per publication.
+        publication = (info["source_timestamp"], msg.data)
+        with self.lock:
+            if publication == self.last_task:
+                self.get_logger().info(f"task {msg.data!r} delivered again (same publication): ignored")
+                return
+            self.last_task = publication
         self._start_episode(msg.data)
 
     def _on_start(self, _request, response):
@@ -522,6 +533,9 @@ class Arbiter(Node):
             if msg.header.frame_id != self.chunk_id or self.q is None:
                 return
             self.vla_latency_s = self._now() - self.chunk_sent
+            if self.episode is not None and self.episode.end is None:
+                self.episode.chunk_latency_s += self.vla_latency_s
+                self.episode.chunks_received += 1
             if self.mode == PLANNER:  # latency hiding: asked for before the arrival, executed on it (_enter_vla)
                 self.early_chunk = msg
             elif self.mode == VLA or probing:
@@ -797,6 +811,7 @@ class Arbiter(Node):
                 "switches": ep.switches, "last_switch": ep.last_switch,
                 "vla_compute_s": ep.vla_compute_s, "vla_emulated_wait_s": ep.vla_wait_s,
                 "planner_compute_ms": ep.planner_compute_ms, "vla_latency_last_s": self.vla_latency_s,
+                "vla_chunk_latency_mean_s": ep.chunk_latency_s / ep.chunks_received if ep.chunks_received else 0.0,
             }
         level = DiagnosticStatus.ERROR if self.mode in (FAULT, ESTOP) else DiagnosticStatus.OK
         status = DiagnosticStatus(level=level, name="skipvla: episode", message=values["result"], hardware_id="arbiter",
