@@ -42,6 +42,7 @@ planner:
     box_margin: 0.015
     table_margin: 0.015
     check_resolution: 0.06      # margins >= check_resolution / 4
+    planning_time: 0.25         # RRTConnect's limit [s]: at 0.05 it timed out in 1 of 20 e2e plans on 2 loaded cores
     # The stand-in arm's full joint limits (config/yam.yaml starts the real arm at half of them).
     velocity_scale: 1.0
     acceleration_scale: 1.0

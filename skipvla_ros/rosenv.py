@@ -108,9 +108,10 @@ def ros_environment(domain_id: int | None = None, base: dict[str, str] | None = 
         domain_id = int(env["ROS_DOMAIN_ID"]) if env.get("ROS_DOMAIN_ID") else free_domain_id()
     env["ROS_DOMAIN_ID"] = str(domain_id)
     env.setdefault("PYTHONUNBUFFERED", "1")
-    # Logs line-buffered and with the node name, so that a runner's merged output stays readable.
+    # Logs line-buffered, with the time and the node name (ROS 2's default format), so that a runner's merged
+    # output stays readable and the arbiter's switches can be timed from its log.
     env.setdefault("RCUTILS_LOGGING_BUFFERED_STREAM", "1")
-    env.setdefault("RCUTILS_CONSOLE_OUTPUT_FORMAT", "[{severity}] [{name}]: {message}")
+    env.setdefault("RCUTILS_CONSOLE_OUTPUT_FORMAT", "[{severity}] [{time}] [{name}]: {message}")
     # Ultralytics writes a settings file on import; keep it out of the user's home.
     env.setdefault("YOLO_CONFIG_DIR", str(Path(tempfile.gettempdir()) / "skipvla_ros_ultralytics"))
     env.setdefault("HF_HUB_OFFLINE", "1")

@@ -126,10 +126,10 @@ def test_box_detector_boxes_on_rate_and_request_and_bad_input(graph):
         for pub in pubs.values():
             ros.wait_for_subscribers(pub)
 
-        def send(frame, t):
+        def send(frame, t, joints_t=None):
             stamp = conversions.to_time(t)
-            pubs["js"].publish(conversions.joint_state_msg(robot_model.ALL_JOINTS, list(HOME_Q) + [0.09],
-                                                           [0.0] * 7, stamp))
+            pubs["js"].publish(conversions.joint_state_msg(robot_model.ALL_JOINTS, list(HOME_Q) + [0.09], [0.0] * 7,
+                                                           conversions.to_time(t if joints_t is None else joints_t)))
             pubs["info"].publish(conversions.camera_info_msg(cam.width, cam.height, cam.fx, cam.fy, cam.cx, cam.cy,
                                                              stamp, "cam"))
             time.sleep(0.02)
@@ -158,6 +158,11 @@ def test_box_detector_boxes_on_rate_and_request_and_bad_input(graph):
         send(depth, 12.0)
         msg = boxes.wait(lambda m: conversions.from_time(m.markers[0].header.stamp) == 12.0, timeout=8)
         assert sorted(i for i, _, _ in conversions.boxes_from_markers(msg)) == ids
+
+        # The arm is cut out at the joint state of the frame's stamp: none within joint_state_timeout_s of
+        # it (here only a much newer one) and the frame is not used.
+        send(depth, 100.0, joints_t=130.0)
+        diag_values(diag, "box_detector", "rejected_no_joint_state", lambda v: int(v) >= 1, timeout=8)
         assert graph.crashed() == {}
 
 

@@ -2,7 +2,7 @@
 workspace depth (``skipvla_ros.core.detection``: masks -> points -> DBSCAN -> boxes).
 
 Subscribes to ``/skipvla/obs/workspace/{depth,camera_info}`` (and ``rgb`` for the ``fastsam`` mask
-source), ``/joint_states`` (the arm's links are cut out of the points at the current joint state) and
+source), ``/joint_states`` (the arm's links are cut out of the points at the joint state of the frame's stamp) and
 ``/skipvla/task`` (a new task is a new episode: box ids start over). Publishes a MarkerArray on
 ``/skipvla/boxes`` (frame ``base``: a CUBE per box in namespace ``box`` with its track id, a text label
 beside it; see ``conversions.box_markers``; transient local, so a late subscriber gets the last set)
@@ -70,10 +70,11 @@ class BoxDetectorParams:
                                          low=0.0005, high=0.05)
     max_extent: float = params.param(_D.max_extent, "largest box side; bigger clusters are dropped [m]",
                                      low=0.01, high=2.0)
-    remove_arm: bool = params.param(True, "drop the points inside the arm's link boxes at the current joints")
+    remove_arm: bool = params.param(True, "drop the points inside the arm's link boxes at the frame's joints")
     arm_margin: float = params.param(0.02, "growth of each link box [m]", low=0.0, high=0.2)
     joint_state_timeout_s: float = params.param(
-        0.5, "with no joint state this recent, frames are not used while remove_arm is on [s]", low=0.0, high=10.0)
+        0.5, "with no joint state this close to a frame's stamp, the frame is not used while remove_arm is on [s]",
+        low=0.0, high=10.0)
     track_distance: float = params.param(0.05, "a box keeps its id if it moved less than this [m]",
                                          low=0.001, high=1.0)
     diagnostics_period_s: float = params.param(1.0, "/diagnostics publish period [s]", low=0.1, high=60.0)
@@ -100,8 +101,8 @@ class BoxDetector(Node):
         self.info: CameraInfo | None = None
         self.depth: Image | None = None
         self.rgb: deque[Image] = deque(maxlen=4)
-        self.joints: dict[str, float] | None = None
-        self.joints_time = -np.inf
+        # (stamp [s], joints) of the last 2 s at 100 Hz: the arm is cut out where it was at the frame's stamp
+        self.joints: deque[tuple[float, dict[str, float]]] = deque(maxlen=200)
         self.markers: MarkerArray | None = None
         self.done_stamp = None
         self.errors: Counter = Counter()
@@ -166,8 +167,7 @@ class BoxDetector(Node):
 
     def _on_joints(self, msg: JointState) -> None:
         try:
-            self.joints = conversions.joint_state_dict(msg)
-            self.joints_time = time.monotonic()
+            self.joints.append((conversions.from_time(msg.header.stamp), conversions.joint_state_dict(msg)))
         except conversions.ConversionError as exc:
             self._error(f"joint_state: {exc}")
 
@@ -218,9 +218,14 @@ class BoxDetector(Node):
             raise detection.DetectionError(f"conversion: {exc}") from exc
         exclude = []
         if self.arm is not None:
-            if self.joints is None or time.monotonic() - self.joints_time > self.p.joint_state_timeout_s:
-                raise detection.DetectionError("no_joint_state: no recent /joint_states to cut the arm out")
-            exclude = self.arm.at(self.joints, self.p.arm_margin)
+            # The joint state of the frame's time, not the newest: an arm moving at 2 rad/s is 0.2 rad away
+            # from where the camera saw it a processing delay later, and its links would become boxes.
+            stamp = conversions.from_time(depth_msg.header.stamp)
+            near = min(list(self.joints), key=lambda j: abs(j[0] - stamp), default=None)
+            if near is None or abs(near[0] - stamp) > self.p.joint_state_timeout_s:
+                raise detection.DetectionError(f"no_joint_state: no /joint_states within"
+                                               f" {self.p.joint_state_timeout_s} s of the frame to cut the arm out")
+            exclude = self.arm.at(near[1], self.p.arm_margin)
         return depth, camera, rgb, exclude
 
     def _detect(self, depth_msg: Image) -> None:
