@@ -152,9 +152,12 @@ def test_latency_hiding_asks_for_the_chunk_before_the_arrival(graph, wired):
     time.sleep(0.6)                                      # a VLA of 0.6 s latency
     play_vla(ros, chunk_request, q_now(ros)[:6], 0.0)    # closes the gripper: back to the planner
     second = ros.plan_requests.wait(lambda m: m.frame_id != request.frame_id, timeout=8)
+    sent = conversions.from_time(ros.now().to_msg())
     goal = play_planner(ros, second, [0.32, -0.08, 0.2])
     early = ros.vla_requests.wait(lambda m: m.frame_id != chunk_request.frame_id, timeout=5)
     assert ros.modes.messages[-1].data == "planner", "the chunk was asked for before the arrival"
+    # ... for an observation taken at the arrival (the 1.5 s trajectory's end), not of the arm in transit
+    assert conversions.from_time(early.stamp) >= sent + 1.4
     ros.arm_commands.clear()
     seen = ros.modes.count
     play_vla(ros, early, goal, 0.0)

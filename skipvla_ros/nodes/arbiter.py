@@ -119,10 +119,10 @@ class ArbiterParams(robot_model.LimitParams):
     duration_scale: float = params.param(1.2, "a planner trajectory still short of the target after its duration"
                                          " times this is stopped and the transit handed to the VLA", low=1.0,
                                          high=5.0)
-    latency_hiding: bool = params.param(False, "request the first chunk while the planner trajectory still has"
-                                        " the measured VLA latency to go (measured on the stand-in at 1.0 s"
-                                        " latency with chunk alignment, since removed: median episode 18.2 ->"
-                                        " 14.7 s, 4 episodes each)")
+    latency_hiding: bool = params.param(True, "request a skill's first chunk, for an observation at the arrival,"
+                                        " while the planner trajectory still has the measured VLA latency to go"
+                                        " (stand-in, single, 0.25 s, 6 episodes each: median 13.9 -> 13.4 s,"
+                                        " mean 13.9 -> 13.1 s)")
     timeout_s: float = params.param(90.0, "episode timeout [s] (the paper's real-world single-object timeout)",
                                     low=1.0, high=3600.0)
     success_settle_s: float = params.param(0.0, "success must hold this long before the episode ends [s]",
@@ -660,7 +660,9 @@ class Arbiter(Node):
                                 " this transit", fallback=True)
             return
         if self.p.latency_hiding and self.chunk_id is None and self.plan_end - now < self.vla_latency_s:
-            self._request_chunk()
+            # For an observation at the arrival: one of the arm still in transit would start the chunk where
+            # the arm no longer is (the start check rejects it). The request waits at the VLA instead.
+            self._request_chunk(not_before=self.plan_end)
         overdue = now - (self.plan_end - self.plan_duration) > self.plan_duration * self.p.duration_scale
         if overdue:
             distance = np.linalg.norm(self.kinematics.fk(self.q[:6])[0] - self.target)
