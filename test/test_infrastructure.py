@@ -71,7 +71,8 @@ def test_every_registered_node_has_a_module_with_main():
 
 def test_a_closed_client_leaves_no_latched_message_behind():
     """The benchmarks close one client and start a node, then another client: that node must not get the
-    closed client's latched task (it started a stray episode)."""
+    closed client's latched task. A guard: it passed before close() destroyed the node too; the stray
+    episodes it was written for came from one publication delivered twice (the arbiter now drops those)."""
     import time
 
     from std_msgs.msg import String

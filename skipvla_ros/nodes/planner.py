@@ -141,7 +141,7 @@ class PlannerNode(Node):
         self.joint_state: tuple[float, JointState] | None = None     # (receipt monotonic, msg)
         self.boxes: tuple[float, MarkerArray] | None = None
         self.latent: tuple[float, np.ndarray, str, int] | None = None  # (receipt, tokens, id, stamp ns)
-        self.vla_errors: dict[str, str] = {}   # features request id -> the VLA's error status
+        self.vla_error: tuple[str, str] | None = None   # (features request id, the VLA's reason), the last
         self.task = ""
         self.counts: Counter = Counter()
         self.rejected: Counter = Counter()
@@ -202,7 +202,7 @@ class PlannerNode(Node):
         the reason."""
         if msg.level in (DiagnosticStatus.WARN, DiagnosticStatus.ERROR) and msg.hardware_id.endswith("/features"):
             with self.cond:
-                self.vla_errors = {msg.hardware_id: msg.message}
+                self.vla_error = (msg.hardware_id, msg.message)
                 self.cond.notify_all()
 
     def _on_latent(self, msg: Float32MultiArray) -> None:
@@ -295,9 +295,10 @@ class PlannerNode(Node):
         # stamp zero: the newest observation will do (the arm is at rest at a skill's end)
         self.features_pub.publish(Header(frame_id=features_id))
         with self.cond:
-            self.cond.wait_for(lambda: features_id in self.vla_errors or self.latent is not None
+            failed = lambda: self.vla_error is not None and self.vla_error[0] == features_id  # noqa: E731
+            self.cond.wait_for(lambda: failed() or self.latent is not None
                                and (self.latent[2] == features_id or fresh(self.latent)), self.p.latent_wait_s)
-            latent, error = self.latent, self.vla_errors.get(features_id)
+            latent, error = self.latent, self.vla_error[1] if failed() else None
         if latent is None or not (latent[2] == features_id or fresh(latent)):
             if error is not None:
                 raise InputError(planning.Result.NO_TARGET, f"no VL latent: features request {features_id!r}: {error}")

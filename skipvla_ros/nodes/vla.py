@@ -85,7 +85,8 @@ class VlaParams:
     max_skew_s: float = params.param(0.02, "largest stamp difference between the two camera images [s]",
                                      low=0.0, high=1.0)
     max_obs_wait_s: float = params.param(
-        1.0, "longest wait for an observation at or after a request's header.stamp; then the newest [s]",
+        1.0, "longest wait for an observation at or after a request's header.stamp (then the newest), and for"
+        " a task when a request comes before it [s]",
         low=0.0, high=10.0)
     joint_state_buffer: int = params.param(200, "joint states kept to match the image stamp", low=1, high=10000)
 
