@@ -57,8 +57,9 @@ arbiter:
     timeout_s: 90.0
     height_source: sim_objects  # the ablation reads the stand-in's object heights
     # The stand-in publishes /joint_states from a Python physics thread: on a loaded 2-core machine its gaps
-    # pass 100 ms (real-time factor 0.3-0.9 measured), which is no dead driver. The robot profile keeps 0.1 s.
-    joint_state_timeout_s: 0.25
+    # pass 100 ms (93 ms measured here, 256 ms in a CI run, real-time factor 0.3-0.9), which is no dead driver.
+    # The robot profile keeps 0.1 s.
+    joint_state_timeout_s: 0.5
 
 vla:
   ros__parameters:

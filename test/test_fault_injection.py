@@ -29,14 +29,14 @@ from trajectory_msgs.msg import JointTrajectory
 from skipvla_ros import experiment, recording, rosenv, topics
 from skipvla_ros.core import robot_model
 from skipvla_ros.episodes import metrics_values
-from skipvla_ros.runner import Graph
+from skipvla_ros.runner import Graph, read_params
 from vla_fixtures import graph_assets, tiny_policy  # noqa: F401  (pytest fixtures)
 
 PERIOD = 1.0 / 30.0
 LIMITS = robot_model.joint_limits()
 ARBITER = {"chunk_timeout_s": 3.0, "chunk_retries": 1, "planner_timeout_s": 3.0, "fault_timeout_s": 200.0,
            "timeout_s": 300.0}
-STALE_S = 0.25   # the arbiter's joint_state_timeout_s in config/sim.yaml
+STALE_S = read_params(rosenv.config_path("sim.yaml"))["arbiter"]["ros__parameters"]["joint_state_timeout_s"]
 DIAGNOSTIC_NAME = {"sim_arm": "sim_arm: PyBullet YAM stand-in"}
 
 
@@ -133,7 +133,14 @@ def test_a_node_killed_mid_episode(full, victim):
         time.sleep(0.5)
     t_kill = time.monotonic()
     ros.graph.kill(victim)
+    try:
+        check_the_fault_and_the_record(ros, victim, number, mid, t_kill)
+    finally:  # a failed check leaves the graph whole for the next victim
+        if victim not in ros.graph.nodes:
+            restart(ros, victim)
 
+
+def check_the_fault_and_the_record(ros, victim, number, mid, t_kill):
     if victim in ("vla", "camera_bridge", "sim_arm"):
         t_fault, _, after_fault = wait_mode(ros, ("fault",), mid, 30)
         reason = episode_values(ros, number)["last_fault"]

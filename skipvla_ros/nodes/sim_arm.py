@@ -174,6 +174,7 @@ class SimArm(Node):
     def _physics_loop(self) -> None:
         dt = 1.0 / self.p.physics_rate_hz
         js_period = 1.0 / self.p.joint_state_rate_hz
+        batch, max_lag = max(1, round(js_period / dt)), int(0.1 / dt)
         t0 = time.perf_counter()
         steps = 0
         next_js = t0
@@ -184,8 +185,10 @@ class SimArm(Node):
             due = int((wall - t0) / dt)
             behind = due - steps
             if behind > 0:
-                # Catch up at most a tenth of a second at once; further lag is dropped and shows in the RTF.
-                n = min(behind, int(0.1 / dt) + 1)
+                # At most a joint-state period of physics at once, so that a slow step delays /joint_states by
+                # one batch, not by the whole lag (a batch of 0.1 s of physics held them back for longer than
+                # that on a loaded machine); lag beyond a tenth of a second is dropped and shows in the RTF.
+                n = min(behind, batch)
                 now = self._now()
                 tic = time.perf_counter()
                 with self.lock:
@@ -193,7 +196,7 @@ class SimArm(Node):
                     self.sim.set_gripper_target(float(self.grip_traj.sample(now)[0]))
                     self.sim.step(n)
                 step_time = 0.9 * step_time + 0.1 * (time.perf_counter() - tic) / n
-                steps = due if behind > n else steps + n
+                steps = due if behind - n > max_lag else steps + n
                 window_steps += n
             if wall >= next_js:
                 self._publish_joint_states()
