@@ -38,7 +38,7 @@ def planner_graph(module_graph, tmp_path_factory):
         features = []
 
         def answer(msg: Header):                # the test as the VLA: a latent per features-only request
-            features.append(msg.frame_id)
+            features.append(msg)
             if msg.frame_id.startswith("vla-fails"):
                 vla_status_pub.publish(DiagnosticStatus(level=DiagnosticStatus.ERROR, name="vla: request",
                                                         message="no wrist image", hardware_id=msg.frame_id))
@@ -66,7 +66,7 @@ def planner_graph(module_graph, tmp_path_factory):
             status = inbox["status"].wait(lambda m: m.name == request_id, timeout=20)
             return status, {kv.key: kv.value for kv in status.values}
 
-        yield request, inbox, scorer, features
+        yield request, inbox, scorer, features, (latent_pub, now_ns)
 
 
 def box(center, extents=(0.04, 0.04, 0.04)):
@@ -74,12 +74,12 @@ def box(center, extents=(0.04, 0.04, 0.04)):
 
 
 def test_a_request_gives_a_trajectory_with_its_id_and_a_success_status(planner_graph):
-    request, inbox, scorer, features = planner_graph
+    request, inbox, scorer, features, _ = planner_graph
     boxes = [box([0.30, -0.15, 0.02]), box([np.nan, 0.0, 0.02]), box([0.28, 0.12, 0.025], (0.16, 0.16, 0.05))]
     status, values = request("plan-1", boxes, [4, 5, 6])
     assert values["result"] == "success", status.message
     assert status.level == DiagnosticStatus.OK and "dropped boxes [5]" in status.message
-    assert "plan-1/features" in features
+    assert "plan-1/features" in [m.frame_id for m in features]
     for key in ("inputs_ms", "scorer_ms", "goal_ik_ms", "plan_ms", "validate_ms", "pipeline_ms", "total_ms"):
         assert float(values[key]) >= 0.0
     # the scorer chose the target (NaN box dropped before it scored)
@@ -103,7 +103,7 @@ def test_a_request_gives_a_trajectory_with_its_id_and_a_success_status(planner_g
 
 
 def test_a_failing_request_gives_a_failure_status(planner_graph):
-    request, inbox, _, _ = planner_graph
+    request, inbox, *_ = planner_graph
     status, values = request("plan-far", [box([1.5, 0.0, 0.02])], [1])
     assert values["result"] == "ik_failure" and status.level == DiagnosticStatus.WARN
     assert "unreachable" in status.message
@@ -118,3 +118,16 @@ def test_a_vla_error_on_the_features_request_fails_the_request_at_once_with_its_
     status, values = request("vla-fails-1", [box([0.30, -0.15, 0.02])], [1])
     assert values["result"] == "no_target" and "no wrist image" in status.message, status.message
     assert float(values["total_ms"]) < 2000.0          # not the latent_wait_s timeout (3 s)
+
+
+def test_a_latent_from_before_the_request_stamp_is_refreshed(planner_graph):
+    """The arbiter stamps a request with the switch (a gripper event): tokens of the scene before it belong to
+    the segment before it, so a latent of an older observation is not used however fresh, and the features
+    request asks the VLA for an observation at or after the stamp."""
+    request, _, _, features, (latent_pub, now_ns) = planner_graph
+    before = now_ns()
+    latent_pub.publish(conversions.latent_msg(TOKENS, "chunk-before-the-switch", before))   # 0.2 s old at planning
+    status, values = request("after-switch", [box([0.30, -0.15, 0.02])], [1])
+    assert values["result"] == "success", status.message
+    asked = [m for m in features if m.frame_id == "after-switch/features"]
+    assert asked and asked[0].stamp.sec * 1_000_000_000 + asked[0].stamp.nanosec > before

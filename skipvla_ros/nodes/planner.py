@@ -8,8 +8,11 @@ thread, in order:
 1. inputs: the latest ``/joint_states``; the latest boxes from ``/skipvla/boxes`` (older than
    ``boxes_max_age_s``: a ``/skipvla/boxes/request`` and up to ``boxes_wait_s`` for the reply; boxes with
    NaN are dropped with a warning); a latent from ``/skipvla/vla/latent`` whose observation is at most
-   ``latent_max_age_s`` old (else a features-only request on ``/skipvla/vla/features_request`` with the id
-   ``<request id>/features`` and up to ``latent_wait_s`` for its latent);
+   ``latent_max_age_s`` old and taken at or after the request's ``header.stamp`` (the arbiter stamps it with
+   the switch: tokens of the scene before a gripper event belong to the segment before it), else a
+   features-only request on ``/skipvla/vla/features_request`` with the id ``<request id>/features`` and the
+   request's stamp (the VLA waits for an observation at or after it), and up to ``latent_wait_s`` for its
+   latent;
 2. the scorer (``scorer_path``) picks the target box from the boxes, the VL tokens and the joint state;
 3. the planner core plans to the hover pose above it.
 
@@ -233,7 +236,7 @@ class PlannerNode(Node):
             self._reject("request", "planner request without an id (header.frame_id): its answer could not be"
                                     " matched")
             return
-        self.requests.put(msg.frame_id)
+        self.requests.put((msg.frame_id, msg.stamp))
 
     # ---- inputs (worker thread) ----
     def _now_ns(self) -> int:
@@ -282,18 +285,21 @@ class PlannerNode(Node):
             notes.append(f"dropped boxes {dropped}")
         return [ids[k] for k in keep], boxes, notes
 
-    def _tokens(self, request_id: str) -> np.ndarray:
-        """VL tokens [T, d] of an observation at most latent_max_age_s old (a features-only request if needed)."""
+    def _tokens(self, request_id: str, not_before) -> np.ndarray:
+        """VL tokens [T, d] of an observation at most latent_max_age_s old and taken at or after ``not_before``
+        (a builtin_interfaces/Time; a features-only request if needed)."""
+        not_before_ns = not_before.sec * 1_000_000_000 + not_before.nanosec
+
         def fresh(latent) -> bool:
-            return latent is not None and (self._now_ns() - latent[3]) * 1e-9 <= self.p.latent_max_age_s
+            return latent is not None and latent[3] >= not_before_ns \
+                and (self._now_ns() - latent[3]) * 1e-9 <= self.p.latent_max_age_s
 
         with self.cond:
             latent = self.latent
         if fresh(latent):
             return latent[1]
         features_id = f"{request_id}/features"
-        # stamp zero: the newest observation will do (the arm is at rest at a skill's end)
-        self.features_pub.publish(Header(frame_id=features_id))
+        self.features_pub.publish(Header(stamp=not_before, frame_id=features_id))
         with self.cond:
             failed = lambda: self.vla_error is not None and self.vla_error[0] == features_id  # noqa: E731
             self.cond.wait_for(lambda: failed() or self.latent is not None
@@ -309,11 +315,12 @@ class PlannerNode(Node):
     # ---- planning (worker thread) ----
     def _work(self) -> None:
         while True:
-            request_id = self.requests.get()
-            if request_id is None:
+            request = self.requests.get()
+            if request is None:
                 return
+            request_id, stamp = request
             try:
-                self._serve(request_id)
+                self._serve(request_id, stamp)
             except Exception as e:  # a bug must not take the node down: say so on the status
                 reason = f"internal error: {type(e).__name__}: {e}"
                 self.get_logger().error(f"{request_id}: {reason}")
@@ -321,7 +328,7 @@ class PlannerNode(Node):
                     level=DiagnosticStatus.ERROR, name=request_id, message=reason, hardware_id="planner",
                     values=conversions.key_values({"result": planning.Result.PLANNING_FAILURE.value, "request_id": request_id})))
 
-    def _serve(self, request_id: str) -> None:
+    def _serve(self, request_id: str, stamp) -> None:
         t0 = time.perf_counter()
         values: dict = {}
         try:
@@ -329,7 +336,7 @@ class PlannerNode(Node):
             ids, boxes, notes = self._boxes(request_id)
             if len(boxes) == 0:
                 raise InputError(planning.Result.NO_TARGET, "no boxes detected" + (f" ({'; '.join(notes)})" if notes else ""))
-            tokens = self._tokens(request_id)
+            tokens = self._tokens(request_id, stamp)
             values["inputs_ms"] = f"{(time.perf_counter() - t0) * 1e3:.2f}"
             t1 = time.perf_counter()
             try:
