@@ -10,6 +10,7 @@ arm, closing the SDK, closing a bag)."""
 
 from __future__ import annotations
 
+import threading
 from typing import Callable
 
 import rclpy
@@ -33,8 +34,29 @@ def run(factory: Callable[[], rclpy.node.Node], name: str, args=None, threads: i
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except Exception:
+        if rclpy.ok():
+            raise
+        # Ctrl-C / SIGTERM shut the context down under a spinning executor: rclpy then raises an RCLError
+        # ("the given context is not valid") from the wait set instead of ExternalShutdownException.
     finally:
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def start_thread(target: Callable[[], None], name: str) -> threading.Thread:
+    """A node's own loop in a daemon thread (physics, cameras, inference, a driver's control loop). An error
+    it raises once the context is shut down (Ctrl-C while it publishes: "publisher's context is invalid")
+    ends it quietly; any other error goes to Python's thread excepthook as usual."""
+    def run() -> None:
+        try:
+            target()
+        except Exception:
+            if rclpy.ok():
+                raise
+
+    thread = threading.Thread(target=run, name=name, daemon=True)
+    thread.start()
+    return thread

@@ -52,6 +52,12 @@ def test_full_graph_completes_single_planner_vla_planner_vla_done(graph, graph_a
         assert success.wait(lambda m: m.data, timeout=5)
         assert int(record.metrics["vla_features_queries"]) >= 1
         assert float(record.metrics["planner_share"]) > 0.1
+    # SIGINT stops every node cleanly: exit 0, no traceback. A guard: the race it guards against (a thread
+    # publishing, or the executor waiting, as the context shuts down: RCLError in sim_arm's cameras and the
+    # arbiter's spin) showed in most benchmark logs but did not in this test on the code before the fix.
+    codes = graph.stop_all()
+    assert set(codes.values()) == {0}, (codes, graph.logs())
+    assert "Traceback" not in graph.logs(tail=10**7), graph.logs()
 
 
 def test_with_the_planner_failing_the_vla_takes_every_transit(graph, graph_assets):  # noqa: F811

@@ -72,3 +72,33 @@ def test_runner_leaves_no_orphans(tmp_path, sig):
         if proc.poll() is None:
             proc.kill()
         rosenv.release_domain_id(domain)
+
+
+def test_a_node_thread_that_publishes_as_the_context_shuts_down_ends_quietly(monkeypatch):
+    """rosnode.start_thread: Ctrl-C shuts the context down before destroy_node stops a node's threads, and a
+    publish in that window raises RCLError ("publisher's context is invalid"): not an error then. While the
+    context is up, an error still reaches the thread excepthook."""
+    import threading
+
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+    from std_msgs.msg import String
+
+    from skipvla_ros import rosnode
+
+    errors = []
+    monkeypatch.setattr(threading, "excepthook", lambda args: errors.append(args.exc_value))
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(rosenv.free_domain_id()))
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node("shutdown_probe")
+    publisher = node.create_publisher(String, "shutdown_probe", 1)
+
+    def fail():
+        raise ValueError("a bug")
+
+    rosnode.start_thread(fail, "bug").join(5)
+    assert [type(e) for e in errors] == [ValueError]
+    rclpy.shutdown()
+    rosnode.start_thread(lambda: publisher.publish(String(data="late")), "late").join(5)
+    assert [type(e) for e in errors] == [ValueError]
+    node.destroy_node()

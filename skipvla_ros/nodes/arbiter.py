@@ -236,7 +236,7 @@ class Arbiter(Node):
         self.estop_node.create_subscription(Bool, topics.ESTOP, self._on_estop, topics.qos("events"))
         self.estop_executor = SingleThreadedExecutor()
         self.estop_executor.add_node(self.estop_node)
-        threading.Thread(target=self._spin_estop, name="estop", daemon=True).start()
+        rosnode.start_thread(self._spin_estop, "estop")
         sys.setswitchinterval(0.001)  # a woken e-stop thread gets the GIL within 1 ms, not Python's default 5
         if self.p.mode == "height":
             source = topics.SIM_OBJECTS if self.p.height_source == "sim_objects" else topics.BOXES

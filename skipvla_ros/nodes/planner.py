@@ -169,8 +169,7 @@ class PlannerNode(Node):
         self.create_subscription(DiagnosticStatus, topics.VLA_STATUS, self._on_vla_status, events)
         self.create_subscription(String, topics.TASK, self._on_task, topics.qos("latched"))
         self.create_timer(self.p.diagnostics_period_s, self._publish_diagnostics)
-        self.worker = threading.Thread(target=self._work, name="planner", daemon=True)
-        self.worker.start()
+        self.worker = rosnode.start_thread(self._work, "planner")
         self.get_logger().info(f"planner up: clearance {self.p.clearance:.3f} m, box margin {self.p.box_margin:.3f} m,"
                                f" velocity scale {self.p.velocity_scale}, scorer {self.p.scorer_path or 'injected'}")
 

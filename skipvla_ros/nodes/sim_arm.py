@@ -123,13 +123,11 @@ class SimArm(Node):
         self._publish_ground_truth()
 
         self.running = True
-        self.physics_thread = threading.Thread(target=self._physics_loop, name="physics", daemon=True)
-        self.physics_thread.start()
+        self.physics_thread = rosnode.start_thread(self._physics_loop, "physics")
         self.render = None
         if self.p.camera_rate_hz > 0:
             self.render = RenderWorker(task=self.p.task, seed=self.seed, colour=self.p.colour, camera_config=camera)
-            self.camera_thread = threading.Thread(target=self._camera_loop, name="cameras", daemon=True)
-            self.camera_thread.start()
+            self.camera_thread = rosnode.start_thread(self._camera_loop, "cameras")
         self.get_logger().info(
             f"PyBullet YAM stand-in up: task {self.p.task!r} ({self.sim.task_text()}), seed {self.seed},"
             f" physics {self.p.physics_rate_hz:.0f} Hz, joint states {self.p.joint_state_rate_hz:.0f} Hz,"

@@ -154,8 +154,7 @@ class VlaNode(Node):
         self.create_subscription(Header, topics.VLA_FEATURES_REQUEST, lambda m: self._on_request(FEATURES, m),
                                  topics.qos("events"))
         self.create_timer(1.0, self._publish_diagnostics)
-        self.worker = threading.Thread(target=self._work, name="vla_inference", daemon=True)
-        self.worker.start()
+        self.worker = rosnode.start_thread(self._work, "vla_inference")
         self.get_logger().info(f"VLA up: {self.backend.describe()}; K={self.k} of {self.backend.chunk_size},"
                                f" A={self.backend.action_dim}, cameras {list(self.backend.cameras)},"
                                f" task {self.task!r}")

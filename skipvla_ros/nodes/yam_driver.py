@@ -161,8 +161,7 @@ class YamDriver(Node):
                                  lambda msg: self._on_command(msg, "gripper"), topics.qos("state"))
         self.create_timer(1.0, self._publish_diagnostics)
         self.running = True
-        self.loop_thread = threading.Thread(target=self._control_loop, name="control_loop", daemon=True)
-        self.loop_thread.start()
+        self.loop_thread = rosnode.start_thread(self._control_loop, "control_loop")
         self.get_logger().info(f"YAM driver up: control loop {self.p.rate_hz:.0f} Hz, cmd_timeout"
                                f" {self.p.cmd_timeout:g} s" + (" (off)" if self.p.cmd_timeout == 0 else ""))
 
