@@ -143,8 +143,8 @@ def test_killed_and_stopped_recorders_leave_readable_records(live):
     graph, ros, out = live
     ros.task_pub.publish(String(data="put the red block in the box"))
     ros.modes.wait(lambda m: m.data == "vla", timeout=5)
-    publish_images(ros, 2.5)
-    graph.kill("recorder")                       # SIGKILL mid-episode
+    publish_images(ros, 4.0)                     # three flushes or more (flush_period_s 1): a CI run on a loaded
+    graph.kill("recorder")                       # machine kept 0.5 s of 2.5; SIGKILL mid-episode
     killed = episode_folders(out)[0]
     assert not recording.is_complete(killed)
     graph.start("recorder", params={"output_dir": str(out)})   # repairs what it finds on start
