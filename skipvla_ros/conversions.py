@@ -42,6 +42,11 @@ def from_time(stamp) -> float:
     return stamp.sec + stamp.nanosec * 1e-9
 
 
+def time_ns(stamp) -> int:
+    """A builtin_interfaces/Time in integer nanoseconds (exact, unlike :func:`from_time`)."""
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
 def to_duration(seconds: float) -> Duration:
     sec, nanosec = _sec_nanosec(seconds)
     return Duration(sec=sec, nanosec=nanosec)

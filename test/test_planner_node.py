@@ -130,4 +130,4 @@ def test_a_latent_from_before_the_request_stamp_is_refreshed(planner_graph):
     status, values = request("after-switch", [box([0.30, -0.15, 0.02])], [1])
     assert values["result"] == "success", status.message
     asked = [m for m in features if m.frame_id == "after-switch/features"]
-    assert asked and asked[0].stamp.sec * 1_000_000_000 + asked[0].stamp.nanosec > before
+    assert asked and conversions.time_ns(asked[0].stamp) > before

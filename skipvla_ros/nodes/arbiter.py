@@ -55,7 +55,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Bool, Header, String
@@ -236,7 +236,7 @@ class Arbiter(Node):
         self.estop_node.create_subscription(Bool, topics.ESTOP, self._on_estop, topics.qos("events"))
         self.estop_executor = SingleThreadedExecutor()
         self.estop_executor.add_node(self.estop_node)
-        rosnode.start_thread(self._spin_estop, "estop")
+        rosnode.start_thread(self.estop_executor.spin, "estop")   # ends quietly at shutdown
         sys.setswitchinterval(0.001)  # a woken e-stop thread gets the GIL within 1 ms, not Python's default 5
         if self.p.mode == "height":
             source = topics.SIM_OBJECTS if self.p.height_source == "sim_objects" else topics.BOXES
@@ -320,12 +320,6 @@ class Arbiter(Node):
         return response
 
     # ---- e-stop ----
-    def _spin_estop(self) -> None:
-        try:
-            self.estop_executor.spin()
-        except ExternalShutdownException:
-            pass
-
     def destroy_node(self) -> None:
         self.estop_executor.shutdown()
         self.estop_node.destroy_node()

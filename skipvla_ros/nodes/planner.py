@@ -287,7 +287,7 @@ class PlannerNode(Node):
     def _tokens(self, request_id: str, not_before) -> np.ndarray:
         """VL tokens [T, d] of an observation at most latent_max_age_s old and taken at or after ``not_before``
         (a builtin_interfaces/Time; a features-only request if needed)."""
-        not_before_ns = not_before.sec * 1_000_000_000 + not_before.nanosec
+        not_before_ns = conversions.time_ns(not_before)
 
         def fresh(latent) -> bool:
             return latent is not None and latent[3] >= not_before_ns \

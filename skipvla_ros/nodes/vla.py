@@ -361,8 +361,8 @@ class VlaNode(Node):
             self.chunk_pub.publish(conversions.trajectory_msg(robot_model.ALL_JOINTS, times, actions,
                                                               stamp=stamp_msg, frame_id=request.request_id))
         if tokens is not None:
-            stamp_ns = stamp_msg.sec * 1_000_000_000 + stamp_msg.nanosec
-            self.latent_pub.publish(conversions.latent_msg(tokens, request.request_id, stamp_ns))
+            self.latent_pub.publish(conversions.latent_msg(tokens, request.request_id,
+                                                           conversions.time_ns(stamp_msg)))
         total_ms = (time.monotonic() - request.received) * 1e3
         with self.lock:
             self.counts[f"{request.kind}_queries"] += 1
