@@ -43,13 +43,40 @@ def test_vla_only_never_switches():
         assert i.update([0.3, 0, 0.15], [0.3, 0, 0.15], opening) is None
 
 
-def test_height_ablation_ends_a_skill_on_an_object_height_change():
+def height_indicator_in_vla_mode() -> Indicator:
     i = Indicator("height", eps_d=0.02, height_threshold=0.03)
     assert i.update([0.3, 0, 0.15], [0.3, 0, 0.15], OPEN).source == Source.VLA
-    assert i.update([0.3, 0, 0.02], None, HELD, object_height=0.02) is None    # toggles do not count here
-    assert i.update([0.3, 0, 0.04], None, HELD, object_height=0.04) is None
-    s = i.update([0.3, 0, 0.07], None, HELD, object_height=0.06)
-    assert s.source == Source.PLANNER and "+40 mm" in s.reason
+    return i
+
+
+def test_height_ablation_ends_a_grasp_once_the_object_is_lifted():
+    i = height_indicator_in_vla_mode()
+    other = (0.3, 0.2, 0.02)
+    # hovering 10 cm above the red block: a grasp; the blue one is farther
+    assert i.update([0.3, 0, 0.12], None, OPEN, {"red": (0.3, 0, 0.02), "blue": other}) is None
+    assert i.update([0.3, 0, 0.02], None, HELD, {"red": (0.3, 0, 0.02), "blue": other}) is None  # no toggle rule
+    assert i.update([0.3, 0, 0.04], None, HELD, {"red": (0.3, 0, 0.04), "blue": other}) is None
+    s = i.update([0.3, 0, 0.06], None, HELD, {"red": (0.3, 0, 0.06), "blue": other})
+    assert s.source == Source.PLANNER and s.reason == "red lifted by 40 mm"
+
+
+def test_height_ablation_ends_a_grasp_of_another_object_than_the_one_under_the_hover():
+    i = height_indicator_in_vla_mode()
+    assert i.update([0.3, 0, 0.12], None, OPEN, {"red": (0.3, 0, 0.02), "blue": (0.3, 0.1, 0.02)}) is None
+    s = i.update([0.3, 0.1, 0.06], None, HELD, {"red": (0.3, 0, 0.02), "blue": (0.3, 0.1, 0.06)})
+    assert s.source == Source.PLANNER and s.reason == "blue lifted by 40 mm"
+
+
+def test_height_ablation_ends_a_place_once_the_object_is_left_not_while_it_is_lowered():
+    i = height_indicator_in_vla_mode()
+    box_floor = 0.03
+    assert i.update([0.3, 0, 0.20], None, HELD, {"red": (0.3, 0, 0.196)}) is None   # held at the hover: a place
+    for z in (0.15, 0.10, box_floor):                                               # lowered in the grasp
+        assert i.update([0.3, 0, z + 0.004], None, HELD, {"red": (0.3, 0, z)}) is None
+    assert i.update([0.3, 0, box_floor + 0.02], None, OPEN, {"red": (0.3, 0, box_floor)}) is None  # released
+    assert i.update([0.3, 0, box_floor], None, OPEN, {}) is None                     # not seen: no decision
+    s = i.update([0.3, 0, box_floor + 0.04], None, OPEN, {"red": (0.3, 0, box_floor)})
+    assert s.source == Source.PLANNER and s.reason.startswith("red put down and left: the end-effector 36 mm")
 
 
 def test_force_is_the_fallback():

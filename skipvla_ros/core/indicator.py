@@ -13,13 +13,18 @@ does not toggle it. Kinds (the arbiter's ``mode`` parameter):
 
 - ``skipvla``: Eq. 10 as above.
 - ``vla_only``: the baseline, I = 0 throughout.
-- ``height``: the paper's ablation. The arrival rule is the same; the skill ends when the height of the
-  object under manipulation changed by more than ``height_threshold`` since the skill began (a block
-  lifted off the table, or lowered into the box), instead of at a gripper toggle.
+- ``height``: the paper's ablation. The arrival rule is the same; a skill ends on a change of object height
+  beyond ``height_threshold`` instead of at a gripper toggle. When the skill begins, the object nearest the
+  end-effector is held if the end-effector is within the threshold above it (a place); else none is (a
+  grasp). A grasp ends once any object has been lifted by more than the threshold (not only the one
+  under the hover: the VLA may pick another). A place ends once the end-effector has risen more than the
+  threshold above the held object since the skill began: the object was put down and left. A rule on the
+  held object's own height would end a place while the object is still being lowered in the grasp.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from enum import Enum
 
@@ -37,6 +42,13 @@ class Source(Enum):
 class Switch:
     source: Source
     reason: str
+
+
+@dataclass
+class _HeightSkill:
+    z0: dict[str, float]   # every object's height when the skill began [m]
+    held: str | None       # a place: the object held then; None: a grasp
+    gap0: float            # a place: the end-effector's height above the held object then [m]
 
 
 class GripperState:
@@ -67,22 +79,22 @@ class Indicator:
         self.kind, self.eps_d, self.height_threshold = kind, eps_d, height_threshold
         self.gripper = GripperState(close_below, open_above)
         self.source = Source.VLA if kind == "vla_only" else Source.PLANNER
-        self._height_at_skill_start: float | None = None
+        self._skill: _HeightSkill | None = None
 
     def force(self, source: Source) -> None:
         """Set I from outside (a planner failure hands the transit to the VLA: the fallback)."""
         self.source = source
-        self._height_at_skill_start = None
+        self._skill = None
 
     def resync(self) -> None:
         """Forget the last gripper reading (after a fault: a gripper that moved meanwhile is no toggle)."""
         self.gripper.closed = None
 
     def update(self, ee_position, target_position, gripper_opening: float,
-               object_height: float | None = None) -> Switch | None:
+               objects: Mapping[str, Sequence[float]] | None = None) -> Switch | None:
         """One step s of Eq. 10. ``target_position`` is p^tgt (None while no target is set);
-        ``object_height``: z of the object under manipulation (``height`` kind only). Returns the switch
-        taken at this step, with its reason, or None."""
+        ``objects``: positions of the objects by name (``height`` kind only). Returns the switch taken at
+        this step, with its reason, or None."""
         was_closed = self.gripper.closed
         closed = self.gripper.update(gripper_opening)
         toggled = was_closed is not None and closed != was_closed
@@ -92,12 +104,8 @@ class Indicator:
             if self.kind == "skipvla" and toggled:
                 return self._switch(Source.PLANNER, f"gripper {'closed' if closed else 'opened'}"
                                                     f" (opening {gripper_opening * 1000:.0f} mm)")
-            if self.kind == "height" and object_height is not None:
-                if self._height_at_skill_start is None:
-                    self._height_at_skill_start = object_height
-                change = object_height - self._height_at_skill_start
-                if abs(change) > self.height_threshold:
-                    return self._switch(Source.PLANNER, f"object height changed by {change * 1000:+.0f} mm")
+            if self.kind == "height" and objects:
+                return self._height_rule(np.asarray(ee_position, float), objects)
             return None
         if target_position is None:
             return None
@@ -107,7 +115,26 @@ class Indicator:
                                             f" (eps_d {self.eps_d * 1000:.0f} mm)")
         return None
 
+    def _height_rule(self, ee: np.ndarray, objects: Mapping[str, Sequence[float]]) -> Switch | None:
+        if self._skill is None:
+            nearest = min(objects, key=lambda n: float(np.linalg.norm(np.asarray(objects[n], float) - ee)))
+            gap = float(ee[2]) - float(objects[nearest][2])
+            held = gap <= self.height_threshold
+            self._skill = _HeightSkill({n: float(p[2]) for n, p in objects.items()}, nearest if held else None, gap)
+        skill = self._skill
+        if skill.held is None:
+            lifted = {n: float(objects[n][2]) - z0 for n, z0 in skill.z0.items() if n in objects}
+            name = max(lifted, key=lifted.get, default=None)
+            if name is not None and lifted[name] > self.height_threshold:
+                return self._switch(Source.PLANNER, f"{name} lifted by {lifted[name] * 1000:.0f} mm")
+        elif skill.held in objects:            # not seen this step (e.g. a detector track lost): no decision
+            rise = float(ee[2]) - float(objects[skill.held][2]) - skill.gap0
+            if rise > self.height_threshold:
+                return self._switch(Source.PLANNER, f"{skill.held} put down and left: the end-effector"
+                                                    f" {rise * 1000:.0f} mm further above it than at the skill's start")
+        return None
+
     def _switch(self, source: Source, reason: str) -> Switch:
         self.source = source
-        self._height_at_skill_start = None
+        self._skill = None
         return Switch(source, reason)

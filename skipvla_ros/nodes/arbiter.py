@@ -638,7 +638,7 @@ class Arbiter(Node):
                 return
             ee = self.kinematics.fk(self.q[:6])[0]
             switch = self.indicator.update(ee, self.target if self.mode == PLANNER else None, float(self.q[6]),
-                                           self._object_height(ee))
+                                           self._object_positions())
             if self.mode == PLANNER:
                 self._tick_planner(now, switch)
             elif self.mode == VLA:
@@ -746,14 +746,12 @@ class Arbiter(Node):
         else:
             self._enter_vla(reason)
 
-    def _object_height(self, ee) -> float | None:
-        if self.p.mode != "height" or self.objects is None or not self.objects.markers:
+    def _object_positions(self) -> dict[str, tuple[float, float, float]] | None:
+        """The height ablation's objects (not the sim's container box), by marker namespace and id."""
+        if self.p.mode != "height" or self.objects is None:
             return None
-        cubes = [m for m in self.objects.markers if m.type == m.CUBE and m.text != "box" and m.ns != "box_label"]
-        if not cubes:
-            return None
-        nearest = min(cubes, key=lambda m: np.hypot(m.pose.position.x - ee[0], m.pose.position.y - ee[1]))
-        return float(nearest.pose.position.z)
+        return {f"{m.ns}/{m.id}": (m.pose.position.x, m.pose.position.y, m.pose.position.z)
+                for m in self.objects.markers if m.type == m.CUBE and m.text != "box" and m.ns != "box_label"}
 
     # ---- commands ----
     def _hold(self) -> None:
