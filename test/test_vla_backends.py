@@ -144,7 +144,7 @@ class _StubExpert:
         return np.tile(np.asarray(q, dtype=float), (k, 1))
 
 
-def test_scripted_latency_is_slept_on_top_of_the_real_compute(tiny_policy, observation):
+def test_scripted_call_lasts_its_emulated_latency_its_compute_included(tiny_policy, observation):
     backend = backends.make_backend("scripted", feature_policy_path=tiny_policy, latency_s=0.3,
                                     features_latency_frac=0.5, chunk_size=20)
     backend._expert, backend._expert_task = _StubExpert(), TASK
@@ -154,16 +154,16 @@ def test_scripted_latency_is_slept_on_top_of_the_real_compute(tiny_policy, obser
     result = backend.chunk(observation, TASK)
     wall = time.perf_counter() - t0
     assert result.actions.shape == (20, 7)
-    assert result.timing.wait_s == pytest.approx(0.3)
     assert result.timing.compute_s > 0.001  # the expert and a real lerobot prefix pass ran
-    assert wall >= result.timing.compute_s + 0.3 - 1e-3
+    assert result.timing.wait_s == pytest.approx(max(0.0, 0.3 - result.timing.compute_s))
+    assert wall >= max(0.3, result.timing.compute_s) - 1e-3
     assert result.tokens.shape[1] == 128
 
     t0 = time.perf_counter()
     feats = backend.features(observation, TASK)
     wall = time.perf_counter() - t0
-    assert feats.timing.wait_s == pytest.approx(0.15)
-    assert wall >= feats.timing.compute_s + 0.15 - 1e-3
+    assert feats.timing.wait_s == pytest.approx(max(0.0, 0.15 - feats.timing.compute_s))
+    assert wall >= max(0.15, feats.timing.compute_s) - 1e-3
     np.testing.assert_array_equal(feats.tokens, result.tokens)
 
 

@@ -222,7 +222,7 @@ def scripted(module_graph, tiny_policy):
         yield client
 
 
-def test_scripted_stand_in_charges_its_latency_on_top_of_the_compute(scripted):
+def test_scripted_stand_in_answers_after_its_emulated_latency(scripted):
     obs = make_observation()
     obs.state = scripted.home
     scripted.publish_obs(obs)
@@ -232,9 +232,10 @@ def test_scripted_stand_in_charges_its_latency_on_top_of_the_compute(scripted):
     elapsed = time.monotonic() - t0
     assert len(chunk.points) == 30 and list(chunk.joint_names) == list(robot_model.ALL_JOINTS)
     values = {kv.key: kv.value for kv in scripted.status_of(request_id).values}
-    assert float(values["emulated_wait_ms"]) == pytest.approx(500.0)
-    assert float(values["compute_ms"]) > 1.0  # the expert and a real lerobot prefix pass
-    assert float(values["total_ms"]) >= 500.0 + float(values["compute_ms"]) - 1.0
+    compute = float(values["compute_ms"])
+    assert compute > 1.0  # the expert and a real lerobot prefix pass
+    assert float(values["emulated_wait_ms"]) == pytest.approx(max(0.0, 500.0 - compute), abs=0.2)
+    assert float(values["total_ms"]) >= 500.0 - 1.0
     assert elapsed >= 0.5
     tokens, _, _ = latent_of(scripted.latents, request_id)
     assert tokens.shape == (41, 128)  # VL tokens made by lerobot code
@@ -245,7 +246,8 @@ def test_scripted_features_request_charges_the_prefix_share(scripted):
     t0 = time.monotonic()
     request_id = scripted.request(features=True)
     latent_of(scripted.latents, request_id)
-    assert time.monotonic() - t0 >= 0.3
+    assert time.monotonic() - t0 >= 0.3  # 0.6 x 0.5 s
     values = {kv.key: kv.value for kv in scripted.status_of(request_id).values}
-    assert float(values["emulated_wait_ms"]) == pytest.approx(300.0)  # 0.6 x 0.5 s
-    assert float(values["compute_ms"]) > 0
+    compute = float(values["compute_ms"])
+    assert compute > 0
+    assert float(values["emulated_wait_ms"]) == pytest.approx(max(0.0, 300.0 - compute), abs=0.2)

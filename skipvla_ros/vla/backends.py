@@ -11,8 +11,8 @@ Backends, chosen by name from ``BACKENDS``:
 - ``scripted``: a SIM STAND-IN. Actions from the scripted sim expert (privileged physics state), charged an
   emulated inference latency; VL tokens from a real lerobot checkpoint (``feature_policy_path``).
 
-Every call reports ``Timing``: ``compute_s`` (real computation) and ``wait_s`` (emulated latency, a sleep
-on top of the compute, never instead of it). No rclpy here.
+Every call reports ``Timing``: ``compute_s`` (real computation) and ``wait_s`` (the stand-in's emulated
+latency: the sleep that makes the call last that long, its own compute included). No rclpy here.
 """
 
 from __future__ import annotations
@@ -94,7 +94,7 @@ class Observation:
 @dataclass
 class Timing:
     compute_s: float  # real computation (pre-processing, model, post-processing)
-    wait_s: float = 0.0  # emulated latency slept on top (stand-ins only)
+    wait_s: float = 0.0  # slept to make up the emulated latency (stand-ins only)
 
     @property
     def total_s(self) -> float:
@@ -332,8 +332,10 @@ class ScriptedBackend(Backend):
 
     ``latency_s`` (default 0.25 s) emulates a pi0.5-class model's chunk latency on robot-side compute;
     a features-only request costs a VLM prefix pass on a real VLA, emulated as ``features_latency_frac`` of
-    it (default 0.6: the prefix share of pi0's 73 ms, 46 ms of image encoding and forward pass). The
-    emulated wait is slept after the real compute (expert + lerobot features) and reported apart.
+    it (default 0.6: the prefix share of pi0's 73 ms, 46 ms of image encoding and forward pass). A call
+    lasts its emulated latency: the real compute (expert + lerobot features, which stand for the emulated
+    model's own forward pass) counts toward it and the rest is slept; a compute longer than the latency
+    (the tiny SmolVLA on a slow CPU) is not cut short, so the latency is a floor.
     The observation must carry ``objects`` (sim ground truth, /sim/objects).
     """
 
@@ -379,14 +381,19 @@ class ScriptedBackend(Backend):
         actions = np.asarray(self.expert(task).chunk(np.asarray(obs.state, dtype=float), obs.objects,
                                                      self.chunk_size), dtype=np.float32)
         tokens = self.features_backend.features(obs, task).tokens
-        compute = time.perf_counter() - t0
-        time.sleep(self.latency_s)
-        return ChunkResult(actions, tokens, Timing(compute, self.latency_s))
+        return ChunkResult(actions, tokens, _emulate(time.perf_counter() - t0, self.latency_s))
 
     def features(self, obs: Observation, task: str) -> FeaturesResult:
-        result = self.features_backend.features(obs, task)
-        time.sleep(self.features_latency_s)
-        return FeaturesResult(result.tokens, Timing(result.timing.compute_s, self.features_latency_s))
+        t0 = time.perf_counter()
+        tokens = self.features_backend.features(obs, task).tokens
+        return FeaturesResult(tokens, _emulate(time.perf_counter() - t0, self.features_latency_s))
+
+
+def _emulate(compute_s: float, latency_s: float) -> Timing:
+    """Sleep what is left of ``latency_s`` after ``compute_s`` of real work."""
+    wait = max(0.0, latency_s - compute_s)
+    time.sleep(wait)
+    return Timing(compute_s, wait)
 
 
 def sim_task(text: str) -> tuple[str, str]:
