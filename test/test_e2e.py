@@ -77,3 +77,14 @@ def test_experiment_modes_name_the_arbiter_parameters():
     for bad in ("fast", "skipvla+fast", "+hiding"):
         with pytest.raises(ValueError, match="unknown mode"):
             experiment.arbiter_params(bad)
+
+
+def test_bench_e2e_takes_one_scorer_or_one_per_task():
+    from pathlib import Path
+
+    from skipvla_ros.bench.e2e import scorers_by_task
+
+    assert scorers_by_task("/s", {"single", "multi"}) == {"single": Path("/s"), "multi": Path("/s")}
+    assert scorers_by_task("single=/a,multi=/b,stack=/c", {"single", "multi"})["multi"] == Path("/b")
+    with pytest.raises(ValueError, match="stack"):
+        scorers_by_task("single=/a", {"single", "stack"})

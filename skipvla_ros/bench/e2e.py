@@ -34,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--policy", default=None, help="the VLA checkpoint the VL tokens come from, with --scorer"
                         " (default: the demo's tiny SmolVLA)")
     parser.add_argument("--scorer", default=None, help="a scorer trained on --policy's tokens (skipvla train-scorer;"
-                        " default: the demo's, trained on single)")
+                        " default: the demo's, trained on single), or one per task: single=DIR,multi=DIR,stack=DIR")
     args = parser.parse_args(argv)
 
     from skipvla_ros import experiment, rosenv
@@ -57,8 +57,15 @@ def main(argv: list[str] | None = None) -> int:
         plan = [step for step in plan if step[1]]
     if (args.policy is None) != (args.scorer is None):
         parser.error("--policy and --scorer go together (a scorer reads the tokens of the policy it was trained on)")
-    assets = ({"policy": Path(args.policy).expanduser(), "scorer": Path(args.scorer).expanduser()} if args.policy
-              else ensure_demo_assets(args.cache))
+    if args.policy:
+        policy = Path(args.policy).expanduser()
+        try:
+            scorers = scorers_by_task(args.scorer, {t for _, tasks, _, _ in plan for t in tasks})
+        except ValueError as exc:
+            parser.error(str(exc))
+    else:
+        demo = ensure_demo_assets(args.cache)
+        policy, scorers = demo["policy"], {t: demo["scorer"] for _, tasks, _, _ in plan for t in tasks}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     result: dict = {}
@@ -66,7 +73,8 @@ def main(argv: list[str] | None = None) -> int:
     for latency, tasks, modes, episodes in plan:
         for task in tasks:
             log_dir = Path(tempfile.mkdtemp(prefix=f"logs_{task}_{latency}_", dir=out))
-            overrides = experiment.graph_overrides(assets, task, latency, seed=2000)
+            overrides = experiment.graph_overrides({"policy": policy, "scorer": scorers[task]}, task, latency,
+                                                   seed=2000)
             with Graph("sim.yaml", log_dir=log_dir, overrides=overrides) as graph:
                 graph.start_all([n for n in experiment.NODES if n != "arbiter"], timeout=180.0)
                 experiment.wait_ready(graph)
@@ -82,9 +90,21 @@ def main(argv: list[str] | None = None) -> int:
     clearance = section.get("clearance", defaults.clearance)
     scales = {k: section.get(k, getattr(defaults, k)) for k in ("velocity_scale", "acceleration_scale")}
     print(json.dumps({"bench": "e2e", "hover_clearance_m": clearance, "planner": scales,
-                      "scorer": str(assets["scorer"]), "latency_s": result,
+                      "scorer": {t: str(d) for t, d in scorers.items()}, "latency_s": result,
                       "note": "PyBullet YAM stand-in, scripted-expert VLA stand-in with emulated latency"}), flush=True)
     return 0
+
+
+def scorers_by_task(arg: str, tasks: set[str]) -> dict[str, Path]:
+    """``--scorer``: one folder for every task, or ``task=DIR`` entries, comma-separated, covering ``tasks``."""
+    entries = [entry.split("=", 1) for entry in arg.split(",")]
+    if not all(len(entry) == 2 for entry in entries):
+        return {task: Path(arg).expanduser() for task in tasks}
+    scorers = {task: Path(folder).expanduser() for task, folder in entries}
+    missing = sorted(tasks - set(scorers))
+    if missing:
+        raise ValueError(f"--scorer has no scorer for {missing}")
+    return scorers
 
 
 if __name__ == "__main__":
