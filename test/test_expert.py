@@ -132,3 +132,19 @@ def test_a_carried_block_stays_in_the_grasp_when_taking_over_from_another_contro
         assert np.linalg.norm(block.position - tcp) < 0.03, "the block slipped out of the grasp"
     assert sim.task_success()
     taken_over.close()
+
+
+def test_a_job_out_of_reach_holds_the_arm_with_one_warning(make, caplog):
+    import dataclasses
+    import logging
+
+    sim, expert = make("single", 0)
+    q = sim.joint_positions()
+    far = [dataclasses.replace(o, position=np.array([2.0, 0.0, 0.02])) if o.name == "red_block" else o
+           for o in sim.objects()]
+    with caplog.at_level(logging.WARNING, logger="skipvla_ros.standins.expert"):
+        chunks = [expert.chunk(q, far, 10) for _ in range(3)]
+    for actions in chunks:
+        np.testing.assert_allclose(actions, np.repeat(q[None, :], 10, axis=0))
+    warnings = [r.getMessage() for r in caplog.records if "holds" in r.getMessage()]
+    assert len(warnings) == 1 and "red_block -> box out of reach" in warnings[0], warnings

@@ -98,6 +98,7 @@ class ScriptedExpert:
         self._done = False
         self.replans = 0
         self.last_replan_reason = ""
+        self._hold_reason = ""           # why the first job is out of reach, as last warned
         self.plan_time_s = 0.0
 
     # ----------------------------------------------------------------- public
@@ -244,8 +245,15 @@ class ScriptedExpert:
             try:
                 segments, block_goal = self._job_plan(state, job, virtual, held)
             except _Unreachable as e:
-                log.debug("job %s -> %s out of reach: %s", job.block, job.place, e)
+                if index == 0:                  # nothing to do from here: the arm holds (warned once per reason)
+                    reason = f"job {job.block} -> {job.place} out of reach: {e}"
+                    if reason != self._hold_reason:
+                        log.warning("scripted expert (stand-in) holds: %s (replanned: %s)", reason,
+                                    self.last_replan_reason)
+                    self._hold_reason = reason
                 break
+            if index == 0:
+                self._hold_reason = ""
             out.extend((index, phase, seg) for phase, seg in segments)
             state = segments[-1][1][-1].copy()
             virtual[job.block].position = block_goal
