@@ -57,15 +57,16 @@ def main(argv: list[str] | None = None) -> int:
         plan = [step for step in plan if step[1]]
     if (args.policy is None) != (args.scorer is None):
         parser.error("--policy and --scorer go together (a scorer reads the tokens of the policy it was trained on)")
+    planned_tasks = {t for _, tasks, _, _ in plan for t in tasks}
     if args.policy:
         policy = Path(args.policy).expanduser()
         try:
-            scorers = scorers_by_task(args.scorer, {t for _, tasks, _, _ in plan for t in tasks})
+            scorers = scorers_by_task(args.scorer, planned_tasks)
         except ValueError as exc:
             parser.error(str(exc))
     else:
         demo = ensure_demo_assets(args.cache)
-        policy, scorers = demo["policy"], {t: demo["scorer"] for _, tasks, _, _ in plan for t in tasks}
+        policy, scorers = demo["policy"], {t: demo["scorer"] for t in planned_tasks}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     result: dict = {}

@@ -72,8 +72,8 @@ class VlaParams:
     chunk_size: int = params.param(0, "K: actions published per chunk; 0: the policy's n_action_steps (scripted:"
                                    " 50)", low=0, high=1000)
     latency_s: float = params.param(0.25, "scripted stand-in: emulated chunk latency [s] (a pi0.5-class model on"
-                                    " robot-side compute): a request lasts this long, the stand-in's real compute included", low=0.0,
-                                    high=10.0)
+                                    " robot-side compute): a request lasts this long, the stand-in's real compute"
+                                    " included", low=0.0, high=10.0)
     features_latency_frac: float = params.param(
         0.6, "scripted stand-in: features-only latency as a fraction of latency_s (pi0's prefix share)",
         low=0.0, high=1.0)

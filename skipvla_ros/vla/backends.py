@@ -384,9 +384,8 @@ class ScriptedBackend(Backend):
         return ChunkResult(actions, tokens, _emulate(time.perf_counter() - t0, self.latency_s))
 
     def features(self, obs: Observation, task: str) -> FeaturesResult:
-        t0 = time.perf_counter()
-        tokens = self.features_backend.features(obs, task).tokens
-        return FeaturesResult(tokens, _emulate(time.perf_counter() - t0, self.features_latency_s))
+        result = self.features_backend.features(obs, task)
+        return FeaturesResult(result.tokens, _emulate(result.timing.compute_s, self.features_latency_s))
 
 
 def _emulate(compute_s: float, latency_s: float) -> Timing:
