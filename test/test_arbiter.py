@@ -170,18 +170,21 @@ def test_latency_hiding_asks_for_the_chunk_before_the_arrival(graph, wired):
 @pytest.fixture
 def fake_driver(graph):
     """The arbiter in VLA mode (after a planner failure) with this test playing the arm driver: joint states at
-    ``ros.q`` (the fingers stuck at a block's width), 100 Hz. Yields the client with ``first`` (the first chunk
-    request), ``grips`` (gripper commands), ``vla_requests`` and ``chunk_pub``."""
+    ``ros.q`` (the fingers stuck at a block's width), 100 Hz, stamped ``ros.stamp_offset`` [s] from now. Yields
+    the client with ``first`` (the first chunk request), ``grips`` (gripper commands), ``vla_requests``,
+    ``chunk_pub`` and ``modes``."""
     graph.start("arbiter", params={"mode": "skipvla", "timeout_s": 60.0})
     with graph.client("test_arbiter_grip") as ros:
         ros.q = np.r_[0.0, 1.0, 1.0, -np.pi / 2, 0.0, -np.pi / 2, 0.044]
+        ros.stamp_offset = 0.0
         js_pub = ros.publisher(topics.JOINT_STATES, JointState)
         running = True
 
         def drive():
             while running:
                 msg = JointState(name=list(ALL), position=[float(x) for x in ros.q], velocity=[0.0] * 7)
-                msg.header.stamp = ros.node.get_clock().now().to_msg()
+                msg.header.stamp = conversions.to_time(ros.node.get_clock().now().nanoseconds * 1e-9
+                                                       + ros.stamp_offset)
                 js_pub.publish(msg)
                 time.sleep(0.01)
 
@@ -189,6 +192,8 @@ def fake_driver(graph):
         driver.start()
         try:
             ros.grips = ros.subscribe(topics.GRIPPER_COMMAND, JointTrajectory)
+            ros.modes = ros.subscribe(topics.MODE, String, qos="latched")
+            ros.metrics = ros.subscribe(topics.METRICS, DiagnosticArray, qos="events")
             plan_requests = ros.subscribe(topics.PLANNER_REQUEST, Header, qos="events")
             ros.vla_requests = ros.subscribe(topics.VLA_REQUEST, Header, qos="events")
             status_pub = ros.publisher(topics.PLANNER_STATUS, DiagnosticStatus, qos="events")
@@ -243,3 +248,18 @@ def test_a_gripper_step_is_executed_as_a_ramp_from_the_measured_opening(fake_dri
     max_step = robot_model.joint_limits().velocity[6] / 30.0
     assert np.all(np.abs(np.diff(np.r_[ros.q[6], openings])) <= max_step + 1e-9), openings
     assert openings[0] < ros.q[6] and openings[-1] == pytest.approx(0.0), openings
+
+
+def test_joint_states_that_arrive_but_were_measured_long_ago_are_stale(fake_driver):
+    """The watchdog reads a joint state's header stamp, not its receipt: states coming on time but measured
+    2 s ago (a backlog worked off late, or a driver's clock behind) are a fault with that reason, and the
+    arbiter holds; states measured now clear it."""
+    ros = fake_driver
+    ros.grips.clear()
+    ros.stamp_offset = -2.0
+    ros.modes.wait(lambda m: m.data == "fault", timeout=5, new=True)
+    values = metrics_values(ros.metrics.wait(lambda m: metrics_values(m)["last_fault"], timeout=3, new=True))
+    assert "though received" in values["last_fault"], values["last_fault"]
+    assert ros.grips.wait(lambda m: len(m.points) == 1, timeout=2)     # the hold
+    ros.stamp_offset = 0.0
+    assert ros.modes.wait(lambda m: m.data != "fault", timeout=5, new=True).data == "vla"

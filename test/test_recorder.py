@@ -87,11 +87,18 @@ def episode_folders(out: Path) -> list[Path]:
     return sorted(p for p in out.iterdir() if p.is_dir() and p.name.startswith("ep"))
 
 
-def wait_for(condition, timeout=10.0):
+def wait_for(condition, timeout=10.0, describe=lambda: ""):
     deadline = time.monotonic() + timeout
     while not condition():
-        assert time.monotonic() < deadline, "not in time"
+        assert time.monotonic() < deadline, f"not in time {describe()}"
         time.sleep(0.1)
+
+
+def summaries(out: Path) -> list[dict]:
+    """What the episode folders' summaries say, for a failure message."""
+    return [{"folder": f.name, **{k: v for k, v in json.loads((f / "summary.json").read_text()).items()
+                                  if k in ("episode", "result", "closed", "modes")}}
+            for f in episode_folders(out) if (f / "summary.json").is_file()]
 
 
 def test_an_episode_is_one_bag_with_its_summary(live):
@@ -128,7 +135,8 @@ def test_back_to_back_episodes_each_get_their_own_start(live):
         assert ros.call(topics.EPISODE_END, SetBool, SetBool.Request(data=True)).success
         time.sleep(0.3)
     wait_for(lambda: len(episode_folders(out)) == 2 and all(
-        json.loads((f / "summary.json").read_text())["closed"] for f in episode_folders(out)))
+        json.loads((f / "summary.json").read_text())["closed"] for f in episode_folders(out)),
+        describe=lambda: summaries(out))
     for k, folder in enumerate(episode_folders(out)):
         summary = json.loads((folder / "summary.json").read_text())
         modes = [m["mode"] for m in summary["modes"]]

@@ -23,7 +23,7 @@ Safety (JTC- and MoveIt-style execution monitoring; nothing here stops a healthy
   set-point where that is smaller (squeezing a grasped object: holding at the measured opening would
   release the grip and drop it).
 - Watchdogs, each a hold and mode ``fault`` with the reason:
-  ``/joint_states`` older than ``joint_state_timeout_s``; a VLA chunk that does not come (``chunk_timeout_s``,
+  ``/joint_states`` measured (header stamp) longer ago than ``joint_state_timeout_s``; a VLA chunk that does not come (``chunk_timeout_s``,
   an error status or a rejected chunk) after ``chunk_retries`` further requests. A fault clears on its own:
   fresh joint states again, or a valid chunk answering a probe request (one each ``fault_probe_period_s``);
   the arbiter then resumes the activity it was in (a new plan, or the chunk), from where the arm is, with the
@@ -105,8 +105,9 @@ class ArbiterParams(robot_model.LimitParams):
         low=0.0, high=10.0)
     settle_timeout_s: float = params.param(1.0, "... or once this long has passed [s]; 0: at once", low=0.0,
                                            high=10.0)
-    joint_state_timeout_s: float = params.param(0.1, "/joint_states older than this: hold, mode fault [s]",
-                                                low=0.01, high=10.0)
+    joint_state_timeout_s: float = params.param(
+        0.1, "/joint_states measured (header stamp) longer ago than this: hold, mode fault [s]; a driver on"
+        " another machine needs its clock synced to this one", low=0.01, high=10.0)
     joint_state_wait_s: float = params.param(
         5.0, "a task that comes before the first /joint_states waits this long for them before its episode"
         " starts (whose first phase then faults on the missing state) [s]", low=0.0, high=120.0)
@@ -175,7 +176,8 @@ class Arbiter(Node):
         self.episode: Episode | None = None
         self.episodes = 0
         self.q: np.ndarray | None = None
-        self.q_stamp = 0.0
+        self.q_stamp = 0.0          # when the last joint state was measured: its header stamp, at most its receipt
+        self.q_received = 0.0
         self.grip_command: tuple[float, np.ndarray, np.ndarray] | None = None  # last sent: (start, times, openings)
         self.speed = 0.0            # fastest arm joint [rad/s], from the last two joint states
         self.settle_since: float | None = None   # VLA mode: waiting for the arm to settle before a request
@@ -283,7 +285,12 @@ class Arbiter(Node):
                 self.speed = max(abs(named[n]) for n in robot_model.ARM_JOINTS)
             elif self.q is not None and stamp - self.js_stamp > 1e-3:
                 self.speed = float(np.max(np.abs(q[:6] - self.q[:6]))) / (stamp - self.js_stamp)
-            self.q, self.q_stamp, self.js_stamp = q, self._now(), stamp
+            # Freshness from the header stamp (as MoveIt's CurrentStateMonitor), not the receipt: a backlog of
+            # states worked off late on a loaded machine (seen: the last states of a killed driver, 0.5 s after)
+            # is no evidence of a live driver. A stamp ahead of this clock, or none, counts as the receipt.
+            now = self._now()
+            self.q, self.q_received, self.js_stamp = q, now, stamp
+            self.q_stamp = min(stamp, now) if stamp > 0.0 else now
 
     def _on_success(self, msg: Bool) -> None:
         with self.lock:
@@ -631,8 +638,7 @@ class Arbiter(Node):
             stale = self.q is None or (old and not defer)
             if stale and self.fault_cause != "joint_states":
                 self._fault("joint_states", "no /joint_states received" if self.q is None else
-                            f"/joint_states stale: none for {age * 1000:.0f} ms (joint_state_timeout_s"
-                            f" {self.p.joint_state_timeout_s:.2f})")
+                            self._stale_reason(age, now - self.q_received))
             if self.mode == FAULT:
                 self._tick_fault(now)
                 return
@@ -643,6 +649,14 @@ class Arbiter(Node):
                 self._tick_planner(now, switch)
             elif self.mode == VLA:
                 self._tick_vla(now, switch)
+
+    def _stale_reason(self, age: float, received_age: float) -> str:
+        reason = (f"/joint_states stale: the newest measured {age * 1000:.0f} ms ago (joint_state_timeout_s"
+                  f" {self.p.joint_state_timeout_s:.2f})")
+        if age - received_age > self.p.joint_state_timeout_s / 2:
+            reason += (f", though received {received_age * 1000:.0f} ms ago: delivered late, or the driver's"
+                       " clock is behind this one (sync the clocks of a driver on another machine)")
+        return reason
 
     def _tick_planner(self, now: float, switch: ind.Switch | None) -> None:
         if switch is not None and switch.source == ind.Source.VLA:
