@@ -14,8 +14,8 @@ from std_srvs.srv import Trigger
 
 from skipvla_ros import topics
 from skipvla_ros.client import RosClient
+from skipvla_ros.core.episode import PLANNER, RUNNING, VLA
 
-RUNNING = "running"
 
 
 @dataclass
@@ -65,7 +65,7 @@ class EpisodeRunner:
                 modes = [m.data for m in self.modes.messages]
                 # From the episode's first phase: a mode still in flight from before it (the last episode's
                 # "done", the latched "idle") is not this episode's.
-                first = next((k for k, m in enumerate(modes) if m in ("planner", "vla")), len(modes))
+                first = next((k for k, m in enumerate(modes) if m in (PLANNER, VLA)), len(modes))
                 modes = modes[first:]
                 return EpisodeRecord(values["result"] == "success", values["result"], values, modes, layout)
         raise TimeoutError(f"episode of {task!r} not finished within {timeout_s:.0f} s")

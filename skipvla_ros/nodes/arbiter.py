@@ -51,7 +51,7 @@ import sys
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
@@ -65,11 +65,11 @@ from visualization_msgs.msg import MarkerArray
 
 from skipvla_ros import conversions, params, rosnode, topics
 from skipvla_ros.core import indicator as ind
+from skipvla_ros.core.episode import DONE, ESTOP, FAULT, IDLE, PLANNER, VLA, Episode
 from skipvla_ros.core import robot_model
 from skipvla_ros.core import trajectory as traj
 from skipvla_ros.core.kinematics import Kinematics
 
-IDLE, PLANNER, VLA, DONE, FAULT, ESTOP = "idle", "planner", "vla", "done", "fault", "estop"
 PLANNER_FAILURES = ("no_target", "ik_failure", "planning_failure", "invalid_start")
 HOLD_S = 0.1  # a hold command reaches the held position after this [s]
 MAX_CHUNK_POINTS = 1000  # an action chunk longer than this is malformed (policies give tens)
@@ -131,33 +131,6 @@ class ArbiterParams(robot_model.LimitParams):
     metrics_rate_hz: float = params.param(1.0, "/skipvla/metrics publish rate during an episode [Hz]",
                                           low=0.1, high=50.0)
     diagnostics_period_s: float = params.param(1.0, "/diagnostics publish period [s]", low=0.1, high=60.0)
-
-
-@dataclass
-class Episode:
-    number: int
-    task: str
-    start: float
-    mode_since: float
-    time_in: dict = field(default_factory=lambda: {PLANNER: 0.0, VLA: 0.0, FAULT: 0.0})
-    chunk_queries: int = 0
-    feature_queries: int = 0
-    planner_calls: int = 0
-    planner_fallbacks: int = 0
-    switches: int = 0
-    vla_compute_s: float = 0.0
-    vla_wait_s: float = 0.0
-    chunk_latency_s: float = 0.0   # summed over the chunks received: request sent -> chunk here
-    chunks_received: int = 0
-    planner_compute_ms: float = 0.0
-    last_switch: str = ""
-    chunks_out_of_reach: int = 0
-    faults: int = 0
-    recoveries: int = 0
-    last_fault: str = ""
-    result: str = "running"
-    reason: str = ""
-    end: float | None = None
 
 
 class Arbiter(Node):
@@ -394,7 +367,7 @@ class Arbiter(Node):
                 self._finish("aborted", "a new task arrived")
             self.episodes += 1
             now = self._now()
-            self.episode = Episode(self.episodes, task, now, now)
+            self.episode = Episode(self.episodes, task, now, mode=self.mode)
             self.success, self.success_since = False, None
             self.indicator = ind.Indicator(self.p.mode, self.p.eps_d, self.p.gripper_close_below,
                                            self.p.gripper_open_above, self.p.height_threshold)
@@ -408,8 +381,7 @@ class Arbiter(Node):
     def _finish(self, result: str, reason: str, mode: str = DONE) -> None:
         ep = self.episode
         now = self._now()
-        self._account(now)
-        ep.result, ep.reason, ep.end = result, reason, now
+        ep.finish(result, reason, now)
         self.plan_id = self.chunk_id = None
         self.fault_cause = None
         self._hold()
@@ -417,26 +389,16 @@ class Arbiter(Node):
         self.get_logger().info(
             f"episode {ep.number} {result} ({reason}) in {now - ep.start:.2f} s: {ep.chunk_queries} chunk +"
             f" {ep.feature_queries} features queries, {ep.planner_calls} plans ({ep.planner_fallbacks} fell back),"
-            f" planner share {self._planner_share(ep, now):.2f}")
+            f" planner share {ep.planner_share(now):.2f}")
         self._publish_metrics()
 
     # ---- modes ----
     def _set_mode(self, mode: str, reason: str) -> None:
-        if self.episode is not None and mode != self.mode:
-            self._account(self._now())
-            if mode in (PLANNER, VLA) and self.mode in (PLANNER, VLA):
-                self.episode.switches += 1
-            self.episode.last_switch = f"{self.mode} -> {mode}: {reason}"
+        if self.episode is not None:
+            self.episode.switch(mode, reason, self._now())
         self.get_logger().info(f"mode {self.mode} -> {mode}: {reason}")
         self.mode = mode
         self.mode_pub.publish(String(data=mode))
-
-    def _account(self, now: float) -> None:
-        ep = self.episode
-        if ep is not None and ep.end is None:
-            if self.mode in ep.time_in:
-                ep.time_in[self.mode] += now - ep.mode_since
-            ep.mode_since = now
 
     def _enter_planner(self, reason: str) -> None:
         self.chunk_id, self.settle_since = None, None
@@ -793,34 +755,12 @@ class Arbiter(Node):
                                                             [self.arm_limits.clip(self.q[:6])], [np.zeros(6)]))
 
     # ---- metrics ----
-    @staticmethod
-    def _planner_share(ep: Episode, now: float) -> float:
-        total = (ep.end or now) - ep.start
-        return ep.time_in[PLANNER] / total if total > 0 else 0.0
-
     def _publish_metrics(self) -> None:
         with self.lock:
             ep = self.episode
             if ep is None:
                 return
-            now = self._now()
-            if ep.end is None:
-                self._account(now)
-            values = {
-                "episode": ep.number, "task": ep.task, "indicator": self.p.mode, "mode": self.mode,
-                "result": ep.result, "reason": ep.reason, "wall_time_s": (ep.end or now) - ep.start,
-                "time_planner_s": ep.time_in[PLANNER], "time_vla_s": ep.time_in[VLA],
-                "time_fault_s": ep.time_in[FAULT], "faults": ep.faults, "recoveries": ep.recoveries,
-                "last_fault": ep.last_fault,
-                "planner_share": self._planner_share(ep, now), "vla_queries": ep.chunk_queries + ep.feature_queries,
-                "vla_chunk_queries": ep.chunk_queries, "vla_features_queries": ep.feature_queries,
-                "vla_chunks_out_of_reach": ep.chunks_out_of_reach,
-                "planner_calls": ep.planner_calls, "planner_fallbacks": ep.planner_fallbacks,
-                "switches": ep.switches, "last_switch": ep.last_switch,
-                "vla_compute_s": ep.vla_compute_s, "vla_emulated_wait_s": ep.vla_wait_s,
-                "planner_compute_ms": ep.planner_compute_ms, "vla_latency_last_s": self.vla_latency_s,
-                "vla_chunk_latency_mean_s": ep.chunk_latency_s / ep.chunks_received if ep.chunks_received else 0.0,
-            }
+            values = {**ep.metrics(self._now()), "indicator": self.p.mode, "vla_latency_last_s": self.vla_latency_s}
         level = DiagnosticStatus.ERROR if self.mode in (FAULT, ESTOP) else DiagnosticStatus.OK
         status = DiagnosticStatus(level=level, name="skipvla: episode", message=values["result"], hardware_id="arbiter",
                                   values=conversions.key_values(values))

@@ -35,9 +35,8 @@ from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
 
 from skipvla_ros import conversions, params, recording, rosnode, topics
+from skipvla_ros.core.episode import ACTIVE_MODES, RUNNING
 from skipvla_ros.episodes import metrics_values
-
-ACTIVE_MODES = ("planner", "vla", "fault")   # /skipvla/mode while an episode runs
 
 # The topics the recorder knows: type and QoS kind (the contract of skipvla_ros/topics.py).
 KNOWN = {
@@ -100,7 +99,7 @@ class Episode:
         self.folder, self.number, self.started = folder, number, started
         self.bag = recording.EpisodeBag(folder, compress=compress)
         self.summary = {"episode": number, "folder": folder.name, "started": datetime.now().isoformat(),
-                        "task": "", "result": "running", "reason": "", "closed": "", "metrics": {},
+                        "task": "", "result": RUNNING, "reason": "", "closed": "", "metrics": {},
                         "modes": [], "messages": {}}
         self.close_at: float | None = None
         self.last_metrics = started
@@ -202,7 +201,7 @@ class Recorder(Node):
             if self.episode is not None:
                 self._close("a new episode began")
             # The first metrics a late recorder sees may be of an episode that is already over: not recorded.
-            if not (first and result != "running"):
+            if not (first and result != RUNNING):
                 self._open(number)
         ep = self.episode
         if ep is None or number != ep.number:
@@ -210,7 +209,7 @@ class Recorder(Node):
         ep.last_metrics = now
         ep.summary.update(task=values.get("task", ""), result=result, reason=values.get("reason", ""),
                           metrics=values)
-        if result != "running" and ep.close_at is None:
+        if result != RUNNING and ep.close_at is None:
             ep.close_at = now + self.p.postroll_s
         ep.write_summary()
 
