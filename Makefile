@@ -8,7 +8,11 @@ UV := $(VENV)/bin/uv
 UV_VERSION := 0.13.14
 APT_PACKAGES := libusb-1.0-0
 REQUIREMENTS := requirements/base.txt requirements/lock.txt requirements/overrides.txt
-DEPS_STAMP := $(VENV)/.stamp-deps-$(shell cat $(REQUIREMENTS) | sha256sum | cut -c1-16)
+# Bytecode compiled at install: where PYTHONDONTWRITEBYTECODE is set (it is on the development machines) nothing
+# else writes it, and every node start compiled lerobot, transformers and torch from source again (43 s of CPU
+# for the VLA's imports; 3 min with the rest of the graph starting beside it).
+UV_INSTALL := $(UV) pip install --python $(VENV)/bin/python --compile-bytecode
+DEPS_STAMP := $(VENV)/.stamp-deps-$(shell (cat $(REQUIREMENTS); echo '$(UV_INSTALL)') | sha256sum | cut -c1-16)
 PKG_FILES := setup.py setup.cfg package.xml resource/skipvla_ros $(shell find config launch skipvla_ros -type f -not -path '*/__pycache__/*' 2>/dev/null | sort)
 PKG_STAMP := $(VENV)/.stamp-pkg-$(shell cat $(PKG_FILES) | sha256sum | cut -c1-16)
 
@@ -35,13 +39,12 @@ $(VENV)/bin/python:
 	$(VENV)/bin/python -m pip install -q uv==$(UV_VERSION)
 
 $(DEPS_STAMP): $(VENV)/bin/python
-	$(UV) pip install --python $(VENV)/bin/python -r requirements/base.txt -c requirements/lock.txt \
-	  --override requirements/overrides.txt
+	$(UV_INSTALL) -r requirements/base.txt -c requirements/lock.txt --override requirements/overrides.txt
 	rm -f $(VENV)/.stamp-deps-* $(VENV)/.stamp-pkg-*
 	touch $@
 
 $(PKG_STAMP): $(DEPS_STAMP)
-	$(UV) pip install --python $(VENV)/bin/python --no-deps --reinstall-package skipvla_ros .
+	$(UV_INSTALL) --no-deps --reinstall-package skipvla_ros .
 	rm -f $(VENV)/.stamp-pkg-*
 	touch $@
 
