@@ -17,7 +17,6 @@ from skipvla_ros.client import RosClient
 from skipvla_ros.core.episode import PLANNER, RUNNING, VLA
 
 
-
 @dataclass
 class EpisodeRecord:
     success: bool

@@ -23,14 +23,14 @@ Safety (JTC- and MoveIt-style execution monitoring; nothing here stops a healthy
   set-point where that is smaller (squeezing a grasped object: holding at the measured opening would
   release the grip and drop it).
 - Watchdogs, each a hold and mode ``fault`` with the reason:
-  ``/joint_states`` measured (header stamp) longer ago than ``joint_state_timeout_s``; a VLA chunk that does not come (``chunk_timeout_s``,
-  an error status or a rejected chunk) after ``chunk_retries`` further requests. A fault clears on its own:
-  fresh joint states again, or a valid chunk answering a probe request (one each ``fault_probe_period_s``);
-  the arbiter then resumes the activity it was in (a new plan, or the chunk), from where the arm is, with the
-  gripper state read afresh. A fault that has not cleared after ``fault_timeout_s`` ends the episode
-  (result ``fault``). A planner that does not answer within ``planner_timeout_s`` hands the transit to the
-  VLA (no fault). A planner trajectory still short of its target after its duration times
-  ``duration_scale`` is stopped (hold) and the transit handed to the VLA.
+  ``/joint_states`` measured (header stamp) longer ago than ``joint_state_timeout_s``; a VLA chunk that does
+  not come (``chunk_timeout_s``, an error status or a rejected chunk) after ``chunk_retries`` further requests.
+  A fault clears on its own: fresh joint states again, or a valid chunk answering a probe request (one each
+  ``fault_probe_period_s``); the arbiter then resumes the activity it was in (a new plan, or the chunk),
+  from where the arm is, with the gripper state read afresh. A fault that has not cleared after
+  ``fault_timeout_s`` ends the episode (result ``fault``). A planner that does not answer within
+  ``planner_timeout_s`` hands the transit to the VLA (no fault). A planner trajectory still short of its
+  target after its duration times ``duration_scale`` is stopped (hold) and the transit handed to the VLA.
 - Nothing is forwarded that a driver must reject (``_validate``: names, NaN/Inf, joint limits, velocity limits
   between the points and from the measured joints to the first point; positions clipped into the limits). A
   chunk's gripper part is rate-limited from the measured opening instead of rejected for its speed (a VLA's
@@ -65,9 +65,9 @@ from visualization_msgs.msg import MarkerArray
 
 from skipvla_ros import conversions, params, rosnode, topics
 from skipvla_ros.core import indicator as ind
-from skipvla_ros.core.episode import DONE, ESTOP, FAULT, IDLE, PLANNER, VLA, Episode
 from skipvla_ros.core import robot_model
 from skipvla_ros.core import trajectory as traj
+from skipvla_ros.core.episode import DONE, ESTOP, FAULT, IDLE, PLANNER, VLA, Episode
 from skipvla_ros.core.kinematics import Kinematics
 
 PLANNER_FAILURES = ("no_target", "ik_failure", "planning_failure", "invalid_start")
