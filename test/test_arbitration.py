@@ -1,0 +1,296 @@
+"""Unit: the arbiter's state machine (skipvla_ros.core.arbitration) on a fake clock, with its outputs recorded:
+Eq. 10's hand-overs, the planner fallback, the watchdogs and their recovery, the chunk retries, holds, the
+e-stop, latency hiding. The topic-level tests (test_arbiter, test_e2e, test_fault_injection) run the node."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from skipvla_ros.core import arbitration as arb
+from skipvla_ros.core.episode import DONE, ESTOP, FAULT, IDLE, PLANNER, VLA
+from skipvla_ros.core.robot_model import ALL_JOINTS, ARM_JOINTS
+from skipvla_ros.nodes.arbiter import ArbiterParams
+
+Q0 = np.array([0.0, 0.8, 0.8, 0.0, 0.0, 0.0, 0.09])      # gripper open
+Q_HOVER = np.array([0.3, 1.0, 0.9, 0.0, 0.0, 0.0, 0.09])
+
+
+class Recorder:
+    """arb.Outputs, recorded."""
+
+    def __init__(self):
+        self.modes, self.arm, self.gripper, self.plans, self.chunks, self.ended, self.logs = [], [], [], [], [], 0, []
+
+    def publish_mode(self, mode):
+        self.modes.append(mode)
+
+    def command_arm(self, names, times, positions, velocities=None):
+        self.arm.append((list(names), np.asarray(times, float), np.asarray(positions, float)))
+
+    def command_gripper(self, times, openings, velocities=None):
+        self.gripper.append((np.asarray(times, float), np.asarray(openings, float)))
+
+    def request_plan(self, plan_id):
+        self.plans.append(plan_id)
+
+    def request_chunk(self, chunk_id, not_before):
+        self.chunks.append((chunk_id, not_before))
+
+    def episode_ended(self):
+        self.ended += 1
+
+    def log(self, level, text, throttle_s=0.0):
+        self.logs.append((level, text))
+
+
+class Rig:
+    """The state machine with a clock the test moves and a joint state it sets."""
+
+    def __init__(self, **overrides):
+        self.t = 100.0
+        self.out = Recorder()
+        self.p = dataclasses.replace(ArbiterParams(), **overrides)
+        self.core = arb.Arbitration(self.p, self.out, lambda: self.t)
+        self.q = Q0.copy()
+
+    def step(self, seconds: float = 1 / 30, moving: float = 0.0):
+        """``seconds`` pass with fresh joint states (arm speed ``moving``), one tick at the end."""
+        self.t += seconds
+        self.core.joint_state(self.q.copy(), self.t, np.full(6, moving))
+        self.core.tick()
+
+    def plan(self, q_goal=Q_HOVER, duration=2.0):
+        times = np.linspace(0.0, duration, 11)[1:]
+        positions = [list(self.q[:6] + (q_goal[:6] - self.q[:6]) * s / duration) for s in times]
+        self.core.plan(self.core.plan_id, arb.Trajectory(list(ARM_JOINTS), times, positions))
+
+    def chunk(self, grip_to=None, arm_delta=0.0, names=ALL_JOINTS, points=30):
+        """A chunk from the measured joints: the arm moving by ``arm_delta`` per step, the gripper to ``grip_to``."""
+        rows = []
+        for i in range(1, points + 1):
+            row = self.q.copy()
+            row[:6] += arm_delta * i
+            if grip_to is not None:
+                row[6] = grip_to
+            rows.append([row[ALL_JOINTS.index(n)] if n in ALL_JOINTS else 0.0 for n in names])
+        times = np.arange(1, points + 1) / 30.0
+        self.core.chunk(self.core.chunk_id, arb.Trajectory(list(names), times, rows))
+
+    def settle_and_request(self):
+        """VLA mode: ticks until the chunk request goes out (the arm at rest)."""
+        sent = len(self.out.chunks)
+        for _ in range(200):
+            self.step()
+            if len(self.out.chunks) > sent:
+                return self.out.chunks[-1]
+        raise AssertionError("no chunk request")
+
+
+@pytest.fixture
+def rig():
+    rig = Rig()
+    rig.core.joint_state(rig.q.copy(), rig.t)
+    return rig
+
+
+def test_planner_to_vla_at_the_hover_and_back_on_a_gripper_toggle(rig):
+    assert rig.core.start_episode("put the red block in the box") == 1
+    assert rig.core.mode == PLANNER and len(rig.out.plans) == 1
+    rig.plan()
+    names, _, positions = rig.out.arm[-1]
+    assert names == list(ARM_JOINTS) and np.allclose(positions[-1], Q_HOVER[:6])
+    rig.step()
+    assert rig.core.mode == PLANNER                  # not there yet
+    rig.q = Q_HOVER.copy()
+    rig.step()
+    assert rig.core.mode == VLA                      # within eps_d of the trajectory's end
+    chunk_id, not_before = rig.settle_and_request()
+    assert not_before == pytest.approx(rig.t)        # an observation taken once the arm rests
+    rig.chunk(grip_to=0.0)
+    _, steps, arm = rig.out.arm[-1]
+    assert len(steps) == rig.p.n_action_steps and np.allclose(arm, Q_HOVER[:6])
+    _, openings = rig.out.gripper[-1]
+    assert openings[-1, 0] < openings[0, 0]          # closing, as a ramp
+    rig.q[6] = 0.02                                  # the gripper closed: g_s != g_{s-1}
+    rig.step()
+    assert rig.core.mode == PLANNER and len(rig.out.plans) == 2
+    rig.core.set_success(True)
+    rig.step()
+    assert rig.core.mode == DONE and rig.core.episode.result == "success" and rig.out.ended == 1
+    metrics = rig.core.metrics()
+    assert metrics["switches"] == 2 and metrics["planner_calls"] == 2 and metrics["vla_chunk_queries"] == 1
+
+
+def test_vla_only_never_asks_the_planner():
+    rig = Rig(mode="vla_only")
+    rig.core.joint_state(rig.q.copy(), rig.t)
+    rig.core.start_episode("task")
+    assert rig.core.mode == VLA
+    rig.settle_and_request()
+    rig.chunk(grip_to=0.0)
+    rig.q[6] = 0.02
+    for _ in range(5):
+        rig.step()
+    assert rig.core.mode == VLA and rig.out.plans == []
+
+
+@pytest.mark.parametrize("failure", ["status", "timeout", "out_of_limits"])
+def test_a_failed_transit_falls_back_to_the_vla(rig, failure):
+    rig.core.start_episode("task")
+    if failure == "status":
+        rig.core.plan_status(rig.core.plan_id, {"result": "no_target"}, False, "no box matches")
+    elif failure == "timeout":
+        rig.step(rig.p.planner_timeout_s + 0.1)
+    else:
+        bad = Q_HOVER.copy()
+        bad[0] = 9.0                                 # past joint1's limit
+        arm_commands = len(rig.out.arm)
+        rig.plan(q_goal=bad)
+        assert len(rig.out.arm) == arm_commands      # nothing forwarded
+        assert rig.core.rejected["plan"] == 1
+    assert rig.core.mode == VLA and rig.core.episode.planner_fallbacks == 1
+    rig.settle_and_request()                         # the VLA takes the transit
+
+
+def test_stale_joint_states_hold_and_fault_then_fresh_ones_resume_the_activity(rig):
+    rig.core.start_episode("task")
+    rig.plan()
+    rig.t += 2 * rig.p.joint_state_timeout_s        # no joint states meanwhile
+    rig.core.tick()                                  # a late tick defers once (a starved process) ...
+    rig.t += 1 / 30
+    rig.core.tick()                                  # ... the next one decides
+    assert rig.core.mode == FAULT and "stale" in rig.core.episode.last_fault
+    names, _, positions = rig.out.arm[-1]
+    assert np.allclose(positions, [Q0[:6]])          # held where the arm is
+    plans = len(rig.out.plans)
+    rig.step()
+    assert rig.core.mode == PLANNER and len(rig.out.plans) == plans + 1   # a new plan from where the arm is
+    assert rig.core.episode.faults == 1 and rig.core.episode.recoveries == 1
+
+
+def test_states_measured_long_ago_are_stale_though_just_received(rig):
+    rig.core.start_episode("task")
+    for _ in range(3):
+        rig.t += 1 / 30
+        rig.core.joint_state(rig.q.copy(), rig.t - 2.0)
+        rig.core.tick()
+    assert rig.core.mode == FAULT and "delivered late, or the driver's clock is behind" in rig.core.episode.last_fault
+
+
+def test_chunks_that_fail_are_retried_then_fault_and_a_probe_answered_resumes():
+    rig = Rig(mode="vla_only", chunk_retries=1)
+    rig.core.joint_state(rig.q.copy(), rig.t)
+    rig.core.start_episode("task")
+    for attempt in range(2):
+        rig.settle_and_request()
+        rig.core.vla_status(rig.core.chunk_id, False, "policy raised", {})
+        rig.step()
+    assert rig.core.mode == FAULT and "policy raised, after 2 requests" in rig.core.episode.last_fault
+    rig.step(rig.p.fault_probe_period_s)
+    assert rig.core.chunk_id is not None            # the probe
+    rig.chunk(arm_delta=0.001)
+    assert rig.core.mode == VLA and rig.core.episode.recoveries == 1
+    _, steps, _ = rig.out.arm[-1]
+    assert len(steps) == rig.p.n_action_steps        # the probe's chunk is executed
+
+
+def test_a_fault_that_does_not_clear_ends_the_episode():
+    rig = Rig(mode="vla_only", chunk_retries=0, fault_timeout_s=2.0)
+    rig.core.joint_state(rig.q.copy(), rig.t)
+    rig.core.start_episode("task")
+    rig.settle_and_request()
+    rig.step(rig.p.chunk_timeout_s + 0.1)
+    assert rig.core.mode == FAULT
+    for _ in range(3):
+        rig.step(1.0)
+    assert rig.core.mode == DONE and rig.core.episode.result == "fault"
+
+
+@pytest.mark.parametrize("bad", ["unknown_joint", "nan", "too_fast", "unreadable"])
+def test_a_bad_chunk_is_never_forwarded(bad):
+    rig = Rig(mode="vla_only")
+    rig.core.joint_state(rig.q.copy(), rig.t)
+    rig.core.start_episode("task")
+    rig.settle_and_request()
+    arm_commands = len(rig.out.arm)
+    if bad == "unknown_joint":
+        rig.chunk(names=ARM_JOINTS + ("elbow",))
+    elif bad == "nan":
+        rig.chunk(arm_delta=float("nan"))
+    elif bad == "too_fast":
+        rig.chunk(arm_delta=0.5)                     # 15 rad/s
+    else:
+        rig.core.chunk(rig.core.chunk_id, ValueError("a point's positions do not match the 7 joint names"))
+    forwarded = rig.out.arm[arm_commands:]
+    assert all(len(times) == 1 and np.allclose(pos, [Q0[:6]]) for _, times, pos in forwarded)   # holds only
+    assert rig.core.rejected["chunk"] == 1 and rig.core.chunk_error
+
+
+def test_a_chunk_that_starts_where_the_arm_no_longer_is_is_asked_for_again():
+    rig = Rig(mode="vla_only")
+    rig.core.joint_state(rig.q.copy(), rig.t)
+    rig.core.start_episode("task")
+    rig.settle_and_request()
+    stale_start = rig.q.copy()
+    rig.q[:6] += 0.3                                 # the arm moved since the observation
+    rig.core.joint_state(rig.q.copy(), rig.t)
+    rows = [list(stale_start + 0.001 * i) for i in range(1, 26)]
+    rig.core.chunk(rig.core.chunk_id, arb.Trajectory(list(ALL_JOINTS), np.arange(1, 26) / 30.0, rows))
+    assert rig.core.episode.chunks_out_of_reach == 1 and rig.core.chunk_retry == 0
+    rig.settle_and_request()                         # a new request, no failure counted
+
+
+def test_a_hold_keeps_a_squeezing_gripper_at_its_set_point(rig):
+    rig.core.start_episode("task")
+    rig.q = Q_HOVER.copy()
+    rig.step()
+    rig.settle_and_request()
+    rig.chunk(grip_to=0.0)
+    rig.t += 1.0                                     # the ramp to 0 done; fingers stopped on a block at 30 mm
+    rig.q[6] = 0.03
+    rig.core.hold()
+    _, openings = rig.out.gripper[-1]
+    assert openings[-1, 0] == pytest.approx(0.0)     # not the measured 30 mm: that would drop the block
+
+
+def test_the_estop_ends_the_episode_and_refuses_tasks_until_reset(rig):
+    rig.core.start_episode("task")
+    rig.core.hold()
+    rig.core.estop(held_ms=1.5)
+    assert rig.core.mode == ESTOP and rig.core.episode.result == "estop" and rig.core.estop_hold_ms == 1.5
+    assert rig.core.start_episode("another") is None
+    rig.step()
+    assert rig.core.mode == ESTOP
+    assert rig.core.estop_reset() and rig.core.mode == IDLE and not rig.core.estop_reset()
+    assert rig.core.start_episode("another") == 2
+
+
+def test_a_task_before_the_first_joint_state_waits_for_it():
+    rig = Rig()
+    assert rig.core.start_episode("task") == 1 and rig.core.episode is None
+    rig.step()
+    assert rig.core.episode is not None and rig.core.mode == PLANNER
+
+
+def test_latency_hiding_asks_for_the_first_chunk_before_the_arrival_and_executes_it_there(rig):
+    rig.core.vla_latency_s = 0.5                     # as measured on an earlier chunk
+    rig.core.start_episode("task")
+    rig.plan(duration=1.0)
+    end = rig.core.plan_end
+    while not rig.out.chunks:
+        rig.step()
+    chunk_id, not_before = rig.out.chunks[-1]
+    assert rig.core.mode == PLANNER and not_before == pytest.approx(end) and end - rig.t < 0.5
+    rig.q = Q_HOVER.copy()
+    rig.chunk(grip_to=0.0)                           # arrives in planner mode: kept
+    arm_commands = len(rig.out.arm)
+    rig.step()                                       # at the hover: executed on the switch, no new request
+    assert rig.core.mode == VLA and len(rig.out.arm) == arm_commands + 1 and rig.out.chunks[-1][0] == chunk_id
+
+
+def test_bad_params_are_refused():
+    with pytest.raises(ValueError, match="gripper_close_below"):
+        Rig(gripper_close_below=0.08, gripper_open_above=0.07)
