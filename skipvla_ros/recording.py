@@ -103,35 +103,42 @@ def repair(path: str | Path) -> Path:
     if not data.startswith(_MAGIC):
         raise ValueError(f"{mcap}: not an MCAP file")
     end = _complete_records_end(data)
-    # Cut after the last complete record and end the file: DataEnd, a footer without a summary (readers then
-    # scan the records), the magic.
-    tail = bytes([_OP_DATA_END]) + (4).to_bytes(8, "little") + (0).to_bytes(4, "little")
-    tail += bytes([_OP_FOOTER]) + (20).to_bytes(8, "little") + bytes(20) + _MAGIC
-    scanned = path / f"{mcap.stem}.scan"
-    scanned.write_bytes(data[:end] + tail)
     # Rewrite it as a bag of the same folder name elsewhere (rosbags names the MCAP file after the folder),
     # then move its files in: the summary and other files of the folder stay.
     work = path.parent / f".{path.name}.repair"
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir()
-    rebuilt = work / path.name
-    reader = McapReader(scanned)
-    reader.open()
+    bag = EpisodeBag(work / path.name)
     try:
-        bag = EpisodeBag(rebuilt)
+        # No complete record (killed before its first flush, the header still in its buffer): an empty bag.
+        if end > len(_MAGIC):
+            _copy_complete_records(mcap, data[:end], bag)
+    finally:
+        bag.close()
+    mcap.unlink()
+    for f in (work / path.name).iterdir():
+        f.replace(path / f.name)
+    shutil.rmtree(work)
+    return path
+
+
+def _copy_complete_records(mcap: Path, complete: bytes, bag: EpisodeBag) -> None:
+    """The messages of ``complete`` (an MCAP file's bytes up to its last complete record) written to ``bag``."""
+    # Ended as a file: DataEnd, a footer without a summary (readers then scan the records), the magic.
+    tail = bytes([_OP_DATA_END]) + (4).to_bytes(8, "little") + (0).to_bytes(4, "little")
+    tail += bytes([_OP_FOOTER]) + (20).to_bytes(8, "little") + bytes(20) + _MAGIC
+    scanned = mcap.with_suffix(".scan")
+    scanned.write_bytes(complete + tail)
+    try:
+        reader = McapReader(scanned)
+        reader.open()
         try:
             for connection, t_ns, raw in reader.messages(reader.connections):
                 bag.write(connection.topic, connection.msgtype, raw, t_ns)
         finally:
-            bag.close()
+            reader.close()
     finally:
-        reader.close()
-    scanned.unlink()
-    mcap.unlink()
-    for f in rebuilt.iterdir():
-        f.replace(path / f.name)
-    shutil.rmtree(work)
-    return path
+        scanned.unlink()
 
 
 def write_json(path: str | Path, data: dict) -> None:

@@ -6,10 +6,11 @@
 A node that cannot start for a reason the operator can fix (a bad parameter, a missing checkpoint or
 weights file, an SDK that does not come up: ``startup_errors``) says why in one FATAL line and exits 1;
 Ctrl-C and SIGTERM are a normal exit (0). The node's ``destroy_node`` does its own clean-up (holding the
-arm, closing the SDK, closing a bag)."""
+arm, closing the SDK, closing a bag). Once the node spins, Ctrl-C stops it between callbacks, never in one."""
 
 from __future__ import annotations
 
+import signal
 import threading
 from typing import Callable
 
@@ -21,6 +22,17 @@ STARTUP_ERRORS: tuple[type[BaseException], ...] = (ValueError, OSError, RuntimeE
 
 def run(factory: Callable[[], rclpy.node.Node], name: str, args=None, threads: int = 1,
         startup_errors: tuple[type[BaseException], ...] = STARTUP_ERRORS) -> int:
+    # rclpy's SIGINT handler shuts the context down (the executor then stops after the callback it is in) and
+    # calls the Python handler too, whose default raises KeyboardInterrupt wherever the main thread is: inside
+    # a callback (seen: the recorder stopped while it opened an episode's bag, which then was never closed).
+    # So once the node spins, SIGINT only stops the executor; during the start-up it interrupts as usual.
+    spinning = threading.Event()
+
+    def on_sigint(_signum, _frame) -> None:
+        if not spinning.is_set():
+            raise KeyboardInterrupt
+
+    signal.signal(signal.SIGINT, on_sigint)   # before rclpy.init, whose handler calls it after its own
     rclpy.init(args=args)
     node = None
     try:
@@ -31,6 +43,7 @@ def run(factory: Callable[[], rclpy.node.Node], name: str, args=None, threads: i
             return 1
         executor = MultiThreadedExecutor(num_threads=threads) if threads > 1 else SingleThreadedExecutor()
         executor.add_node(node)
+        spinning.set()
         executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

@@ -51,6 +51,15 @@ def test_a_killed_writer_keeps_everything_up_to_its_last_flush(tmp_path):
     assert sorted(p.stat().st_mtime_ns for p in (tmp_path / "done").iterdir()) == before
 
 
+def test_a_writer_killed_before_its_first_record_reached_the_disk_leaves_an_empty_readable_bag(tmp_path):
+    folder = tmp_path / "ep"
+    folder.mkdir()
+    (folder / "ep.mcap").write_bytes(b"\x89MCAP0\r\n")     # seen: a recorder stopped while it opened the bag
+    recording.repair(folder)
+    assert recording.is_complete(folder) and read_bag(folder) == {}
+    assert sorted(p.name for p in folder.iterdir()) == ["ep.mcap", "metadata.yaml"]
+
+
 @pytest.fixture
 def live(graph, tmp_path):
     out = tmp_path / "episodes"
