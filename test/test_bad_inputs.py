@@ -390,7 +390,8 @@ def test_bad_input_is_counted_with_its_reason_and_changes_nothing(name, request)
     n_commands = len(wire.commands)
     q_before = q_now(wire) if case.graph == "control" else None
     case.send(wire, ctx)
-    deadline = time.monotonic() + 5.0
+    # Counted, not timed: a 100k-point plan alone takes the arbiter ~2 s to deserialize on an idle 2-core machine.
+    deadline = time.monotonic() + 15.0
     while any(counter(wire, *e) <= before[e] for e in case.expect):
         missing = [e for e in case.expect if counter(wire, *e) <= before[e]]
         assert time.monotonic() < deadline, f"not counted: {missing} {wire.values(case.expect[0][0])}"

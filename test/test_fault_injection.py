@@ -184,7 +184,7 @@ def check_the_fault_and_the_record(ros, victim, number, mid, t_kill):
         restart(ros, victim)
         ros.diagnostics.wait(lambda m: any(s.name == "box_detector" and
                                            int({kv.key: kv.value for kv in s.values}["frames"]) > 0
-                                           for s in m.status), timeout=20, new=True)
+                                           for s in m.status), timeout=60, new=True)  # see test_recorder
 
     # The episode ends (by the operator, unless it is over already) with a complete record.
     values = episode_values(ros, number)

@@ -173,8 +173,10 @@ def test_killed_and_stopped_recorders_leave_readable_records(live):
     assert summary["result"] == "running"
     bag = read_bag(killed)
     assert topics.MODE in bag and len(bag[topics.JOINT_STATES]) >= 20  # at least the first second and more
-    # The restarted recorder records the running episode again; SIGINT closes that bag cleanly.
-    wait_for(lambda: len(episode_folders(out)) == 2)
+    # The restarted recorder records the running episode again; SIGINT closes that bag cleanly. A participant
+    # restarted after a SIGKILL can get nothing over FastDDS shared memory for tens of seconds (seen in CI, with
+    # "Failed init_port ...: open_and_lock_file failed" at its start; eProsima/Fast-DDS#5053).
+    wait_for(lambda: len(episode_folders(out)) == 2, timeout=60)
     graph.stop("recorder")
     second = episode_folders(out)[1]
     assert recording.is_complete(second)
