@@ -108,7 +108,8 @@ def repair(path: str | Path) -> Path:
     work = path.parent / f".{path.name}.repair"
     shutil.rmtree(work, ignore_errors=True)
     work.mkdir()
-    bag = EpisodeBag(work / path.name)
+    rebuilt = work / path.name
+    bag = EpisodeBag(rebuilt)
     try:
         # No complete record (killed before its first flush, the header still in its buffer): an empty bag.
         if end > len(_MAGIC):
@@ -116,7 +117,7 @@ def repair(path: str | Path) -> Path:
     finally:
         bag.close()
     mcap.unlink()
-    for f in (work / path.name).iterdir():
+    for f in rebuilt.iterdir():
         f.replace(path / f.name)
     shutil.rmtree(work)
     return path

@@ -163,7 +163,7 @@ def test_stale_joint_states_hold_and_fault_then_fresh_ones_resume_the_activity(r
     rig.t += 1 / 30
     rig.core.tick()                                  # ... the next one decides
     assert rig.core.mode == FAULT and "stale" in rig.core.episode.last_fault
-    names, _, positions = rig.out.arm[-1]
+    _, _, positions = rig.out.arm[-1]
     assert np.allclose(positions, [Q0[:6]])          # held where the arm is
     plans = len(rig.out.plans)
     rig.step()
@@ -184,7 +184,7 @@ def test_chunks_that_fail_are_retried_then_fault_and_a_probe_answered_resumes():
     rig = Rig(mode="vla_only", chunk_retries=1)
     rig.core.joint_state(rig.q.copy(), rig.t)
     rig.core.start_episode("task")
-    for attempt in range(2):
+    for _ in range(2):
         rig.settle_and_request()
         rig.core.vla_status(rig.core.chunk_id, False, "policy raised", {})
         rig.step()
