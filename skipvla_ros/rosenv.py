@@ -47,10 +47,18 @@ def config_path(name: str) -> Path:
     return path
 
 
-def _domain_ports_free(domain_id: int) -> bool:
-    # RTPS well-known ports: discovery multicast PB + DG*id, unicast PB + DG*id + d1 (+ 2*participant).
+def _domain_ports(domain_id: int) -> range:
+    """The RTPS ports of a domain (port base 7400, domain gain 250): discovery multicast at the base, then the
+    unicast pair of each participant p at base + 10 + 2 p (metatraffic) and + 11 (user), up to the next domain."""
     base = 7400 + 250 * domain_id
-    for port in (base, base + 10, base + 11, base + 12, base + 13):
+    return range(base, base + 250)
+
+
+def _domain_ports_free(domain_id: int) -> bool:
+    """No process of this machine holds a UDP port of the domain. The shipped profile keeps UDPv4 on 127.0.0.1,
+    so every participant of ours binds its unicast pair: all of them are checked, not only the first ones (a
+    graph's first participants can be gone while a later one, and its latched publishers, still live)."""
+    for port in _domain_ports(domain_id):
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
             try:
                 sock.bind(("127.0.0.1", port))
@@ -59,9 +67,44 @@ def _domain_ports_free(domain_id: int) -> bool:
     return True
 
 
+def _locked(path: Path) -> bool:
+    try:
+        with open(path, "ab") as f:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        return True
+    return False
+
+
+def clear_stale_shm_ports(domain_id: int, shm_dir: Path = Path("/dev/shm")) -> list[str]:
+    """Remove the FastDDS shared-memory ports of a domain that no live process holds; returns the names removed.
+
+    A process killed with SIGKILL leaves its ports (``fastrtps_port<N>``, the lock ``_el``/``_sl``, the mutex
+    ``sem.fastrtps_port<N>_mutex``). A participant started later on the same port number opens that leftover,
+    and FastDDS may judge it a zombie and rebuild it under writers that still use the old one, which leaves the
+    participant deaf for tens of seconds (eProsima/Fast-DDS#5053, #5469). Only for a domain this process has
+    just found free, so no writer of ours is left; a port whose lock file is held (FastDDS holds it for the
+    life of the port's owner, the test of ``fastdds shm clean``) stays."""
+    removed = []
+    if not shm_dir.is_dir():
+        return removed
+    for port in _domain_ports(domain_id):
+        name = f"fastrtps_port{port}"
+        files = [shm_dir / name, shm_dir / f"{name}_el", shm_dir / f"{name}_sl", shm_dir / f"sem.{name}_mutex"]
+        if any(f.exists() for f in files) and not any(_locked(f) for f in files[1:3] if f.exists()):
+            for f in files:
+                try:
+                    f.unlink()
+                    removed.append(f.name)
+                except FileNotFoundError:
+                    pass
+    return removed
+
+
 def free_domain_id(rng: random.Random | None = None) -> int:
     """A ROS domain id that no other process of this machine holds (a lock file per id, kept for the life
-    of this process) and whose ports are free, so that concurrent test runs never see each other."""
+    of this process) and whose ports are free, so that concurrent test runs never see each other. The
+    domain's leftover shared-memory ports (of processes killed earlier) are removed."""
     rng = rng or random.Random()
     _LOCK_DIR.mkdir(parents=True, exist_ok=True)
     ids = list(range(*DOMAIN_RANGE))
@@ -77,6 +120,7 @@ def free_domain_id(rng: random.Random | None = None) -> int:
             continue
         if _domain_ports_free(domain_id):
             _held_locks[domain_id] = fd
+            clear_stale_shm_ports(domain_id)
             return domain_id
         fcntl.flock(fd, fcntl.LOCK_UN)
         os.close(fd)

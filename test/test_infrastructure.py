@@ -37,6 +37,38 @@ def test_free_domain_ids_are_distinct_while_held():
     rosenv.release_domain_id(b)
 
 
+def test_a_domain_with_any_live_participant_is_not_free():
+    """Every participant's unicast ports count, not only those of participants 0 and 1."""
+    import socket
+
+    domain = rosenv.free_domain_id()
+    try:
+        assert rosenv._domain_ports_free(domain)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.bind(("127.0.0.1", 7400 + 250 * domain + 10 + 2 * 7 + 1))   # participant 7's user port
+            assert not rosenv._domain_ports_free(domain)
+    finally:
+        rosenv.release_domain_id(domain)
+
+
+def test_stale_shared_memory_ports_of_a_domain_are_removed_live_ones_kept(tmp_path):
+    import fcntl
+
+    def port_files(port):
+        names = [f"fastrtps_port{port}", f"fastrtps_port{port}_el", f"sem.fastrtps_port{port}_mutex"]
+        for name in names:
+            (tmp_path / name).write_bytes(b"")
+        return names
+
+    base = 7400 + 250 * 5
+    dead, live, other_domain = port_files(base + 11), port_files(base + 13), port_files(base + 250 + 11)
+    with open(tmp_path / live[1], "ab") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)   # what FastDDS holds for the life of the port's owner
+        removed = rosenv.clear_stale_shm_ports(5, shm_dir=tmp_path)
+    assert sorted(removed) == sorted(dead)
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(live + other_domain)
+
+
 def test_params_validation_names_the_parameter():
     @dataclasses.dataclass
     class P:
