@@ -10,6 +10,8 @@ import numpy as np
 import pytest
 
 from skipvla_ros.core import arbitration as arb
+from skipvla_ros.core import robot_model
+from skipvla_ros.core import trajectory as traj
 from skipvla_ros.core.episode import DONE, ESTOP, FAULT, IDLE, PLANNER, VLA
 from skipvla_ros.core.robot_model import ALL_JOINTS, ARM_JOINTS
 from skipvla_ros.nodes.arbiter import ArbiterParams
@@ -252,8 +254,10 @@ def test_a_hold_keeps_a_squeezing_gripper_at_its_set_point(rig):
     rig.t += 1.0                                     # the ramp to 0 done; fingers stopped on a block at 30 mm
     rig.q[6] = 0.03
     rig.core.hold()
-    _, openings = rig.out.gripper[-1]
+    times, openings = rig.out.gripper[-1]
     assert openings[-1, 0] == pytest.approx(0.0)     # not the measured 30 mm: that would drop the block
+    # and no faster than a driver accepts from where the fingers are (sim_arm and yam_driver check that)
+    traj.build(rig.core.grip_limits, [0.0], 0.0, [robot_model.GRIPPER_JOINT], times, openings, measured=[0.03])
 
 
 def test_the_estop_ends_the_episode_and_refuses_tasks_until_reset(rig):

@@ -580,7 +580,11 @@ class Arbitration:
             if self.grip_command is not None:
                 start, times, openings = self.grip_command
                 opening = min(opening, float(np.interp(now - start, times, openings)))
-            self._command_gripper(now, [HOLD_S], self.grip_limits.clip(np.array([[opening]])), [[0.0]])
+            # The drivers check the first segment from where the fingers are: a set-point far below them is
+            # reached no faster than the gripper's velocity limit allows (the fingers stay on the block).
+            reach_s = abs(opening - float(q[6])) / (GRIPPER_RATE_MARGIN * float(self.grip_limits.velocity[0]))
+            self._command_gripper(now, [max(HOLD_S, reach_s)], self.grip_limits.clip(np.array([[opening]])),
+                                  [[0.0]])
 
     def _command_gripper(self, now: float, times, openings, velocities=None) -> None:
         openings = np.asarray(openings, dtype=float)
