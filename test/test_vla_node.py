@@ -124,6 +124,18 @@ def test_a_request_waits_for_an_observation_at_or_after_its_stamp(vla):
     assert chunk.header.stamp == fresh
 
 
+def test_the_wait_for_an_observation_starts_at_a_stamp_that_lies_ahead(vla):
+    """Latency hiding asks for the first chunk of a skill before the arm arrives (header.stamp = the planner
+    trajectory's end): the node's wait (max_obs_wait_s, 1 s) counts from that stamp, not from the request."""
+    vla.publish_obs(make_observation(seed=5))
+    later = conversions.to_time(conversions.from_time(vla.ros.now().to_msg()) + 1.5)
+    request_id = vla.request(not_before=later)
+    time.sleep(1.7)
+    fresh = vla.publish_obs(make_observation(seed=6))
+    chunk = vla.chunks.wait(lambda m: m.header.frame_id == request_id, timeout=20)
+    assert chunk.header.stamp == fresh
+
+
 def test_a_request_before_the_task_waits_for_it(graph, tiny_policy):
     """The task reaches the arbiter and this node over separate connections; the arbiter's (or the
     planner's) first request may come first. It is answered once the task is in, not failed."""

@@ -3,8 +3,8 @@
 A request on ``/skipvla/vla/request`` (std_msgs/Header, ``frame_id`` = request id) runs the backend on
 the newest synchronised observation (workspace and wrist RGB from camera_bridge, the joint state nearest
 their stamp, the task) taken at or after the request's ``header.stamp`` (zero: any; the arbiter asks for
-the arm at rest where the chunk will start; it waits up to ``max_obs_wait_s`` for one, then takes the
-newest) and publishes
+the arm at rest where the chunk will start; it waits up to ``max_obs_wait_s`` past that stamp for one, then
+takes the newest) and publishes
 
 - ``/skipvla/vla/action_chunk``: trajectory_msgs/JointTrajectory, K points over ``joint1..joint6,
   gripper``, point k at (k+1)/``control_rate_hz``; ``header.frame_id`` = the request id, ``header.stamp`` =
@@ -86,8 +86,8 @@ class VlaParams:
     max_skew_s: float = params.param(0.02, "largest stamp difference between the two camera images [s]",
                                      low=0.0, high=1.0)
     max_obs_wait_s: float = params.param(
-        1.0, "longest wait for an observation at or after a request's header.stamp (then the newest), and for"
-        " a task when a request comes before it [s]",
+        1.0, "longest wait for an observation at or after a request's header.stamp, counted from that stamp"
+        " where it lies ahead (then the newest), and for a task when a request comes before it [s]",
         low=0.0, high=10.0)
     joint_state_buffer: int = params.param(200, "joint states kept to match the image stamp", low=1, high=10000)
 
@@ -298,8 +298,10 @@ class VlaNode(Node):
         then the newest, with a warning. A failing one is tried again for ``INCOMPLETE_RETRY_S`` (the wrist
         image of the newest pair may not be in yet) before its error is raised. Without a task it waits up
         to ``max_obs_wait_s`` for one: the operator's task reaches the arbiter, whose requests can come
-        first, and this node over separate connections."""
-        deadline = time.monotonic() + self.p.max_obs_wait_s
+        first, and this node over separate connections. A stamp that lies ahead (latency hiding asks before
+        the arm arrives) starts the wait there: the request's lead is not taken out of it."""
+        ahead = max(0.0, not_before - conversions.from_time(self.get_clock().now().to_msg()))
+        deadline = time.monotonic() + ahead + self.p.max_obs_wait_s
         ref = self.backend.cameras[0]
         failing_since = None
         while True:
