@@ -116,6 +116,8 @@ def test_planner_to_vla_at_the_hover_and_back_on_a_gripper_toggle(rig):
     assert len(steps) == rig.p.n_action_steps and np.allclose(arm, Q_HOVER[:6])
     _, openings = rig.out.gripper[-1]
     assert openings[-1, 0] < openings[0, 0]          # closing, as a ramp
+    moves = np.abs(np.diff(np.concatenate([[rig.q[6]], openings[:, 0]])))
+    assert moves[0] == pytest.approx(arb.GRIPPER_FIRST_STEP * moves[1])   # the first from an older reading
     rig.q[6] = 0.02                                  # the gripper closed: g_s != g_{s-1}
     rig.step()
     assert rig.core.mode == PLANNER and len(rig.out.plans) == 2

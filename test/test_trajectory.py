@@ -90,3 +90,5 @@ def test_rate_limit_turns_a_step_into_a_ramp_and_keeps_nan():
     out = traj.rate_limit(np.array([0.05]), np.array([[0.0], [0.0], [0.0], [0.0]]), np.array([0.02]))
     assert np.allclose(out[:, 0], [0.03, 0.01, 0.0, 0.0])
     assert np.isnan(traj.rate_limit(np.zeros(1), np.array([[np.nan], [0.0]]), np.array([0.1]))).all()
+    out = traj.rate_limit(np.array([0.05]), np.zeros((3, 1)), np.array([0.02]), first_step=np.array([0.01]))
+    assert np.allclose(out[:, 0], [0.04, 0.02, 0.0])   # a smaller first step from a start read a while ago

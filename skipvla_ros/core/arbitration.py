@@ -60,6 +60,10 @@ PLANNER_FAILURES = ("no_target", "ik_failure", "planning_failure", "invalid_star
 HOLD_S = 0.1  # a hold command reaches the held position after this [s]
 MAX_CHUNK_POINTS = 1000  # an action chunk longer than this is malformed (policies give tens)
 GRIPPER_RATE_MARGIN = 0.95  # gripper commands move at most this fraction of its velocity limit per step
+# The first step of a chunk's gripper part, as a fraction of the others: the opening it starts from was read a
+# joint-state period and a transport ago, and the drivers check the step from where the fingers are on
+# receipt (fingers reversing their motion made it 0.204 m/s against 0.200 m/s, +2 % allowed, in sim_arm).
+GRIPPER_FIRST_STEP = 0.5
 
 
 @dataclass
@@ -390,8 +394,8 @@ class Arbitration:
             # may step it (open / close), and a gripper squeezing a block drifts between the observation and
             # now while its fingers meet the block; the drivers take it from where the fingers are.
             max_step = GRIPPER_RATE_MARGIN * self.grip_limits.velocity / self.p.control_rate_hz
-            grip = checked(self.grip_limits, (robot_model.GRIPPER_JOINT,), steps,
-                           traj.rate_limit(self.q[6:], actions[:, 6:], max_step), self.q[6:])
+            grip = traj.rate_limit(self.q[6:], actions[:, 6:], max_step, GRIPPER_FIRST_STEP * max_step)
+            grip = checked(self.grip_limits, (robot_model.GRIPPER_JOINT,), steps, grip, self.q[6:])
         except traj.TrajectoryRejected as exc:
             self.hold()
             if exc.kind != "start":

@@ -101,14 +101,17 @@ def hold(start_time: float, q: np.ndarray) -> Trajectory:
     return Trajectory(start_time, np.array([1e-3]), np.stack([q, q]), None)
 
 
-def rate_limit(start: np.ndarray, positions: np.ndarray, max_step: np.ndarray) -> np.ndarray:
+def rate_limit(start: np.ndarray, positions: np.ndarray, max_step: np.ndarray,
+               first_step: np.ndarray | None = None) -> np.ndarray:
     """``positions`` [P, J] moved no more than ``max_step`` [J] from ``start`` [J] and from each other, point by
     point: what a position-controlled gripper does with a step in its set-point (a VLA's open / close
-    command), made explicit. NaN stays NaN (a later check rejects it)."""
+    command), made explicit. ``first_step``: the bound of the move from ``start`` where it is smaller (a start
+    read a while ago, from which the joint may have moved since). NaN stays NaN (a later check rejects it)."""
     out = np.empty_like(np.asarray(positions, dtype=float))
     prev = np.asarray(start, dtype=float)
     for i, p in enumerate(np.asarray(positions, dtype=float)):
-        prev = np.clip(p, prev - max_step, prev + max_step)
+        step = max_step if i or first_step is None else first_step
+        prev = np.clip(p, prev - step, prev + step)
         out[i] = prev
     return out
 
