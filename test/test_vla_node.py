@@ -113,24 +113,15 @@ def test_request_gives_a_chunk_and_the_latent_with_its_id(vla, reference):
     assert float(values["compute_ms"]) > 0 and float(values["emulated_wait_ms"]) == 0
 
 
-def test_a_request_waits_for_an_observation_at_or_after_its_stamp(vla):
-    """The arbiter asks for the arm at rest, e.g. where the planner trajectory ends: header.stamp in the future."""
+@pytest.mark.parametrize("ahead_s", [0.3, 1.5])
+def test_a_request_waits_for_an_observation_at_or_after_its_stamp(vla, ahead_s):
+    """The arbiter asks for the arm at rest, e.g. where the planner trajectory ends: header.stamp in the future.
+    Latency hiding asks before the arm arrives: the node's wait (max_obs_wait_s, 1 s) counts from the stamp,
+    so a stamp 1.5 s ahead still gets the observation taken after it."""
     vla.publish_obs(make_observation(seed=5))
-    later = conversions.to_time(conversions.from_time(vla.ros.now().to_msg()) + 0.3)
+    later = conversions.to_time(conversions.from_time(vla.ros.now().to_msg()) + ahead_s)
     request_id = vla.request(not_before=later)
-    time.sleep(0.5)
-    fresh = vla.publish_obs(make_observation(seed=6))
-    chunk = vla.chunks.wait(lambda m: m.header.frame_id == request_id, timeout=20)
-    assert chunk.header.stamp == fresh
-
-
-def test_the_wait_for_an_observation_starts_at_a_stamp_that_lies_ahead(vla):
-    """Latency hiding asks for the first chunk of a skill before the arm arrives (header.stamp = the planner
-    trajectory's end): the node's wait (max_obs_wait_s, 1 s) counts from that stamp, not from the request."""
-    vla.publish_obs(make_observation(seed=5))
-    later = conversions.to_time(conversions.from_time(vla.ros.now().to_msg()) + 1.5)
-    request_id = vla.request(not_before=later)
-    time.sleep(1.7)
+    time.sleep(ahead_s + 0.2)
     fresh = vla.publish_obs(make_observation(seed=6))
     chunk = vla.chunks.wait(lambda m: m.header.frame_id == request_id, timeout=20)
     assert chunk.header.stamp == fresh
