@@ -112,7 +112,8 @@ def checked(limits: traj.JointLimits, names, times, positions, start, velocities
 
 class Arbitration:
     """The state machine; ``p`` is the arbiter node's ``ArbiterParams``. Not thread-safe: the caller serialises
-    the calls (``hold`` alone may run beside another: it only reads the last joint state and publishes)."""
+    the calls (``hold`` alone may run beside another: it reads the last joint state and gripper command,
+    publishes, and records the gripper command it sent; ``estop``, under the lock, holds again in an episode)."""
 
     def __init__(self, p: Any, out: Outputs, clock: Callable[[], float]):
         if p.gripper_close_below >= p.gripper_open_above:
