@@ -262,6 +262,22 @@ def test_a_hold_keeps_a_squeezing_gripper_at_its_set_point(rig):
     traj.build(rig.core.grip_limits, [0.0], 0.0, [robot_model.GRIPPER_JOINT], times, openings, measured=[0.03])
 
 
+def test_a_hold_in_the_next_episode_does_not_close_the_gripper_to_the_last_ones_squeeze(rig):
+    rig.core.start_episode("task")
+    rig.q = Q_HOVER.copy()
+    rig.step()
+    rig.settle_and_request()
+    rig.chunk(grip_to=0.0)
+    rig.t += 1.0
+    rig.q[6] = 0.03                                  # squeezing a block when the episode ends
+    rig.core.end_by_operator(True)
+    rig.q = Q0.copy()                                # the scene reset: fingers open
+    rig.core.joint_state(rig.q.copy(), rig.t)
+    rig.core.start_episode("next")
+    rig.core.hold()
+    assert rig.out.gripper[-1][1][-1, 0] == pytest.approx(Q0[6])
+
+
 def test_the_estop_ends_the_episode_and_refuses_tasks_until_reset(rig):
     rig.core.start_episode("task")
     rig.core.hold()

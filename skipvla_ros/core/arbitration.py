@@ -99,12 +99,13 @@ def checked(limits: traj.JointLimits, names, times, positions, start, velocities
     positions = np.asarray(positions, dtype=float)
     if positions.ndim != 2 or positions.shape[0] == 0 or positions.shape[1] != len(index):
         raise traj.TrajectoryRejected(f"positions of shape {list(positions.shape)} for {len(index)} joints", "size")
-    own = np.array(start, dtype=float)
-    own[index] = positions[0]
-    traj.build(limits, own, 0.0, names, times, positions, velocities)   # the points among themselves
     try:
         result = traj.build(limits, start, 0.0, names, times, positions, velocities)
     except traj.TrajectoryRejected as exc:
+        # Told apart only on a rejection: the points among themselves (raises their own reason), else the start.
+        own = np.array(start, dtype=float)
+        own[index] = positions[0]
+        traj.build(limits, own, 0.0, names, times, positions, velocities)
         raise traj.TrajectoryRejected(f"first point out of reach from the measured joints: {exc}", "start") \
             from None
     return result.positions[1:][:, index]
@@ -218,6 +219,10 @@ class Arbitration:
         self.episodes += 1
         self.episode = Episode(self.episodes, task, self.now(), mode=self.mode)
         self.success, self.success_since = False, None
+        # The last gripper command belongs to the episode before, whose end (a success while the block was
+        # still held) may have left it squeezing; the scene has been reset since (the sim's /sim/reset opens
+        # the fingers). A hold must not close an open gripper to it: that reads as a grasp (seen in the graph).
+        self.grip_command = None
         self.indicator = ind.Indicator(self.p.mode, self.p.eps_d, self.p.gripper_close_below,
                                        self.p.gripper_open_above, self.p.height_threshold)
         self.out.log("info", f"episode {self.episodes}: {task!r} in {self.p.mode} mode")
