@@ -262,6 +262,23 @@ def test_a_hold_keeps_a_squeezing_gripper_at_its_set_point(rig):
     traj.build(rig.core.grip_limits, [0.0], 0.0, [robot_model.GRIPPER_JOINT], times, openings, measured=[0.03])
 
 
+def test_a_grasp_a_chunk_left_short_of_the_block_is_closed_at_the_hand_over(rig):
+    rig.core.start_episode("task")
+    rig.plan()
+    rig.q = Q_HOVER.copy()
+    rig.step()
+    rig.settle_and_request()
+    rig.chunk(grip_to=0.046)                         # the chunk ends mid-close, above a 40 mm block
+    rig.q[6] = 0.046                                 # closed by the hysteresis (< 50 mm), not on the block
+    rig.step()
+    assert rig.core.mode == PLANNER
+    times, openings = rig.out.gripper[-1]
+    assert openings[-1, 0] == pytest.approx(rig.core.grip_limits.lower[0])
+    traj.build(rig.core.grip_limits, [0.046], 0.0, [robot_model.GRIPPER_JOINT], times, openings)  # drivers accept it
+    rig.core.hold()                                  # a hold in the transit keeps squeezing
+    assert rig.out.gripper[-1][1][-1, 0] == pytest.approx(rig.core.grip_limits.lower[0])
+
+
 def test_a_hold_in_the_next_episode_does_not_close_the_gripper_to_the_last_ones_squeeze(rig):
     rig.core.start_episode("task")
     rig.q = Q_HOVER.copy()

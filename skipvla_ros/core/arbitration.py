@@ -500,6 +500,13 @@ class Arbitration:
 
     def _tick_vla(self, now: float, switch: ind.Switch | None) -> None:
         if switch is not None and switch.source == ind.Source.PLANNER:
+            if self.indicator.gripper.closed:
+                # g_s = closed, so close it: the fingers read closed once below gripper_close_below, which a
+                # chunk that ends mid-close can leave them at short of the block (a set-point of 45-48 mm
+                # above a 40 mm block, which the planner's transit then leaves behind: seen in the graph,
+                # the same grasp over and over). The gripper is driven to its lower limit; one squeezing
+                # an object stops on it (hold keeps that set-point).
+                self._grip_to(now, float(self.grip_limits.lower[0]), float(self.q[6]))
             self._enter_planner(switch.reason)
             return
         if self.chunk_id is None:
@@ -590,11 +597,14 @@ class Arbitration:
             if self.grip_command is not None:
                 start, times, openings = self.grip_command
                 opening = min(opening, float(np.interp(now - start, times, openings)))
-            # The drivers check the first segment from where the fingers are: a set-point far below them is
-            # reached no faster than the gripper's velocity limit allows (the fingers stay on the block).
-            reach_s = abs(opening - float(q[6])) / (GRIPPER_RATE_MARGIN * float(self.grip_limits.velocity[0]))
-            self._command_gripper(now, [max(HOLD_S, reach_s)], self.grip_limits.clip(np.array([[opening]])),
-                                  [[0.0]])
+            self._grip_to(now, opening, float(q[6]))
+
+    def _grip_to(self, now: float, opening: float, measured: float) -> None:
+        """The gripper to ``opening`` in one segment. The drivers check it from where the fingers are
+        (``measured``): a set-point far below them is reached no faster than the gripper's velocity limit
+        allows (fingers on a block stay on it)."""
+        reach_s = abs(opening - measured) / (GRIPPER_RATE_MARGIN * float(self.grip_limits.velocity[0]))
+        self._command_gripper(now, [max(HOLD_S, reach_s)], self.grip_limits.clip(np.array([[opening]])), [[0.0]])
 
     def _command_gripper(self, now: float, times, openings, velocities=None) -> None:
         openings = np.asarray(openings, dtype=float)
