@@ -10,9 +10,9 @@ the forward kinematics of the trajectory's last point). VLA mode (I = 0): reques
 asking for the next chunk after them, once the arm has settled (``settle_speed``), for an observation taken
 then (an observation of the arm in motion would start the chunk behind it, and the start check would reject
 it); a gripper toggle (with hysteresis) switches back to planner mode, and a toggle to closed drives the
-gripper to its lower limit first (the VLA's close finished: a chunk may end it short of the object). Fallback (beyond the paper): a planner
-that reports no target, an IK or planning failure, or does not answer in time hands that transit to the VLA,
-which is counted; the arbiter never stalls.
+gripper to its lower limit first (the VLA's close finished: a chunk may end it short of the object).
+Fallback (beyond the paper): a planner that reports no target, an IK or planning failure, or does not answer
+in time hands that transit to the VLA, which is counted; the arbiter never stalls.
 
 An episode starts on a task and ends with the task's success, the operator's end, the timeout, a fault that
 does not clear, or the e-stop. The modes are idle | planner | vla | fault | estop | done; every switch is

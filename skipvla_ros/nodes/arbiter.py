@@ -92,8 +92,8 @@ class ArbiterParams(robot_model.LimitParams):
                                          high=5.0)
     latency_hiding: bool = params.param(True, "request a skill's first chunk, for an observation at the arrival,"
                                         " while the planner trajectory still has the measured VLA latency to go"
-                                        " (stand-in, single, 0.25 s, 10 episodes each: median 12.58 -> 12.43 s;"
-                                        " README, Benchmarks)")
+                                        " (stand-in, single, 0.25 s, medians: 12.58 -> 12.43 s, 10 episodes each;"
+                                        " 23.2 -> 22.3 s, 20 each, on a slower day; README, Benchmarks)")
     timeout_s: float = params.param(90.0, "episode timeout [s] (the paper's real-world single-object timeout)",
                                     low=1.0, high=3600.0)
     success_settle_s: float = params.param(0.0, "success must hold this long before the episode ends [s]",
