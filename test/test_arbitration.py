@@ -247,14 +247,19 @@ def test_a_chunk_that_starts_where_the_arm_no_longer_is_is_asked_for_again():
     rig.settle_and_request()                         # a new request, no failure counted
 
 
-def test_a_hold_keeps_a_squeezing_gripper_at_its_set_point(rig):
+def squeeze_a_block(rig):
+    """An episode in VLA mode whose chunk closed the gripper: the ramp to 0 done, fingers on a block at 30 mm."""
     rig.core.start_episode("task")
     rig.q = Q_HOVER.copy()
     rig.step()
     rig.settle_and_request()
     rig.chunk(grip_to=0.0)
-    rig.t += 1.0                                     # the ramp to 0 done; fingers stopped on a block at 30 mm
+    rig.t += 1.0
     rig.q[6] = 0.03
+
+
+def test_a_hold_keeps_a_squeezing_gripper_at_its_set_point(rig):
+    squeeze_a_block(rig)
     rig.core.hold()
     times, openings = rig.out.gripper[-1]
     assert openings[-1, 0] == pytest.approx(0.0)     # not the measured 30 mm: that would drop the block
@@ -280,13 +285,7 @@ def test_a_grasp_a_chunk_left_short_of_the_block_is_closed_at_the_hand_over(rig)
 
 
 def test_a_hold_in_the_next_episode_does_not_close_the_gripper_to_the_last_ones_squeeze(rig):
-    rig.core.start_episode("task")
-    rig.q = Q_HOVER.copy()
-    rig.step()
-    rig.settle_and_request()
-    rig.chunk(grip_to=0.0)
-    rig.t += 1.0
-    rig.q[6] = 0.03                                  # squeezing a block when the episode ends
+    squeeze_a_block(rig)                             # when the episode ends
     rig.core.end_by_operator(True)
     rig.q = Q0.copy()                                # the scene reset: fingers open
     rig.core.joint_state(rig.q.copy(), rig.t)
