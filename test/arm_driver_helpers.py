@@ -54,13 +54,15 @@ def towards_middle(q_arm, step) -> np.ndarray:
 
 
 def joint_state_rate(ros, seconds=3.0) -> tuple[float, list]:
-    """(rate [Hz] from the header stamps over ``seconds``, the messages)."""
+    """(rate [Hz] from the median spacing of the header stamps over ``seconds``, the messages). The median: the
+    rate the driver runs at, not what a loaded 2-core machine delivers (CI once saw 72 Hz by count, a node
+    just started beside the test; `skipvla bench driver` measures the loop and its jitter)."""
     ros.js.clear()
     time.sleep(seconds)
     msgs = ros.js.messages
     stamps = np.array([conversions.from_time(m.header.stamp) for m in msgs])
     assert np.all(np.diff(stamps) > 0), "joint state stamps must increase"
-    return (len(stamps) - 1) / (stamps[-1] - stamps[0]), msgs
+    return 1.0 / float(np.median(np.diff(stamps))), msgs
 
 
 def send_bad_commands(ros, held) -> int:
