@@ -9,8 +9,9 @@ the forward kinematics of the trajectory's last point). VLA mode (I = 0): reques
 ``n_action_steps`` of each at the control rate (the arm part to the arm, the gripper part to the gripper),
 asking for the next chunk after them, once the arm has settled (``settle_speed``), for an observation taken
 then (an observation of the arm in motion would start the chunk behind it, and the start check would reject
-it); a gripper toggle (with hysteresis) switches back to planner mode, and a toggle to closed drives the
-gripper to its lower limit first (the VLA's close finished: a chunk may end it short of the object).
+it); a gripper toggle (with hysteresis) switches back to planner mode. A hand-over to the planner with the
+gripper closed (a toggle to closed; in ``height`` mode, a lift) drives it to its lower limit first (the VLA's
+close finished: a chunk may end it short of the object).
 Fallback (beyond the paper): a planner that reports no target, an IK or planning failure, or does not answer
 in time hands that transit to the VLA, which is counted; the arbiter never stalls.
 
