@@ -85,6 +85,19 @@ def live(graph, tmp_path):
         yield graph, ros, out
 
 
+def start_episode(ros, out: Path, task: str) -> None:
+    """Publish a task; return once the arbiter runs it and the recorder has opened its bag.
+
+    The arbiter's metrics writer can match the recorder seconds after this test saw the recorder's subscription
+    (a CI run: an episode ended 1.5 s after its start, before any metrics reached the recorder, went unrecorded).
+    """
+    before = len(episode_folders(out))
+    ros.modes.clear()                     # the switch to "vla" that this task brings, not an earlier one
+    ros.task_pub.publish(String(data=task))
+    ros.modes.wait(lambda m: m.data == "vla", timeout=5)
+    wait_for(lambda: len(episode_folders(out)) == before + 1, timeout=30, describe=lambda: summaries(out))
+
+
 def publish_images(ros, seconds: float, rate_hz: float = 10.0) -> None:
     frame = np.zeros((24, 32, 3), np.uint8)
     for _ in range(int(seconds * rate_hz)):
@@ -112,8 +125,7 @@ def summaries(out: Path) -> list[dict]:
 
 def test_an_episode_is_one_bag_with_its_summary(live):
     graph, ros, out = live
-    ros.task_pub.publish(String(data="put the red block in the box"))
-    ros.modes.wait(lambda m: m.data == "vla", timeout=5)
+    start_episode(ros, out, "put the red block in the box")
     publish_images(ros, 3.0)
     assert ros.call(topics.EPISODE_END, SetBool, SetBool.Request(data=True)).success
     wait_for(lambda: episode_folders(out) and recording.is_complete(episode_folders(out)[0]))
@@ -138,9 +150,8 @@ def test_an_episode_is_one_bag_with_its_summary(live):
 def test_back_to_back_episodes_each_get_their_own_start(live):
     graph, ros, out = live
     for k in range(2):      # the second task comes within the first episode's post-roll
-        ros.task_pub.publish(String(data=f"put the red block in the box {k}"))
-        ros.modes.wait(lambda m: m.data == "vla", timeout=5, new=True)
-        time.sleep(1.5)
+        start_episode(ros, out, f"put the red block in the box {k}")
+        time.sleep(0.5)
         assert ros.call(topics.EPISODE_END, SetBool, SetBool.Request(data=True)).success
         time.sleep(0.3)
     wait_for(lambda: len(episode_folders(out)) == 2 and all(
@@ -158,8 +169,7 @@ def test_back_to_back_episodes_each_get_their_own_start(live):
 
 def test_killed_and_stopped_recorders_leave_readable_records(live):
     graph, ros, out = live
-    ros.task_pub.publish(String(data="put the red block in the box"))
-    ros.modes.wait(lambda m: m.data == "vla", timeout=5)
+    start_episode(ros, out, "put the red block in the box")
     publish_images(ros, 4.0)                     # three flushes or more (flush_period_s 1): a CI run on a loaded
     graph.kill("recorder")                       # machine kept 0.5 s of 2.5; SIGKILL mid-episode
     killed = episode_folders(out)[0]
