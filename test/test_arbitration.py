@@ -247,13 +247,19 @@ def test_a_chunk_that_starts_where_the_arm_no_longer_is_is_asked_for_again():
     rig.settle_and_request()                         # a new request, no failure counted
 
 
-def squeeze_a_block(rig):
-    """An episode in VLA mode whose chunk closed the gripper: the ramp to 0 done, fingers on a block at 30 mm."""
+def chunk_at_the_hover(rig, grip_to: float) -> None:
+    """An episode planned to the hover, then in VLA mode with a chunk that drives the gripper to ``grip_to``."""
     rig.core.start_episode("task")
+    rig.plan()
     rig.q = Q_HOVER.copy()
     rig.step()
     rig.settle_and_request()
-    rig.chunk(grip_to=0.0)
+    rig.chunk(grip_to=grip_to)
+
+
+def squeeze_a_block(rig):
+    """An episode in VLA mode whose chunk closed the gripper: the ramp to 0 done, fingers on a block at 30 mm."""
+    chunk_at_the_hover(rig, 0.0)
     rig.t += 1.0
     rig.q[6] = 0.03
 
@@ -268,12 +274,7 @@ def test_a_hold_keeps_a_squeezing_gripper_at_its_set_point(rig):
 
 
 def test_a_grasp_a_chunk_left_short_of_the_block_is_closed_at_the_hand_over(rig):
-    rig.core.start_episode("task")
-    rig.plan()
-    rig.q = Q_HOVER.copy()
-    rig.step()
-    rig.settle_and_request()
-    rig.chunk(grip_to=0.046)                         # the chunk ends mid-close, above a 40 mm block
+    chunk_at_the_hover(rig, 0.046)                   # the chunk ends mid-close, above a 40 mm block
     rig.q[6] = 0.046                                 # closed by the hysteresis (< 50 mm), not on the block
     rig.step()
     assert rig.core.mode == PLANNER

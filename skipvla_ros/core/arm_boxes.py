@@ -15,7 +15,7 @@ import pybullet as p
 from skipvla_ros.core import robot_model
 
 
-class ArmBoxes:
+class ArmBoxes(robot_model.PyBulletClient):
     """Link AABBs of the YAM at a joint state. Each instance owns a PyBullet DIRECT client (not thread safe)."""
 
     def __init__(self, urdf: str | None = None):
@@ -27,17 +27,6 @@ class ArmBoxes:
         self._arm = [names.index(n) for n in robot_model.ARM_JOINTS]
         self._fingers = [names.index(n) for n in robot_model.FINGER_JOINTS]
         self._links = [-1] + list(range(len(names)))
-
-    def close(self) -> None:
-        if self._client is not None and p.isConnected(self._client):
-            p.disconnect(self._client)
-        self._client = None
-
-    def __del__(self):
-        try:
-            self.close()
-        except Exception:
-            pass
 
     def at(self, joints: dict[str, float], margin: float = 0.02) -> list[tuple[np.ndarray, np.ndarray]]:
         """(min, max) corners [m] in the base frame of each link's AABB grown by ``margin``, for the

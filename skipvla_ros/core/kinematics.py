@@ -36,7 +36,7 @@ def quat_angle(q1, q2) -> float:
     return 2.0 * float(np.arccos(min(1.0, d)))
 
 
-class Kinematics:
+class Kinematics(robot_model.PyBulletClient):
     """FK/IK of the YAM TCP. Each instance owns a PyBullet DIRECT client (not thread safe)."""
 
     HOME = np.zeros(6)
@@ -58,17 +58,6 @@ class Kinematics:
         self.lower = limits.lower[:6].copy()
         self.upper = limits.upper[:6].copy()
         self._rng = np.random.default_rng(seed)
-
-    def close(self) -> None:
-        if self._client is not None and p.isConnected(self._client):
-            p.disconnect(self._client)
-        self._client = None
-
-    def __del__(self):
-        try:
-            self.close()
-        except Exception:
-            pass
 
     def _set(self, q_arm) -> None:
         p.resetJointStatesMultiDof(self._robot, self._arm, [[float(q)] for q in q_arm], physicsClientId=self._client)

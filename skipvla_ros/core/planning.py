@@ -62,10 +62,7 @@ Collision model, held objects and the target (documented choices):
 from __future__ import annotations
 
 import enum
-import os
 import re
-import shutil
-import tempfile
 import time
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -200,13 +197,11 @@ def collision_urdf(max_vertices: int = COLLISION_VERTICES) -> Path:
     and generator version); safe when several processes call it at once."""
     src = robot_model.corrected_urdf()
     final = src.parent.with_name(f"{src.parent.name}_planning{max_vertices}")
-    urdf = final / "yam_planning.urdf"
-    if urdf.is_file():
-        return urdf
-    import open3d as o3d
+    name = "yam_planning.urdf"
 
-    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}_", dir=final.parent))
-    try:
+    def fill(tmp: Path) -> None:
+        import open3d as o3d
+
         for mesh in src.parent.glob("*_collision.obj"):
             points = o3d.io.read_triangle_mesh(str(mesh)).vertices
             hull, _ = o3d.geometry.PointCloud(points).compute_convex_hull()
@@ -220,16 +215,9 @@ def collision_urdf(max_vertices: int = COLLISION_VERTICES) -> Path:
                                        write_triangle_uvs=False)
         text = re.sub(rf'filename="{re.escape(str(src.parent))}/(\w+_collision\.obj)"',
                       lambda m: f'filename="{final.resolve()}/{m.group(1)}"', src.read_text())
-        (tmp / urdf.name).write_text(text)
-        try:
-            os.rename(tmp, final)   # atomic; fails if another process got there first
-        except OSError:
-            if not urdf.is_file():
-                raise
-    finally:
-        if tmp.exists():
-            shutil.rmtree(tmp, ignore_errors=True)
-    return urdf
+        (tmp / name).write_text(text)
+
+    return robot_model.generate_once(final, name, fill)
 
 
 @dataclass
@@ -240,7 +228,7 @@ class Attached:
     source: str                       # "box 3" (a detected box) or "opening" (a cube as wide as the opening)
 
 
-class CollisionWorld:
+class CollisionWorld(robot_model.PyBulletClient):
     """The planning scene on a private PyBullet DIRECT client (not thread safe): the arm with
     self-collision, the table, static cuboids and an attached object. A state is in collision when
     ``performCollisionDetection`` finds a contact with negative distance between a pair the collision
@@ -251,7 +239,7 @@ class CollisionWorld:
     POOL_SIZE = 64                    # cuboid bodies kept for reuse
 
     def __init__(self, urdf=None):
-        c = self._c = p.connect(p.DIRECT)
+        c = self._client = p.connect(p.DIRECT)
         self._robot = p.loadURDF(str(urdf or collision_urdf()), useFixedBase=True,
                                  flags=p.URDF_USE_SELF_COLLISION, physicsClientId=c)
         n = p.getNumJoints(self._robot, physicsClientId=c)
@@ -278,7 +266,7 @@ class CollisionWorld:
         """Per arm joint, how far [m] the collision vertices of the links it moves, and the TCP, get from
         its axis: the largest over random configurations, plus 10 %. A point of the arm then moves at most
         ``sum(reach * |dq|)`` on a joint-space line (:meth:`sweep`)."""
-        c, rng = self._c, np.random.default_rng(0)
+        c, rng = self._client, np.random.default_rng(0)
         lim = robot_model.joint_limits()
         n = p.getNumJoints(self._robot, physicsClientId=c)
         axes = [np.array(p.getJointInfo(self._robot, j, physicsClientId=c)[13]) for j in self._arm]
@@ -314,17 +302,6 @@ class CollisionWorld:
         joint-space line q0 -> q1: sum over joints of reach * |dq|."""
         return float(np.dot(self.reach, np.abs(np.asarray(q1, float)[:N_ARM] - np.asarray(q0, float)[:N_ARM])))
 
-    def close(self) -> None:
-        if self._c is not None and p.isConnected(self._c):
-            p.disconnect(self._c)
-        self._c = None
-
-    def __del__(self):
-        try:
-            self.close()
-        except Exception:
-            pass
-
     def _allow_default_pairs(self) -> None:
         """Disable the self-collision pairs in contact at the zero pose, gripper open and closed (as
         MoveIt's setup assistant disables "default" collisions)."""
@@ -332,14 +309,14 @@ class CollisionWorld:
             self.set_gripper(opening)
             for a, b in self._pairs(np.zeros(N_ARM)):
                 if a[0] == b[0] == self._robot:
-                    p.setCollisionFilterPair(self._robot, self._robot, a[1], b[1], 0, physicsClientId=self._c)
+                    p.setCollisionFilterPair(self._robot, self._robot, a[1], b[1], 0, physicsClientId=self._client)
 
     # ---- scene ----
     def set_scene(self, boxes, table_top: float, opening: float, attached: Attached | None = None,
                   names: list[str] | None = None) -> None:
         """Obstacles: cuboids ``boxes`` [K, 6] (centroid, extents; already inflated), the table top at
         ``table_top``; the gripper at ``opening``; an attached object or None."""
-        c = self._c
+        c = self._client
         for body in self._boxes + ([self._attached] if self._attached is not None else []):
             self._park(body)
         self._boxes, self.box_names, self._attached = [], {}, None
@@ -375,10 +352,10 @@ class CollisionWorld:
         if sum(len(v) for v in self._pool.values()) >= self.POOL_SIZE:
             for bodies in self._pool.values():
                 for body in [b for b in bodies if b not in used]:
-                    p.removeBody(body, physicsClientId=self._c)
+                    p.removeBody(body, physicsClientId=self._client)
                     bodies.remove(body)
-        shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half.tolist(), physicsClientId=self._c)
-        body = p.createMultiBody(1.0 if dynamic else 0.0, shape, physicsClientId=self._c)
+        shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half.tolist(), physicsClientId=self._client)
+        body = p.createMultiBody(1.0 if dynamic else 0.0, shape, physicsClientId=self._client)
         self._park(body)
         self._pool[key].append(body)
         used.add(body)
@@ -386,11 +363,12 @@ class CollisionWorld:
 
     def _park(self, body: int) -> None:
         """Out of the way, and apart from the other parked bodies (overlapping ones would be checked)."""
-        p.resetBasePositionAndOrientation(body, [10.0 * (body + 1), 0.0, -100.0], [0, 0, 0, 1], physicsClientId=self._c)
+        p.resetBasePositionAndOrientation(body, [10.0 * (body + 1), 0.0, -100.0], [0, 0, 0, 1],
+                                          physicsClientId=self._client)
 
     def set_gripper(self, opening: float) -> None:
         p.resetJointStatesMultiDof(self._robot, self._fingers,
-                                   [[q] for q in robot_model.finger_positions(opening)], physicsClientId=self._c)
+                                   [[q] for q in robot_model.finger_positions(opening)], physicsClientId=self._client)
 
     def body_name(self, body: int, link: int) -> str:
         if body == self._robot:
@@ -403,7 +381,7 @@ class CollisionWorld:
 
     # ---- checks ----
     def _set(self, q) -> None:
-        c = self._c
+        c = self._client
         p.resetJointStatesMultiDof(self._robot, self._arm, [[x] for x in np.asarray(q, float)[:N_ARM].tolist()],
                                    physicsClientId=c)
         if self._attached is not None:
@@ -414,7 +392,7 @@ class CollisionWorld:
     def _pairs(self, q) -> set[tuple[tuple[int, int], tuple[int, int]]]:
         """Colliding ((body, link), (body, link)) pairs at ``q``."""
         self._set(q)
-        c = self._c
+        c = self._client
         p.performCollisionDetection(physicsClientId=c)
         points = list(p.getContactPoints(bodyA=self._robot, physicsClientId=c))
         if self._attached is not None:
@@ -424,7 +402,7 @@ class CollisionWorld:
     def valid(self, q, allowed: frozenset = frozenset()) -> bool:
         """No collision at arm joints ``q`` [6], except contacts with the obstacle bodies in ``allowed``."""
         self._set(q)
-        c = self._c
+        c = self._client
         p.performCollisionDetection(physicsClientId=c)
         for body in (self._robot, self._attached):
             if body is None:

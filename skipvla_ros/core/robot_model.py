@@ -82,22 +82,48 @@ def corrected_urdf() -> Path:
     src = source_urdf()
     key = hashlib.sha256(src.read_bytes() + GENERATOR_VERSION.encode()).hexdigest()[:16]
     final = cache_root() / f"yam_{key}"
-    urdf = final / "yam_corrected.urdf"
-    if urdf.is_file():
-        return urdf
+    return generate_once(final, "yam_corrected.urdf", lambda tmp: _generate(src, tmp, final))
+
+
+def generate_once(final: Path, name: str, fill) -> Path:
+    """``final / name``, after ``fill(folder)`` has written ``final``'s files into a fresh folder that is then
+    renamed to ``final`` (unless it exists already). Safe when several processes call it at once: the rename is
+    atomic and the first one wins."""
+    target = final / name
+    if target.is_file():
+        return target
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".yam_{key}_", dir=final.parent))
+    tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}_", dir=final.parent))
     try:
-        _generate(src, tmp, final)
+        fill(tmp)
         try:
             os.rename(tmp, final)   # atomic; fails if another process got there first
         except OSError:
-            if not urdf.is_file():
+            if not target.is_file():
                 raise
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
-    return urdf
+    return target
+
+
+class PyBulletClient:
+    """Base of the classes that own one PyBullet physics server (``self._client``): it is disconnected by
+    :meth:`close`, or when the object is collected."""
+
+    _client: int | None = None
+
+    def close(self) -> None:
+        import pybullet as p
+        if self._client is not None and p.isConnected(self._client):
+            p.disconnect(self._client)
+        self._client = None
+
+    def __del__(self):
+        try:
+            self.close()
+        except Exception:
+            pass
 
 
 def _rpy_matrix(rpy) -> np.ndarray:

@@ -109,7 +109,7 @@ def _pose_matrix(pos, quat) -> np.ndarray:
     return t
 
 
-class YamSim:
+class YamSim(robot_model.PyBulletClient):
     """STAND-IN PyBullet world of the YAM arm; see the module docstring."""
 
     def __init__(self, task: str = "single", seed: int = 0, colour: str = "red", time_step: float = 1.0 / 240.0,
@@ -127,9 +127,9 @@ class YamSim:
             self._t_base_cam = np.asarray(self.camera["T_base_camera"], float).reshape(4, 4)
         else:
             self._t_base_cam = _look_at(self.camera["position"], self.camera["look_at"], self.camera["up"])
-        self._c = p.connect(p.GUI if gui else p.DIRECT)
-        p.setGravity(0, 0, -9.81, physicsClientId=self._c)
-        p.setTimeStep(self.time_step, physicsClientId=self._c)
+        self._client = p.connect(p.GUI if gui else p.DIRECT)
+        p.setGravity(0, 0, -9.81, physicsClientId=self._client)
+        p.setTimeStep(self.time_step, physicsClientId=self._client)
         self._build()
         self.seed = int(seed)
         self.time = 0.0
@@ -137,7 +137,7 @@ class YamSim:
 
     # ----------------------------------------------------------------- world
     def _build(self) -> None:
-        c = self._c
+        c = self._client
         half = np.array(TABLE_EXTENTS) / 2
         self._table = p.createMultiBody(
             0.0, p.createCollisionShape(p.GEOM_BOX, halfExtents=half.tolist(), physicsClientId=c),
@@ -174,7 +174,7 @@ class YamSim:
         self._box = self._make_box()
 
     def _make_box(self) -> int:
-        c = self._c
+        c = self._client
         sx, sy, sz = (s / 2 for s in BOX_SIZE)
         w = BOX_WALL / 2
         # floor, then the walls at -x, +x, -y, +y; positions relative to the centre of the extents
@@ -216,7 +216,7 @@ class YamSim:
         raise RuntimeError(f"no layout found for seed {seed}")
 
     def _layout(self, seed: int) -> None:
-        c = self._c
+        c = self._client
         box, blocks = self._draw_layout(seed)
         quat = lambda yaw: p.getQuaternionFromEuler([0, 0, float(yaw)])  # noqa: E731
         p.resetBasePositionAndOrientation(self._box, [box[0], box[1], BOX_SIZE[2] / 2 + 1e-4], quat(box[2]),
@@ -232,9 +232,9 @@ class YamSim:
 
     def _set_joints(self, q_arm, opening) -> None:
         for j, q in zip(self._arm, q_arm):
-            p.resetJointState(self._robot, j, float(q), 0.0, physicsClientId=self._c)
+            p.resetJointState(self._robot, j, float(q), 0.0, physicsClientId=self._client)
         for j, q in zip(self._fingers, robot_model.finger_positions(opening)):
-            p.resetJointState(self._robot, j, q, 0.0, physicsClientId=self._c)
+            p.resetJointState(self._robot, j, q, 0.0, physicsClientId=self._client)
 
     def reset(self, seed: int | None = None) -> None:
         """A new layout from ``seed`` (the next seed if None); the arm at :data:`HOME_Q`, gripper open."""
@@ -242,23 +242,12 @@ class YamSim:
         self.time = 0.0
         self._layout(self.seed)
 
-    def close(self) -> None:
-        if self._c is not None and p.isConnected(self._c):
-            p.disconnect(self._c)
-        self._c = None
-
-    def __del__(self):
-        try:
-            self.close()
-        except Exception:
-            pass
-
     # ----------------------------------------------------------------- control and state
     def set_arm_target(self, q) -> None:
         """Position targets of the 6 arm joints [rad] (clipped to the limits)."""
         q = np.clip(np.asarray(q, float).reshape(6), self._limits.lower[:6], self._limits.upper[:6])
         p.setJointMotorControlArray(self._robot, self._arm, p.POSITION_CONTROL, targetPositions=q.tolist(),
-                                    forces=list(robot_model.ARM_EFFORT), physicsClientId=self._c)
+                                    forces=list(robot_model.ARM_EFFORT), physicsClientId=self._client)
 
     def set_gripper_target(self, opening_m: float) -> None:
         """Target opening between the fingertips [m] (0 = closed; clipped to the travel). The fingers
@@ -266,15 +255,15 @@ class YamSim:
         for j, q in zip(self._fingers, robot_model.finger_positions(opening_m)):
             p.setJointMotorControl2(self._robot, j, p.POSITION_CONTROL, targetPosition=q,
                                     force=robot_model.FINGER_FORCE,
-                                    maxVelocity=float(self._limits.velocity[6]) / 2, physicsClientId=self._c)
+                                    maxVelocity=float(self._limits.velocity[6]) / 2, physicsClientId=self._client)
 
     def step(self, n: int = 1) -> None:
         for _ in range(int(n)):
-            p.stepSimulation(physicsClientId=self._c)
+            p.stepSimulation(physicsClientId=self._client)
         self.time += n * self.time_step
 
     def _joint_states(self):
-        return p.getJointStates(self._robot, self._arm + self._fingers, physicsClientId=self._c)
+        return p.getJointStates(self._robot, self._arm + self._fingers, physicsClientId=self._client)
 
     def joint_positions(self) -> np.ndarray:
         """[7]: the 6 arm joints [rad] and the gripper opening [m]."""
@@ -288,17 +277,17 @@ class YamSim:
 
     def tcp_pose(self) -> tuple[np.ndarray, np.ndarray]:
         """TCP position [3] and quaternion xyzw [4] in the base frame (from the physics state)."""
-        s = p.getLinkState(self._robot, self._tcp_link, computeForwardKinematics=True, physicsClientId=self._c)
+        s = p.getLinkState(self._robot, self._tcp_link, computeForwardKinematics=True, physicsClientId=self._client)
         return np.array(s[4]), np.array(s[5])
 
     def objects(self) -> list[SimObject]:
         """Ground truth of the blocks and the box (privileged state: evaluation and the scripted expert)."""
         out = []
         for colour, body in self._blocks.items():
-            pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=self._c)
+            pos, quat = p.getBasePositionAndOrientation(body, physicsClientId=self._client)
             out.append(SimObject(f"{colour}_block", "block", COLOURS[colour], np.array(pos), np.array(quat),
                                  np.full(3, BLOCK_SIZE)))
-        pos, quat = p.getBasePositionAndOrientation(self._box, physicsClientId=self._c)
+        pos, quat = p.getBasePositionAndOrientation(self._box, physicsClientId=self._client)
         out.append(SimObject("box", "box", BOX_COLOUR, np.array(pos), np.array(quat), np.array(BOX_SIZE)))
         return out
 
@@ -309,20 +298,20 @@ class YamSim:
         """Place an object (``red_block``, ..., ``box``) at rest: for tests and constructed states."""
         body = self._bodies()[name]
         p.resetBasePositionAndOrientation(body, list(map(float, position)), list(map(float, quat_xyzw)),
-                                          physicsClientId=self._c)
-        p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=self._c)
+                                          physicsClientId=self._client)
+        p.resetBaseVelocity(body, [0, 0, 0], [0, 0, 0], physicsClientId=self._client)
 
     # ----------------------------------------------------------------- task
     def task_text(self) -> str:
         return task_text(self.task, self.colour)
 
     def _touching_gripper(self, body: int) -> bool:
-        return bool(p.getContactPoints(bodyA=body, bodyB=self._robot, physicsClientId=self._c))
+        return bool(p.getContactPoints(bodyA=body, bodyB=self._robot, physicsClientId=self._client))
 
     def block_in_box(self, colour: str) -> bool:
         """The block's centre is inside the box's inner walls, below their top, and the gripper has let go."""
-        pos, _ = p.getBasePositionAndOrientation(self._blocks[colour], physicsClientId=self._c)
-        box_pos, box_quat = p.getBasePositionAndOrientation(self._box, physicsClientId=self._c)
+        pos, _ = p.getBasePositionAndOrientation(self._blocks[colour], physicsClientId=self._client)
+        box_pos, box_quat = p.getBasePositionAndOrientation(self._box, physicsClientId=self._client)
         local = Rotation.from_quat(box_quat).inv().apply(np.array(pos) - np.array(box_pos))
         inner = np.array(BOX_SIZE[:2]) / 2 - BOX_WALL
         inside = bool(np.all(np.abs(local[:2]) < inner) and local[2] < BOX_SIZE[2] / 2)
@@ -332,8 +321,8 @@ class YamSim:
         """All blocks stacked one on another: each centre within half a block (in xy) above the one
         below it, one block height higher (±1 cm), the lowest on the table, none held by the gripper."""
         bodies = sorted(self._blocks.values(),
-                        key=lambda b: p.getBasePositionAndOrientation(b, physicsClientId=self._c)[0][2])
-        pos = [np.array(p.getBasePositionAndOrientation(b, physicsClientId=self._c)[0]) for b in bodies]
+                        key=lambda b: p.getBasePositionAndOrientation(b, physicsClientId=self._client)[0][2])
+        pos = [np.array(p.getBasePositionAndOrientation(b, physicsClientId=self._client)[0]) for b in bodies]
         if abs(pos[0][2] - BLOCK_SIZE / 2) > 0.01:
             return False
         for lower, upper in zip(pos, pos[1:]):
@@ -363,7 +352,7 @@ class YamSim:
     def wrist_extrinsics(self) -> np.ndarray:
         """T_base_camera_optical (4x4) of the wrist camera now (it rides on the gripper mount frame,
         whose axes already follow the optical convention: z forward, x right, y down)."""
-        s = p.getLinkState(self._robot, self._gripper_link, computeForwardKinematics=True, physicsClientId=self._c)
+        s = p.getLinkState(self._robot, self._gripper_link, computeForwardKinematics=True, physicsClientId=self._client)
         t_base_gripper = _pose_matrix(s[4], s[5])
         t_gripper_cam = np.eye(4)
         t_gripper_cam[:3, :3] = Rotation.from_euler("x", -np.radians(self.camera["wrist_tilt_deg"])).as_matrix()
@@ -375,10 +364,10 @@ class YamSim:
         t_gl = t_base_optical.copy()
         t_gl[:3, 1:3] *= -1.0           # OpenGL camera: x right, y up, z backwards
         view = np.linalg.inv(t_gl).T.reshape(-1).tolist()   # column-major
-        proj = p.computeProjectionMatrixFOV(fov_deg, width / height, near, far, physicsClientId=self._c)
+        proj = p.computeProjectionMatrixFOV(fov_deg, width / height, near, far, physicsClientId=self._client)
         _, _, rgba, depth, _ = p.getCameraImage(
             width, height, view, proj, renderer=p.ER_TINY_RENDERER, shadow=0,
-            lightDirection=[0.4, -0.3, 1.0], flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=self._c)
+            lightDirection=[0.4, -0.3, 1.0], flags=p.ER_NO_SEGMENTATION_MASK, physicsClientId=self._client)
         rgb = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3].copy()
         if not with_depth:
             return rgb, None
@@ -404,13 +393,13 @@ class YamSim:
         return {
             "time": self.time, "seed": self.seed, "task": self.task, "colour": self.colour,
             "joints": [x[0] for x in s],
-            "objects": {name: [list(v) for v in p.getBasePositionAndOrientation(b, physicsClientId=self._c)]
+            "objects": {name: [list(v) for v in p.getBasePositionAndOrientation(b, physicsClientId=self._client)]
                         for name, b in self._bodies().items()},
         }
 
     def apply_snapshot(self, snap: dict) -> None:
         """Put this world into the state of ``snap`` (from :meth:`snapshot`), without stepping physics."""
-        c = self._c
+        c = self._client
         for j, q in zip(self._arm + self._fingers, snap["joints"]):
             p.resetJointState(self._robot, j, float(q), 0.0, physicsClientId=c)
         bodies = self._bodies()
