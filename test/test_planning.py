@@ -252,6 +252,27 @@ def test_plan_success_is_collision_free_and_within_limits(planner, case):
     dense_check(planner, response)
 
 
+def test_plan_lengthens_the_retreat_after_a_grasp_rather_than_go_round(planner):
+    """After a grasp the shortest retreat leaves the held block just above the table's margin, and the line
+    from there to the hover dips into it: the retreat is lengthened straight up until the line is free, not
+    RRTConnect's way round (which took twice as long on the stand-in). A stand-in layout, seed 2000."""
+    q = np.array([0.923, 1.583, 0.875, -0.863, 0.0, -0.507, 0.043])
+    boxes = np.array([[0.15, 0.198, 0.02, 0.04, 0.04, 0.04], [0.19, -0.228, 0.02, 0.04, 0.04, 0.04],
+                      [0.259, -0.146, 0.02, 0.04, 0.04, 0.04], [0.283, 0.092, 0.025, 0.16, 0.16, 0.05]])
+    first = context(planner, q, boxes, 3, ("check_request", "load_scene", "check_start", "target_pose", "goal_ik"))
+    assert first.retreat_length == pytest.approx(0.02)
+    assert not planner.world.segment_valid(first.q_retreat, first.q_goal, planner.config.check_resolution / 2)
+    response = planner.plan(pl.PlanRequest(q, boxes, 3))
+    assert response.success, response.message
+    ctx = response.context
+    assert ctx.planner_used == "direct" and len(ctx.path) == 3 and "lengthened" in response.message
+    assert 0.02 < ctx.retreat_length <= planner.config.retreat_distance
+    start, end = planner.kin.fk(ctx.path[0])[0], planner.kin.fk(ctx.path[1])[0]
+    assert np.linalg.norm(end[:2] - start[:2]) < 3e-3
+    assert end[2] - start[2] == pytest.approx(ctx.retreat_length, abs=3e-3)
+    dense_check(planner, response)
+
+
 def test_plan_failures_have_a_clear_status(planner):
     far = planner.plan(pl.PlanRequest(home(), np.array([[1.5, 0.0, 0.02, 0.04, 0.04, 0.04]]), 0))
     assert far.result is pl.Result.IK_FAILURE and "unreachable" in far.message and far.trajectory is None

@@ -23,7 +23,9 @@ is a plain function ``stage(ctx: PlanningContext) -> None`` that reads and fills
    the target (:meth:`Planner.posture_seed`), the start state, then random ones.
 6. ``plan``: the straight joint-space line when it is free (the common case in a sparse scene, and
    the shortest path), otherwise OMPL RRTConnect in joint space with the PyBullet validity checker,
-   within ``planning_time``.
+   within ``planning_time``. Before RRTConnect a retreat is lengthened, up to ``retreat_distance``, until
+   the line from its end to the goal is free (a pick's post-grasp retreat). Straight lines are checked at
+   half ``check_resolution``, the states ``validate`` checks.
 7. ``simplify``: OMPL's ``reduceVertices`` and ``collapseCloseVertices`` (cheap shortcutting; the full
    ``simplify`` with B-spline smoothing takes tens of ms and adds waypoints).
 8. ``time_parameterize``: Ruckig, one segment per waypoint pair with zero velocity and acceleration at
@@ -80,6 +82,7 @@ from skipvla_ros.core.trajectory import JointLimits
 N_ARM = len(robot_model.ARM_JOINTS)
 IK_POS_TOL = 2e-3       # [m] a goal's TCP within this of the hover position (0.4 mm seen)
 IK_ROT_TOL = 0.02       # [rad] and within this of its orientation
+RETREAT_STEP = 0.02     # [m] a retreat lengthened for a free line to the goal grows by this
 
 
 class Result(str, enum.Enum):
@@ -114,7 +117,7 @@ class PlannerConfig:
     acceleration_scale: float = 0.5   # fraction of the joint acceleration and jerk limits
     sample_period: float = 0.02       # [s] between trajectory samples
     bounds_tolerance: float = 0.01    # [rad] start excursion beyond a joint limit that is clipped
-    retreat_distance: float = 0.12    # [m] longest retreat out of a start in contact
+    retreat_distance: float = 0.12    # [m] longest retreat out of a start in contact (also lengthened)
     empty_grip_opening: float = 0.004  # [m] at or below: closed on nothing
     held_max_opening: float = 0.06    # [m] below (and above empty_grip_opening): closed on an object
     held_tolerance: float = 0.02      # [m] a box containing the TCP grown by this is the held one
@@ -517,6 +520,7 @@ class PlanningContext:
     attached: Attached | None = None
     held: list[int] = field(default_factory=list)      # indices of held boxes (not obstacles)
     q_retreat: np.ndarray | None = None       # [6] end of the retreat out of a start in contact
+    retreat_length: float = 0.0               # [m] its length along the approach axis
     retreat_allowed: frozenset = frozenset()  # obstacle bodies the retreat may touch
     hover_poses: list = field(default_factory=list)    # [(position, quaternion, yaw)]
     hover: tuple | None = None                # the one the goal reaches
@@ -583,25 +587,31 @@ def load_scene(ctx: PlanningContext) -> None:
                     names=[f"box {k}" for k in keep])
 
 
+def _retreat_pose(ctx: PlanningContext, d: float, seed: np.ndarray) -> np.ndarray | None:
+    """IK of the start's TCP moved ``d`` [m] back along its approach axis (up, for a top-down gripper)."""
+    kin = ctx.planner.kin
+    pos, quat = kin.fk(ctx.q_start)
+    approach = Rotation.from_quat(quat).as_matrix()[:, 2]
+    return kin.ik(pos - d * approach, quat, seeds=[seed], n_seeds=1, pos_tol=IK_POS_TOL, rot_tol=IK_ROT_TOL)
+
+
 def check_start(ctx: PlanningContext) -> None:
     """The start collision-free, or a retreat along the approach axis out of the obstacles it touches."""
-    cfg, world, kin = ctx.config, ctx.planner.world, ctx.planner.kin
+    cfg, world = ctx.config, ctx.planner.world
     contacts = world.contacts(ctx.q_start)
     if not contacts:
         return
     if any(obstacle < 0 for _, _, obstacle in contacts):
         raise PlanningError(Result.INVALID_START, f"start state in self-collision: {world.describe(ctx.q_start)}")
     allowed = frozenset(obstacle for _, _, obstacle in contacts)
-    pos, quat = kin.fk(ctx.q_start)
-    approach = Rotation.from_quat(quat).as_matrix()[:, 2]
     q = ctx.q_start
     for d in np.arange(0.01, cfg.retreat_distance + 1e-9, 0.01):
-        q = kin.ik(pos - d * approach, quat, seeds=[q], n_seeds=1, pos_tol=IK_POS_TOL, rot_tol=IK_ROT_TOL)
+        q = _retreat_pose(ctx, d, q)
         if q is None or not world.valid(q, allowed):
             break
         if world.valid(q):
             if world.segment_valid(ctx.q_start, q, cfg.check_resolution / 2, allowed):
-                ctx.q_retreat, ctx.retreat_allowed = q, allowed
+                ctx.q_retreat, ctx.retreat_allowed, ctx.retreat_length = q, allowed, float(d)
                 ctx.notes.append(f"retreat {d:.2f} m out of {world.describe(ctx.q_start)}")
                 return
             break
@@ -647,11 +657,19 @@ def goal_ik(ctx: PlanningContext) -> None:
 
 def plan(ctx: PlanningContext) -> None:
     """The straight joint-space line if it is free, else OMPL RRTConnect from the start (or the retreat's
-    end) to the goal."""
+    end) to the goal. A retreat whose end has no free line to the goal is first lengthened
+    (:func:`_lengthen_retreat`). A straight line is checked at half ``check_resolution``, as ``validate``
+    checks it: one that grazes an obstacle between the planner's checks fails here, not in validation."""
     planner, cfg = ctx.planner, ctx.config
+
+    def free_to_goal(q):
+        return planner.world.segment_valid(q, ctx.q_goal, cfg.check_resolution / 2)
+
+    if ctx.q_retreat is not None and not free_to_goal(ctx.q_retreat):
+        _lengthen_retreat(ctx, free_to_goal)
     q0 = ctx.q_retreat if ctx.q_retreat is not None else ctx.q_start
     prefix = [ctx.q_start] if ctx.q_retreat is not None else []
-    if planner.world.segment_valid(q0, ctx.q_goal, cfg.check_resolution):
+    if free_to_goal(q0):
         ctx.planner_used, ctx.path = "direct", np.array(prefix + [q0, ctx.q_goal])
         return
     states = planner.rrtconnect(q0, ctx.q_goal, cfg.planning_time)
@@ -659,6 +677,23 @@ def plan(ctx: PlanningContext) -> None:
         raise PlanningError(Result.PLANNING_FAILURE, f"RRTConnect found no path within {cfg.planning_time * 1e3:.0f} ms"
                             f" ({planner.last_status})")
     ctx.planner_used, ctx.path = "rrtconnect", np.array(prefix + states)
+
+
+def _lengthen_retreat(ctx: PlanningContext, free_to_goal: Callable[[np.ndarray], bool]) -> None:
+    """The retreat out of a start in contact, lengthened in ``RETREAT_STEP`` steps up to ``retreat_distance``
+    until the straight line from its end to the goal is free, as a pick's post-grasp retreat: the shortest
+    such retreat replaces the first. After a grasp the first retreat leaves the held object just above the
+    table's margin, and the line from there to the hover mostly dips into it. Unchanged when none is free."""
+    world, cfg = ctx.planner.world, ctx.config
+    q = ctx.q_retreat
+    for d in np.arange(ctx.retreat_length + RETREAT_STEP, cfg.retreat_distance + 1e-9, RETREAT_STEP):
+        q = _retreat_pose(ctx, d, q)
+        if q is None or not world.valid(q):
+            return
+        if free_to_goal(q) and world.segment_valid(ctx.q_start, q, cfg.check_resolution / 2, ctx.retreat_allowed):
+            ctx.q_retreat, ctx.retreat_length = q, float(d)
+            ctx.notes.append(f"retreat lengthened to {d:.2f} m for a free line to the goal")
+            return
 
 
 def simplify(ctx: PlanningContext) -> None:

@@ -80,7 +80,8 @@ class PlannerParams(robot_model.LimitParams):
     sample_period: float = params.param(_C.sample_period, "time between trajectory points [s]", low=0.001,
                                         high=1.0)
     retreat_distance: float = params.param(_C.retreat_distance, "longest straight retreat out of a start in"
-                                           " contact (the tray after a release) [m]", low=0.0, high=0.5)
+                                           " contact (the table after a grasp, the tray after a release), also"
+                                           " when lengthened for a free line to the goal [m]", low=0.0, high=0.5)
     held_max_opening: float = params.param(_C.held_max_opening, "a gripper opening below this (above"
                                            " empty_grip_opening) holds an object [m]", low=0.0, high=0.2)
     empty_grip_opening: float = params.param(_C.empty_grip_opening, "a gripper opening at or below this is"
