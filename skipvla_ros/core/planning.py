@@ -665,11 +665,13 @@ def plan(ctx: PlanningContext) -> None:
     def free_to_goal(q):
         return planner.world.segment_valid(q, ctx.q_goal, cfg.check_resolution / 2)
 
-    if ctx.q_retreat is not None and not free_to_goal(ctx.q_retreat):
-        _lengthen_retreat(ctx, free_to_goal)
     q0 = ctx.q_retreat if ctx.q_retreat is not None else ctx.q_start
+    free = free_to_goal(q0)
+    if not free and ctx.q_retreat is not None:
+        free = _lengthen_retreat(ctx, free_to_goal)
+        q0 = ctx.q_retreat
     prefix = [ctx.q_start] if ctx.q_retreat is not None else []
-    if free_to_goal(q0):
+    if free:
         ctx.planner_used, ctx.path = "direct", np.array(prefix + [q0, ctx.q_goal])
         return
     states = planner.rrtconnect(q0, ctx.q_goal, cfg.planning_time)
@@ -679,21 +681,23 @@ def plan(ctx: PlanningContext) -> None:
     ctx.planner_used, ctx.path = "rrtconnect", np.array(prefix + states)
 
 
-def _lengthen_retreat(ctx: PlanningContext, free_to_goal: Callable[[np.ndarray], bool]) -> None:
+def _lengthen_retreat(ctx: PlanningContext, free_to_goal: Callable[[np.ndarray], bool]) -> bool:
     """The retreat out of a start in contact, lengthened in ``RETREAT_STEP`` steps up to ``retreat_distance``
     until the straight line from its end to the goal is free, as a pick's post-grasp retreat: the shortest
     such retreat replaces the first. After a grasp the first retreat leaves the held object just above the
-    table's margin, and the line from there to the hover mostly dips into it. Unchanged when none is free."""
+    table's margin, and the line from there to the hover mostly dips into it. True when lengthened; unchanged
+    (False) when no retreat within ``retreat_distance`` has a free line."""
     world, cfg = ctx.planner.world, ctx.config
     q = ctx.q_retreat
     for d in np.arange(ctx.retreat_length + RETREAT_STEP, cfg.retreat_distance + 1e-9, RETREAT_STEP):
         q = _retreat_pose(ctx, d, q)
         if q is None or not world.valid(q):
-            return
+            return False
         if free_to_goal(q) and world.segment_valid(ctx.q_start, q, cfg.check_resolution / 2, ctx.retreat_allowed):
             ctx.q_retreat, ctx.retreat_length = q, float(d)
             ctx.notes.append(f"retreat lengthened to {d:.2f} m for a free line to the goal")
-            return
+            return True
+    return False
 
 
 def simplify(ctx: PlanningContext) -> None:
