@@ -218,15 +218,23 @@ def test_bad_joint_states_are_counted_and_ignored(fake_arm_graph):
     ros, arm = fake_arm_graph()
     bad = ros.publisher(topics.JOINT_STATES, JointState)
     ros.wait_for_subscribers(bad)
+    # "Out of order" is relative to the last state the arbiter took. So: the arbiter has the fake arm's states,
+    # the fake arm stops, and one publisher sends, in order, a fresh state, a NaN and one 0.5 s older (CI once
+    # sent the old one before the arbiter had matched the fake arm: nothing to be out of order with).
+    ros.diagnostics.wait(lambda m: _arbiter_value(m, "joint_state_age_ms"), timeout=5)
+    arm.stall()
+    time.sleep(0.1)
+    now = conversions.from_time(ros.now().to_msg())
     nan = Q0.copy()
     nan[2] = np.nan
-    bad.publish(conversions.joint_state_msg(ALL, nan, np.zeros(7), ros.now().to_msg()))
-    old = conversions.to_time(conversions.from_time(ros.now().to_msg()) - 0.5)
-    bad.publish(conversions.joint_state_msg(ALL, Q0, np.zeros(7), old))
+    bad.publish(conversions.joint_state_msg(ALL, Q0, np.zeros(7), conversions.to_time(now)))
+    bad.publish(conversions.joint_state_msg(ALL, nan, np.zeros(7), conversions.to_time(now)))
+    bad.publish(conversions.joint_state_msg(ALL, Q0, np.zeros(7), conversions.to_time(now - 0.5)))
 
     def counted(m):
         v = {kv.key: kv.value for s in m.status if s.name == "arbiter" for kv in s.values}
-        return v.get("rejected_joint_state") == "1" and v.get("rejected_joint_state_out_of_order") == "1"
+        # A state of the fake arm still in flight when it stopped is out of order too: at least the one sent.
+        return v.get("rejected_joint_state") == "1" and int(v.get("rejected_joint_state_out_of_order", 0)) >= 1
 
     ros.diagnostics.wait(counted, timeout=5)
 
