@@ -60,7 +60,6 @@ def test_replans_when_block_slips_and_when_moved_elsewhere(make):
     sim, expert = make("single", 7)
     dropped = moved = False
     for _ in range(200):
-        q = sim.joint_positions()
         objs = {o.name: o for o in sim.objects()}
         tcp, _ = sim.tcp_pose()
         if not dropped and objs["red_block"].position[2] > 0.08:     # lifted: make it slip out
@@ -119,7 +118,6 @@ def test_a_carried_block_stays_in_the_grasp_when_taking_over_from_another_contro
         sim.set_arm_target(q0 + s * np.array([0.3, 0, 0, 0, 0, 0]))
         sim.step()
     taken_over = ScriptedExpert("single")
-    lowest = 1.0
     for _ in range(60):
         for a in taken_over.chunk(sim.joint_positions(), sim.objects(), 50)[:10]:
             sim.set_arm_target(a[:6])
@@ -148,3 +146,4 @@ def test_a_job_out_of_reach_holds_the_arm_with_one_warning(make, caplog):
         np.testing.assert_allclose(actions, np.repeat(q[None, :], 10, axis=0))
     warnings = [r.getMessage() for r in caplog.records if "holds" in r.getMessage()]
     assert len(warnings) == 1 and "red_block -> box out of reach" in warnings[0], warnings
+    assert "opening" in warnings[0] and "not held" in warnings[0], warnings

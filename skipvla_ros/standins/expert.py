@@ -248,8 +248,11 @@ class ScriptedExpert:
                 if index == 0:                  # nothing to do from here: the arm holds (warned once per reason)
                     reason = f"job {job.block} -> {job.place} out of reach: {e}"
                     if reason != self._hold_reason:
-                        log.warning("scripted expert (stand-in) holds: %s (replanned: %s)", reason,
-                                    self.last_replan_reason)
+                        tcp, _ = self.kin.fk(state[:6])
+                        log.warning("scripted expert (stand-in) holds: %s (replanned: %s; %s %.3f m from the TCP,"
+                                    " opening %.3f m: %s)", reason, self.last_replan_reason, job.block,
+                                    np.linalg.norm(virtual[job.block].position - tcp), state[6],
+                                    "held" if held else "not held")
                     self._hold_reason = reason
                 break
             if index == 0:
