@@ -132,6 +132,38 @@ def test_a_carried_block_stays_in_the_grasp_when_taking_over_from_another_contro
     taken_over.close()
 
 
+def test_a_block_turned_in_the_grasp_is_carried_on_and_a_hold_keeps_squeezing_it(make, caplog):
+    """Fingers 56.6 mm apart on a 40 mm block turned 45 degrees in the grasp (seen on `stack` after a transit)
+    hold it: the expert carries it on instead of going for it again, and while it holds, it squeezes."""
+    import dataclasses
+    import logging
+
+    from scipy.spatial.transform import Rotation
+
+    sim, expert = make("single", 0)
+    q = sim.joint_positions()
+    q[6] = 0.04 * np.sqrt(2)
+    tcp, _ = sim.tcp_pose()
+    turned = Rotation.from_euler("z", 45, degrees=True).as_quat()
+    in_hand = [dataclasses.replace(o, position=tcp + [0.0, 0.0, -0.004], quat_xyzw=turned)
+               if o.name == "red_block" else o for o in sim.objects()]
+    expert.chunk(q, in_hand, 10)
+    phases = {phase for _, phase in expert._tags}
+    assert "to_place" in phases and not phases & {"to_block", "descend", "close"}, phases
+
+    held = ScriptedExpert("single")
+    far = [dataclasses.replace(o, position=np.array([2.0, 0.0, 0.025])) if o.name == "box" else o for o in in_hand]
+    with caplog.at_level(logging.WARNING, logger="skipvla_ros.standins.expert"):
+        actions = held.chunk(q, far, 10)
+    held.close()
+    warnings = [r.getMessage() for r in caplog.records if "holds" in r.getMessage()]
+    assert len(warnings) == 1 and ": held)" in warnings[0], warnings
+    np.testing.assert_allclose(actions[:, :6], np.repeat(q[None, :6], 10, axis=0))
+    assert np.all(np.diff(np.r_[q[6], actions[:, 6]]) < 0) and actions[-1, 6] < q[6] - 0.01  # closing, in limits
+    steps = np.abs(np.diff(np.r_[q[6], actions[:, 6]])) * 30.0
+    assert np.all(steps <= robot_model.joint_limits().velocity[6] * 1.02)
+
+
 def test_a_job_out_of_reach_holds_the_arm_with_one_warning(make, caplog):
     import dataclasses
     import logging

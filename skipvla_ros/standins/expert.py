@@ -37,6 +37,9 @@ from skipvla_ros.core.trajectory import JointLimits
 from skipvla_ros.standins.yam_sim import BLOCK_SIZE, BOX_WALL, MULTI_COLOURS, TASKS, SimObject
 
 log = logging.getLogger(__name__)
+# Fingers at most this far apart, with a block between them, hold it: across its faces (40 mm) or, turned in
+# the grasp, its diagonal (56.6 mm, seen on `stack` after a transit); below the release opening (65 mm).
+HELD_OPENING = BLOCK_SIZE * np.sqrt(2) + 0.004
 
 
 @dataclass
@@ -121,11 +124,15 @@ class ScriptedExpert:
         elif self._needs_replan(q, objs):
             self._replan(q, objs)
         if self._plan is None:                 # nothing left to do, or out of reach: hold
-            return np.repeat(q[None, :], k, axis=0)
-        start = self._i + 1
-        out = self._plan[start:start + k]
-        if len(out) < k:
-            out = np.concatenate([out, np.repeat(self._plan[-1:], k - len(out), axis=0)])
+            out = np.repeat(q[None, :], k, axis=0)
+            # squeezing a block in the grasp: a set-point at the measured opening holds it with no force
+            if any(self._held(o, q) for o in objects if o.kind == "block"):
+                out[:, 6] = 0.0
+        else:
+            start = self._i + 1
+            out = self._plan[start:start + k]
+            if len(out) < k:
+                out = np.concatenate([out, np.repeat(self._plan[-1:], k - len(out), axis=0)])
         # reachable from the real state within the velocity limits (a blocked gripper lags its reference)
         reach = self.max_velocity[None, :] * (np.arange(1, k + 1)[:, None] / self.rate)
         return np.clip(out, q - reach, q + reach)
@@ -165,7 +172,7 @@ class ScriptedExpert:
 
     def _held(self, block: SimObject, q: np.ndarray) -> bool:
         tcp, _ = self.kin.fk(q[:6])
-        return bool(np.linalg.norm(block.position - tcp) < 0.03 and q[6] < BLOCK_SIZE + 0.015)
+        return bool(np.linalg.norm(block.position - tcp) < 0.03 and q[6] < HELD_OPENING)
 
     # ----------------------------------------------------------------- progress and replanning
     def _match(self, q: np.ndarray, window: int) -> tuple[int, float]:
