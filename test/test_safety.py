@@ -232,9 +232,9 @@ def test_bad_joint_states_are_counted_and_ignored(fake_arm_graph):
     bad.publish(conversions.joint_state_msg(ALL, Q0, np.zeros(7), conversions.to_time(now - 0.5)))
 
     def counted(m):
-        v = {kv.key: kv.value for s in m.status if s.name == "arbiter" for kv in s.values}
         # A state of the fake arm still in flight when it stopped is out of order too: at least the one sent.
-        return v.get("rejected_joint_state") == "1" and int(v.get("rejected_joint_state_out_of_order", 0)) >= 1
+        return (_arbiter_value(m, "rejected_joint_state") == "1"
+                and int(_arbiter_value(m, "rejected_joint_state_out_of_order") or 0) >= 1)
 
     ros.diagnostics.wait(counted, timeout=5)
 

@@ -170,9 +170,13 @@ class ScriptedExpert:
             return self._in_box(objs[job.block], objs["box"])
         return self._on_stack(job, objs)
 
-    def _held(self, block: SimObject, q: np.ndarray) -> bool:
+    def _from_tcp(self, block: SimObject, q: np.ndarray) -> float:
+        """Distance [m] of the block's centre from the TCP at ``q``."""
         tcp, _ = self.kin.fk(q[:6])
-        return bool(np.linalg.norm(block.position - tcp) < 0.03 and q[6] < HELD_OPENING)
+        return float(np.linalg.norm(block.position - tcp))
+
+    def _held(self, block: SimObject, q: np.ndarray) -> bool:
+        return self._from_tcp(block, q) < 0.03 and q[6] < HELD_OPENING
 
     # ----------------------------------------------------------------- progress and replanning
     def _match(self, q: np.ndarray, window: int) -> tuple[int, float]:
@@ -214,8 +218,7 @@ class ScriptedExpert:
                 return f"{job.block} moved before the grasp"
         elif phase in ("lift", "to_place", "lower"):
             if not self._held(block, q):
-                tcp, _ = self.kin.fk(q[:6])
-                return (f"{job.block} is not in the grasp ({phase}, {np.linalg.norm(block.position - tcp):.3f} m"
+                return (f"{job.block} is not in the grasp ({phase}, {self._from_tcp(block, q):.3f} m"
                         f" from the TCP, opening {q[6]:.3f})")
         if i >= len(self._plan) - 1:
             if all(self._satisfied(j, objs) for j in self._jobs):
@@ -255,10 +258,9 @@ class ScriptedExpert:
                 if index == 0:                  # nothing to do from here: the arm holds (warned once per reason)
                     reason = f"job {job.block} -> {job.place} out of reach: {e}"
                     if reason != self._hold_reason:
-                        tcp, _ = self.kin.fk(state[:6])
                         log.warning("scripted expert (stand-in) holds: %s (replanned: %s; %s %.3f m from the TCP,"
                                     " opening %.3f m: %s)", reason, self.last_replan_reason, job.block,
-                                    np.linalg.norm(virtual[job.block].position - tcp), state[6],
+                                    self._from_tcp(virtual[job.block], state), state[6],
                                     "held" if held else "not held")
                     self._hold_reason = reason
                 break
