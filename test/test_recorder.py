@@ -167,12 +167,23 @@ def test_back_to_back_episodes_each_get_their_own_start(live):
         assert [m.data for _, m in bag[topics.TASK]] == [f"put the red block in the box {k}"]
 
 
-def test_killed_and_stopped_recorders_leave_readable_records(live):
+def test_stopped_and_killed_recorders_leave_readable_records(live):
     graph, ros, out = live
     start_episode(ros, out, "put the red block in the box")
+    publish_images(ros, 2.0)
+    graph.stop("recorder")                       # SIGINT mid-episode: the bag is closed cleanly
+    stopped = episode_folders(out)[0]
+    assert recording.is_complete(stopped)
+    summary = json.loads((stopped / "summary.json").read_text())
+    assert summary["closed"] == "the recorder was stopped before the episode ended"
+    # A recorder started late records the running episode from its next metrics. This restart follows a clean
+    # stop: a participant restarted after a SIGKILL can receive nothing over FastDDS shared memory for a minute
+    # (seen in CI; eProsima/Fast-DDS#5053), which is not what this test is about.
+    graph.start("recorder", params={"output_dir": str(out)})
+    wait_for(lambda: len(episode_folders(out)) == 2, timeout=40, describe=lambda: summaries(out))
     publish_images(ros, 4.0)                     # three flushes or more (flush_period_s 1): a CI run on a loaded
     graph.kill("recorder")                       # machine kept 0.5 s of 2.5; SIGKILL mid-episode
-    killed = episode_folders(out)[0]
+    killed = episode_folders(out)[1]
     assert not recording.is_complete(killed)
     graph.start("recorder", params={"output_dir": str(out)})   # repairs what it finds on start
     # The bag is repaired first, then its summary marked.
@@ -183,12 +194,3 @@ def test_killed_and_stopped_recorders_leave_readable_records(live):
     assert summary["result"] == "running"
     bag = read_bag(killed)
     assert topics.MODE in bag and len(bag[topics.JOINT_STATES]) >= 20  # at least the first second and more
-    # The restarted recorder records the running episode again; SIGINT closes that bag cleanly. A participant
-    # restarted after a SIGKILL can get nothing over FastDDS shared memory for tens of seconds (seen in CI, with
-    # "Failed init_port ...: open_and_lock_file failed" at its start; eProsima/Fast-DDS#5053).
-    wait_for(lambda: len(episode_folders(out)) == 2, timeout=60)
-    graph.stop("recorder")
-    second = episode_folders(out)[1]
-    assert recording.is_complete(second)
-    summary = json.loads((second / "summary.json").read_text())
-    assert summary["closed"] == "the recorder was stopped before the episode ended"
