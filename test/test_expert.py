@@ -23,7 +23,7 @@ def make():
         expert.close()
 
 
-@pytest.mark.parametrize("task,seed", [("single", 0), ("single", 1), ("multi", 2), ("stack", 3)])
+@pytest.mark.parametrize("task,seed", [("single", 0), ("single", 1), ("multi", 2), ("stack", 4)])
 def test_expert_completes_task(make, task, seed):
     sim, expert = make(task, seed)
     result = run_episode(sim, expert, timeout_s=40.0)

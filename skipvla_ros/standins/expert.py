@@ -40,6 +40,10 @@ log = logging.getLogger(__name__)
 # Fingers at most this far apart, with a block between them, hold it: across its faces (40 mm) or, turned in
 # the grasp, its diagonal (56.6 mm, seen on `stack` after a transit); below the release opening (65 mm).
 HELD_OPENING = BLOCK_SIZE * np.sqrt(2) + 0.004
+# `stack`: the demonstrator's order, bottom to top, fixed as `multi`'s is (the sim takes any order). The order
+# used to be the most central block first, then the nearest: a rule of the scene's geometry that the scorer
+# learnt poorly (0.52-0.60 top-1 at segment starts) and that sent held blocks to the wrong block's hover.
+STACK_ORDER = ("red_block", "green_block", "blue_block")
 
 
 @dataclass
@@ -92,7 +96,6 @@ class ScriptedExpert:
         self.gripper_speed = min(gripper_speed * speed, 0.75 * limits.velocity[6])
         self.pregrasp_opening = pregrasp_opening
         self.kin = Kinematics(seed=seed)
-        self._stack_order: list[str] | None = None
         self._plan: np.ndarray | None = None      # [N, 7] samples
         self._tags: list[tuple[int, str]] = []    # (job index, phase) per sample
         self._jobs: list[_Job] = []
@@ -143,13 +146,7 @@ class ScriptedExpert:
             return [_Job(f"{self.colour}_block", "box")]
         if self.task == "multi":
             return [_Job(f"{c}_block", "box") for c in MULTI_COLOURS]
-        if self._stack_order is None:
-            blocks = [n for n, o in objs.items() if o.kind == "block"]
-            pos = {n: objs[n].position[:2] for n in blocks}
-            base = min(blocks, key=lambda n: sum(np.linalg.norm(pos[n] - pos[m]) for m in blocks))
-            rest = sorted((n for n in blocks if n != base), key=lambda n: np.linalg.norm(pos[n] - pos[base]))
-            self._stack_order = [base] + rest
-        return [_Job(name, "stack", level) for level, name in enumerate(self._stack_order) if level > 0]
+        return [_Job(name, "stack", level) for level, name in enumerate(STACK_ORDER) if level > 0]
 
     @staticmethod
     def _in_box(block: SimObject, box: SimObject) -> bool:
@@ -158,7 +155,7 @@ class ScriptedExpert:
         return bool(np.all(np.abs(local[:2]) < inner) and local[2] < box.size[2] / 2)
 
     def _on_stack(self, job: _Job, objs) -> bool:
-        base = objs[self._stack_order[0]].position
+        base = objs[STACK_ORDER[0]].position
         if abs(base[2] - BLOCK_SIZE / 2) > 0.01:
             return False
         pos = objs[job.block].position
@@ -340,7 +337,7 @@ class ScriptedExpert:
     def _place_target(self, job: _Job, objs):
         """(TCP xy of the block's goal, block-centre z at release, hover z, yaw and symmetry of the grasp)."""
         if job.place == "stack":
-            base = objs[self._stack_order[0]]
+            base = objs[STACK_ORDER[0]]
             z_block = base.position[2] + job.level * BLOCK_SIZE + 0.004
             tower_top = base.position[2] - BLOCK_SIZE / 2 + job.level * BLOCK_SIZE
             hover = tower_top + self.clearance
