@@ -10,6 +10,7 @@ arm, closing the SDK, closing a bag). Once the node spins, Ctrl-C stops it betwe
 
 from __future__ import annotations
 
+import logging
 import signal
 import threading
 from typing import Callable
@@ -18,6 +19,40 @@ import rclpy
 from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
 
 STARTUP_ERRORS: tuple[type[BaseException], ...] = (ValueError, OSError, RuntimeError)
+PACKAGE_LOGGER = "skipvla_ros"
+
+
+class RclpyHandler(logging.Handler):
+    """Python ``logging`` records of the package's plain modules (the core and the stand-ins have no rclpy) to a
+    node's rclpy logger: the console and /rosout, with the node's name, in the ROS format."""
+
+    def __init__(self, logger) -> None:
+        super().__init__()
+        self.logger = logger
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            text = f"{record.name.removeprefix(PACKAGE_LOGGER + '.')}: {record.getMessage()}"
+            if record.levelno >= logging.ERROR:
+                self.logger.error(text)
+            elif record.levelno >= logging.WARNING:
+                self.logger.warning(text)
+            elif record.levelno >= logging.INFO:
+                self.logger.info(text)
+            else:
+                self.logger.debug(text)
+        except Exception:
+            self.handleError(record)
+
+
+def log_package_to(logger) -> RclpyHandler:
+    """Route the package's ``logging`` records from INFO up to ``logger`` (and no longer to Python's stderr)."""
+    handler = RclpyHandler(logger)
+    package = logging.getLogger(PACKAGE_LOGGER)
+    package.addHandler(handler)
+    package.setLevel(logging.INFO)
+    package.propagate = False
+    return handler
 
 
 def run(factory: Callable[[], rclpy.node.Node], name: str, args=None, threads: int = 1,
@@ -41,6 +76,7 @@ def run(factory: Callable[[], rclpy.node.Node], name: str, args=None, threads: i
         except startup_errors as exc:
             rclpy.logging.get_logger(name).fatal(f"cannot start: {exc}")
             return 1
+        log_package_to(node.get_logger())
         executor = MultiThreadedExecutor(num_threads=threads) if threads > 1 else SingleThreadedExecutor()
         executor.add_node(node)
         spinning.set()

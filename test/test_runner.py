@@ -3,7 +3,6 @@ even when the runner is killed with SIGKILL."""
 
 from __future__ import annotations
 
-import os
 import signal
 import subprocess
 import sys
@@ -102,3 +101,32 @@ def test_a_node_thread_that_publishes_as_the_context_shuts_down_ends_quietly(mon
     rosnode.start_thread(lambda: publisher.publish(String(data="late")), "late").join(5)
     assert [type(e) for e in errors] == [ValueError]
     node.destroy_node()
+
+
+def test_the_packages_python_logging_reaches_the_node_logger():
+    import logging
+
+    from skipvla_ros import rosnode
+
+    class Logger:
+        def __init__(self):
+            self.lines = []
+
+        def __getattr__(self, level):
+            return lambda text: self.lines.append((level, text))
+
+    node_logger = Logger()
+    handler = rosnode.log_package_to(node_logger)
+    try:
+        log = logging.getLogger("skipvla_ros.standins.expert")
+        log.debug("not shown")
+        log.info("replans: %s", "no plan")
+        log.warning("holds")
+        logging.getLogger("lerobot").warning("not ours")
+        assert node_logger.lines == [("info", "standins.expert: replans: no plan"),
+                                     ("warning", "standins.expert: holds")]
+    finally:
+        package = logging.getLogger(rosnode.PACKAGE_LOGGER)
+        package.removeHandler(handler)
+        package.propagate = True
+        package.setLevel(logging.NOTSET)

@@ -227,7 +227,8 @@ class ScriptedExpert:
     def _replan(self, q: np.ndarray, objs) -> None:
         t0 = time.perf_counter()
         self.replans += 1
-        log.debug("replan: %s", self.last_replan_reason)
+        if self._plan is not None or self.replans == 1:   # a hold tries again every chunk: it warns once instead
+            log.info("scripted expert (stand-in) replans: %s", self.last_replan_reason)
         self._jobs = [j for j in self._all_jobs(objs) if not self._satisfied(j, objs)]
         self._i = 0
         self._plan, self._tags, self._planned_block_pos = None, [], {}
