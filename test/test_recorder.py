@@ -177,7 +177,7 @@ def test_stopped_and_killed_recorders_leave_readable_records(live):
     summary = json.loads((stopped / "summary.json").read_text())
     assert summary["closed"] == "the recorder was stopped before the episode ended"
     # A recorder started late records the running episode from its next metrics. This restart follows a clean
-    # stop: a participant restarted after a SIGKILL can receive nothing over FastDDS shared memory for a minute
+    # stop: a participant restarted after a SIGKILL can receive nothing over FastDDS shared memory for over 50 s
     # (seen in CI; eProsima/Fast-DDS#5053), which is not what this test is about.
     graph.start("recorder", params={"output_dir": str(out)})
     wait_for(lambda: len(episode_folders(out)) == 2, timeout=40, describe=lambda: summaries(out))

@@ -88,6 +88,7 @@ class ScriptedExpert:
         if speed <= 0 or control_rate_hz <= 0:
             raise ValueError("speed and control_rate_hz must be > 0")
         self.task, self.colour = task, colour
+        self._all_jobs = self._task_jobs()        # every job of the task, in order (fixed for the task)
         self.rate, self.speed, self.clearance = float(control_rate_hz), float(speed), float(clearance)
         self.transit_speed, self.vertical_speed = transit_speed * speed, vertical_speed * speed
         limits = limits or robot_model.joint_limits()
@@ -121,7 +122,7 @@ class ScriptedExpert:
         q = np.asarray(joint_positions, float).reshape(7)
         objs = {o.name: o for o in objects}
         if self._plan is None:
-            if not (self._done and all(self._satisfied(j, objs) for j in self._all_jobs(objs))):
+            if not (self._done and all(self._satisfied(j, objs) for j in self._all_jobs)):
                 self.last_replan_reason = "a job came undone" if self._done else "no plan"
                 self._replan(q, objs)
         elif self._needs_replan(q, objs):
@@ -141,7 +142,7 @@ class ScriptedExpert:
         return np.clip(out, q - reach, q + reach)
 
     # ----------------------------------------------------------------- jobs and predicates
-    def _all_jobs(self, objs) -> list[_Job]:
+    def _task_jobs(self) -> list[_Job]:
         if self.task == "single":
             return [_Job(f"{self.colour}_block", "box")]
         if self.task == "multi":
@@ -229,7 +230,7 @@ class ScriptedExpert:
         self.replans += 1
         if self._plan is not None or self.replans == 1:   # a hold tries again every chunk: it warns once instead
             log.info("scripted expert (stand-in) replans: %s", self.last_replan_reason)
-        self._jobs = [j for j in self._all_jobs(objs) if not self._satisfied(j, objs)]
+        self._jobs = [j for j in self._all_jobs if not self._satisfied(j, objs)]
         self._i = 0
         self._plan, self._tags, self._planned_block_pos = None, [], {}
         segments = self._jobs_plan(q, objs) if self._jobs else self._release_plan(q)
