@@ -1,12 +1,21 @@
 """The one ``main()`` of every node: init, build the node, spin, and a clean shutdown.
 
     def main(args=None) -> int:
-        return rosnode.run(SimArm, "sim_arm", args, threads=2)
+        return rosnode.run(SimArm, "sim_arm", args)
 
 A node that cannot start for a reason the operator can fix (a bad parameter, a missing checkpoint or
 weights file, an SDK that does not come up: ``startup_errors``) says why in one FATAL line and exits 1;
 Ctrl-C and SIGTERM are a normal exit (0). The node's ``destroy_node`` does its own clean-up (holding the
-arm, closing the SDK, closing a bag). Once the node spins, Ctrl-C stops it between callbacks, never in one."""
+arm, closing the SDK, closing a bag). Once the node spins, Ctrl-C stops it between callbacks, never in one.
+
+Every node spins rclpy's EventsExecutor (C++, one thread): with the executors written in Python a 100 Hz
+/joint_states subscription that does nothing cost 15 % of a core (SingleThreadedExecutor) or 54 %
+(MultiThreadedExecutor, 2 threads), against 5 % here (measured on this 2-core machine), and the idle sim graph
+used 1.7 of its 2 cores. A node's slow work (physics, cameras, inference, planning, detection) runs in its own
+thread (``start_thread``), so callbacks stay short. rclpy 7.1.6's ``EventsExecutor.spin()`` without a timeout
+never dispatches (it busy-waits, deaf to Ctrl-C): it is spun with a timeout instead. Nor can it call a
+subscription callback that takes the message info (``callback(msg, info)``: "SystemError: null argument to
+internal routine"): the arbiter spins those on a SingleThreadedExecutor of its own."""
 
 from __future__ import annotations
 
@@ -16,7 +25,8 @@ import threading
 from typing import Callable
 
 import rclpy
-from rclpy.executors import ExternalShutdownException, MultiThreadedExecutor, SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException
+from rclpy.experimental import EventsExecutor
 
 STARTUP_ERRORS: tuple[type[BaseException], ...] = (ValueError, OSError, RuntimeError)
 PACKAGE_LOGGER = "skipvla_ros"
@@ -55,7 +65,10 @@ def log_package_to(logger) -> RclpyHandler:
     return handler
 
 
-def run(factory: Callable[[], rclpy.node.Node], name: str, args=None, threads: int = 1,
+SPIN_TIMEOUT_S = 1.0  # spin_once's longest wait for an event (a shutdown wakes it at once)
+
+
+def run(factory: Callable[[], rclpy.node.Node], name: str, args=None,
         startup_errors: tuple[type[BaseException], ...] = STARTUP_ERRORS) -> int:
     # rclpy's SIGINT handler shuts the context down (the executor then stops after the callback it is in) and
     # calls the Python handler too, whose default raises KeyboardInterrupt wherever the main thread is: inside
@@ -69,7 +82,7 @@ def run(factory: Callable[[], rclpy.node.Node], name: str, args=None, threads: i
 
     signal.signal(signal.SIGINT, on_sigint)   # before rclpy.init, whose handler calls it after its own
     rclpy.init(args=args)
-    node = None
+    node = executor = None
     try:
         try:
             node = factory()
@@ -77,10 +90,11 @@ def run(factory: Callable[[], rclpy.node.Node], name: str, args=None, threads: i
             rclpy.logging.get_logger(name).fatal(f"cannot start: {exc}")
             return 1
         log_package_to(node.get_logger())
-        executor = MultiThreadedExecutor(num_threads=threads) if threads > 1 else SingleThreadedExecutor()
+        executor = EventsExecutor()
         executor.add_node(node)
         spinning.set()
-        executor.spin()
+        while rclpy.ok():
+            executor.spin_once(timeout_sec=SPIN_TIMEOUT_S)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:
@@ -89,6 +103,8 @@ def run(factory: Callable[[], rclpy.node.Node], name: str, args=None, threads: i
         # Ctrl-C / SIGTERM shut the context down under a spinning executor: rclpy then raises an RCLError
         # ("the given context is not valid") from the wait set instead of ExternalShutdownException.
     finally:
+        if executor is not None:
+            executor.shutdown()  # joins its timer thread: left running, the process aborts on exit
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()

@@ -80,7 +80,7 @@ def test_a_request_gives_a_trajectory_with_its_id_and_a_success_status(planner_g
     assert values["result"] == "success", status.message
     assert status.level == DiagnosticStatus.OK and "dropped boxes [5]" in status.message
     assert "plan-1/features" in [m.frame_id for m in features]
-    for key in ("inputs_ms", "scorer_ms", "goal_ik_ms", "plan_ms", "validate_ms", "pipeline_ms", "total_ms"):
+    for key in ("boxes_ms", "latent_ms", "inputs_ms", "scorer_ms", "goal_ik_ms", "plan_ms", "validate_ms", "pipeline_ms", "total_ms"):
         assert float(values[key]) >= 0.0
     # the scorer chose the target (NaN box dropped before it scored)
     kept = np.array([[*b.center, *b.extents] for b in (boxes[0], boxes[2])])

@@ -132,7 +132,6 @@ class Arbiter(Node):
                                  topics.qos("events"))
         self.create_subscription(JointTrajectory, topics.VLA_ACTION_CHUNK, self._on_chunk, topics.qos("events"))
         self.create_subscription(DiagnosticStatus, topics.VLA_STATUS, self._on_vla_status, topics.qos("events"))
-        self.create_subscription(String, topics.TASK, self._on_task, topics.qos("latched"))
         self.create_subscription(Bool, topics.SIM_TASK_SUCCESS, self._on_success, topics.qos("latched"))
         # The e-stop on its own node and executor thread: the main executor's dispatch, shared by 100 Hz joint
         # states, the control tick and the planner and VLA traffic, was seen to hold a ready e-stop for 100-800 ms
@@ -140,6 +139,10 @@ class Arbiter(Node):
         # Without the process's global arguments: its `__node:=` remap would name this node after the arbiter.
         self.estop_node = Node(f"{self.get_name()}_estop", namespace=self.get_namespace(), use_global_arguments=False)
         self.estop_node.create_subscription(Bool, topics.ESTOP, self._on_estop, topics.qos("events"))
+        # The task here too: both callbacks read the message info (the publication's source timestamp), which
+        # the main executor (rclpy 7.1.6's EventsExecutor, rosnode.run) cannot pass ("SystemError: null
+        # argument to internal routine").
+        self.estop_node.create_subscription(String, topics.TASK, self._on_task, topics.qos("latched"))
         self.estop_executor = SingleThreadedExecutor()
         self.estop_executor.add_node(self.estop_node)
         rosnode.start_thread(self.estop_executor.spin, "estop")   # ends quietly at shutdown

@@ -24,7 +24,6 @@ from dataclasses import dataclass
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_msgs.msg import Header, String
@@ -113,22 +112,19 @@ class BoxDetector(Node):
         self._reported = 0
 
         sensor = topics.qos("sensor")
-        frames = MutuallyExclusiveCallbackGroup()
         self.pub = self.create_publisher(MarkerArray, topics.BOXES, topics.qos("latched"))
         self.diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.qos("events"))
-        self.create_subscription(Image, topics.OBS_WORKSPACE_DEPTH, self._on_depth, sensor, callback_group=frames)
-        self.create_subscription(CameraInfo, topics.OBS_WORKSPACE_INFO, self._on_info, sensor, callback_group=frames)
+        self.create_subscription(Image, topics.OBS_WORKSPACE_DEPTH, self._on_depth, sensor)
+        self.create_subscription(CameraInfo, topics.OBS_WORKSPACE_INFO, self._on_info, sensor)
         if self.detector.source.needs_rgb:
-            self.create_subscription(Image, topics.OBS_WORKSPACE_RGB, self._on_rgb, sensor, callback_group=frames)
-        self.create_subscription(JointState, topics.JOINT_STATES, self._on_joints, topics.qos("state"),
-                                 callback_group=frames)
-        # Requests and episode resets in their own group: answered while a detection runs.
-        requests = MutuallyExclusiveCallbackGroup()
-        self.create_subscription(Header, topics.BOXES_REQUEST, self._on_request, topics.qos("events"),
-                                 callback_group=requests)
-        self.create_subscription(String, topics.TASK, self._on_task, topics.qos("events"), callback_group=requests)
-        self.create_timer(1.0 / self.p.rate_hz, self._tick, callback_group=MutuallyExclusiveCallbackGroup())
-        self.create_timer(self.p.diagnostics_period_s, self._publish_diagnostics, callback_group=requests)
+            self.create_subscription(Image, topics.OBS_WORKSPACE_RGB, self._on_rgb, sensor)
+        self.create_subscription(JointState, topics.JOINT_STATES, self._on_joints, topics.qos("state"))
+        self.create_subscription(Header, topics.BOXES_REQUEST, self._on_request, topics.qos("events"))
+        self.create_subscription(String, topics.TASK, self._on_task, topics.qos("events"))
+        self.create_timer(self.p.diagnostics_period_s, self._publish_diagnostics)
+        # Detection in its own thread, at the rate: requests and episode resets are answered while one runs.
+        self.running = True
+        self.worker = rosnode.start_thread(self._detection_loop, "detection")
         self.get_logger().info(f"mask source {self.detector.source.name}, boxes at {self.p.rate_hz:.1f} Hz on"
                                f" {topics.BOXES}, arm removal {'on' if self.arm else 'off'}")
 
@@ -190,7 +186,19 @@ class BoxDetector(Node):
         self.last_error = reason
         self.get_logger().warn(f"frame not used: {reason}", throttle_duration_sec=5.0)
 
-    # ---- detection, at the rate ----
+    # ---- detection, at the rate (worker thread) ----
+    def _detection_loop(self) -> None:
+        period = 1.0 / self.p.rate_hz
+        next_at = time.monotonic()
+        while self.running:
+            next_at += period
+            self._tick()
+            delay = next_at - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            else:  # a detection longer than the period: the next starts now, not in a burst of missed ones
+                next_at = time.monotonic()
+
     def _tick(self) -> None:
         depth = self.depth
         if depth is not None and depth.header.stamp != self.done_stamp:
@@ -263,13 +271,15 @@ class BoxDetector(Node):
         self.diag_pub.publish(array)
 
     def destroy_node(self):
+        self.running = False
+        self.worker.join(timeout=5.0)
         if self.arm is not None:
             self.arm.close()
         super().destroy_node()
 
 
 def main(args=None) -> int:
-    return rosnode.run(BoxDetector, "box_detector", args, threads=2)
+    return rosnode.run(BoxDetector, "box_detector", args)
 
 
 if __name__ == "__main__":

@@ -23,8 +23,9 @@ every ``sample_period`` s from the first sample after the start, positions and v
 it starts on receipt) and, for EVERY request, ``/skipvla/planner/status`` (diagnostic_msgs/DiagnosticStatus:
 ``name`` = request id, ``level`` OK / WARN (a planning result other than success) / ERROR (an internal
 error), ``message`` = the reason, ``values``: ``result`` = success | no_target | ik_failure |
-planning_failure | invalid_start, the time of each stage ``<stage>_ms``, ``inputs_ms``, ``scorer_ms``,
-``pipeline_ms`` (the stages together), ``total_ms`` (from the request to the status), and the target box).
+planning_failure | invalid_start, the time of each stage ``<stage>_ms``, ``boxes_ms`` and ``latent_ms`` (the
+waits for the inputs), ``inputs_ms`` (both), ``scorer_ms``, ``pipeline_ms`` (the planning stages together),
+``total_ms`` (from the request to the status), and the target box; the log line of each request has them).
 Counts and timings on ``/diagnostics`` once a second.
 
 Bad input is dropped on arrival (the last good input stays), logged with the reason and counted per reason on
@@ -334,9 +335,12 @@ class PlannerNode(Node):
         try:
             q = self._state()
             ids, boxes, notes = self._boxes(request_id)
+            values["boxes_ms"] = f"{(time.perf_counter() - t0) * 1e3:.2f}"
             if len(boxes) == 0:
                 raise InputError(planning.Result.NO_TARGET, "no boxes detected" + (f" ({'; '.join(notes)})" if notes else ""))
+            t_latent = time.perf_counter()
             tokens = self._tokens(request_id, stamp)
+            values["latent_ms"] = f"{(time.perf_counter() - t_latent) * 1e3:.2f}"
             values["inputs_ms"] = f"{(time.perf_counter() - t0) * 1e3:.2f}"
             t1 = time.perf_counter()
             try:
@@ -384,7 +388,10 @@ class PlannerNode(Node):
         self.counts[result.value] += 1
         if "total_ms" in values:
             self.total_ms.append(float(values["total_ms"]))
-        line = f"{request_id}: {result.value}: {message} ({values.get('total_ms', '?')} ms)"
+        stages = ", ".join(f"{name} {values[f'{name}_ms']}" for name in ("boxes", "latent", "scorer", "pipeline")
+                           if f"{name}_ms" in values)
+        line = f"{request_id}: {result.value}: {message} ({values.get('total_ms', '?')} ms" \
+               + (f": {stages})" if stages else ")")
         if result is planning.Result.SUCCESS:
             self.get_logger().info(line)
         else:

@@ -308,7 +308,7 @@ class SimArm(Node):
 
 
 def main(args=None) -> int:
-    return rosnode.run(SimArm, "sim_arm", args, threads=2)
+    return rosnode.run(SimArm, "sim_arm", args)
 
 
 if __name__ == "__main__":
