@@ -10,7 +10,7 @@ arm, closing the SDK, closing a bag). Once the node spins, Ctrl-C stops it betwe
 
 Every node spins rclpy's EventsExecutor (C++, one thread): with the executors written in Python a 100 Hz
 /joint_states subscription that does nothing cost 15 % of a core (SingleThreadedExecutor) or 54 %
-(MultiThreadedExecutor, 2 threads), against 5 % here (measured on this 2-core machine), and the idle sim graph
+(MultiThreadedExecutor, 2 threads), against 5 % here (scratch probes on this 2-core machine), and the idle sim graph
 used 1.7 of its 2 cores. A node's slow work (physics, cameras, inference, planning, detection) runs in its own
 thread (``start_thread``), so callbacks stay short. rclpy 7.1.6's ``EventsExecutor.spin()`` without a timeout
 never dispatches (it busy-waits, deaf to Ctrl-C): it is spun with a timeout instead. Nor can it call a
@@ -22,7 +22,8 @@ from __future__ import annotations
 import logging
 import signal
 import threading
-from typing import Callable
+import time
+from typing import Callable, Iterator
 
 import rclpy
 from rclpy.executors import ExternalShutdownException
@@ -109,6 +110,20 @@ def run(factory: Callable[[], rclpy.node.Node], name: str, args=None,
             node.destroy_node()
         rclpy.try_shutdown()
     return 0
+
+
+def every(period: float, running: Callable[[], bool]) -> Iterator[None]:
+    """A node thread's schedule: yields once every ``period`` s (perf_counter) while ``running()``; a pass that
+    takes longer than the period starts the next at once, not a burst of the missed ones."""
+    next_at = time.perf_counter()
+    while running():
+        yield
+        next_at += period
+        delay = next_at - time.perf_counter()
+        if delay > 0:
+            time.sleep(delay)
+        else:
+            next_at = time.perf_counter()
 
 
 def start_thread(target: Callable[[], None], name: str) -> threading.Thread:

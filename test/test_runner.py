@@ -130,3 +130,17 @@ def test_the_packages_python_logging_reaches_the_node_logger():
         package.removeHandler(handler)
         package.propagate = True
         package.setLevel(logging.NOTSET)
+
+
+def test_every_yields_while_running_and_skips_missed_periods():
+    import time
+
+    from skipvla_ros import rosnode
+
+    passes = []
+    for _ in rosnode.every(0.001, lambda: len(passes) < 3):
+        passes.append(time.perf_counter())
+        if len(passes) == 1:
+            time.sleep(0.05)   # 50 periods late: the next pass starts at once, then one period apart
+    assert len(passes) == 3
+    assert passes[2] - passes[1] >= 0.0009

@@ -188,16 +188,8 @@ class BoxDetector(Node):
 
     # ---- detection, at the rate (worker thread) ----
     def _detection_loop(self) -> None:
-        period = 1.0 / self.p.rate_hz
-        next_at = time.monotonic()
-        while self.running:
-            next_at += period
+        for _ in rosnode.every(1.0 / self.p.rate_hz, lambda: self.running):
             self._tick()
-            delay = next_at - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            else:  # a detection longer than the period: the next starts now, not in a burst of missed ones
-                next_at = time.monotonic()
 
     def _tick(self) -> None:
         depth = self.depth

@@ -224,9 +224,7 @@ class SimArm(Node):
 
     # ---- cameras, in a worker process ----
     def _camera_loop(self) -> None:
-        period = 1.0 / self.p.camera_rate_hz
-        next_frame = time.perf_counter()
-        while self.running and rclpy.ok():
+        for _ in rosnode.every(1.0 / self.p.camera_rate_hz, lambda: self.running and rclpy.ok()):
             with self.lock:
                 snapshot = self.sim.snapshot()
             stamp = self.get_clock().now().to_msg()
@@ -241,12 +239,6 @@ class SimArm(Node):
             self.render_ms = 0.8 * self.render_ms + 0.2 * (time.perf_counter() - tic) * 1e3
             self._publish_frame(frame, stamp)
             self.frames += 1
-            next_frame += period
-            sleep = next_frame - time.perf_counter()
-            if sleep > 0:
-                time.sleep(sleep)
-            else:
-                next_frame = time.perf_counter()
 
     def _publish_frame(self, frame: dict, stamp) -> None:
         ws_w, ws_h = self.p.workspace_width, self.p.workspace_height
