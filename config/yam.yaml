@@ -86,6 +86,9 @@ planner:
     table_height: 0.0             # table top in the base frame [m]: MEASURE on your set-up
     table_margin: 0.02
     check_resolution: 0.06        # margins >= check_resolution / 4
+    # An object just let go of is cut out of the points with the gripper: after a release the transit first
+    # rises to this TCP height above the surface under it. Your tallest object + 1.5 cm (fingertips) + margin.
+    release_clearance: 0.07
     # A first run on hardware: half speed (the planner's transits are then ~0.7x the
     # scripted expert's). Raise both once the trajectories are watched.
     velocity_scale: 0.5

@@ -164,6 +164,60 @@ def test_a_block_turned_in_the_grasp_is_carried_on_and_a_hold_keeps_squeezing_it
     assert np.all(steps <= robot_model.joint_limits().velocity[6] * 1.02)
 
 
+def test_a_block_wedged_on_its_corners_is_carried_on_and_let_go_fully_open(make):
+    """Squeezing fingers stop on a block turned onto a corner at up to its 69 mm body diagonal, wider than the
+    65 mm release (seen on `multi` in the carry: taken for "not held", then a plan to go for it from above,
+    out of reach, held until the timeout): it is held, carried on, and let go fully open."""
+    import dataclasses
+
+    from scipy.spatial.transform import Rotation
+
+    sim, expert = make("multi", 0)
+    q = sim.joint_positions()
+    q[6] = 0.066
+    tcp, _ = sim.tcp_pose()
+    on_corner = Rotation.from_euler("xy", [45, 35], degrees=True).as_quat()
+    wedged = [dataclasses.replace(o, position=tcp + [0.0, 0.004, -0.008], quat_xyzw=on_corner)
+              if o.name == "red_block" else o for o in sim.objects()]
+    actions = expert.chunk(q, wedged, 10)
+    phases = [phase for job, phase in expert._tags if job == 0]           # the red block's job
+    assert "to_place" in phases and not {"to_block", "descend", "close"} & set(phases), phases
+    assert np.all(actions[:, 6] < q[6])                     # squeezing it on the way
+    opening = expert._plan[[k for k, tag in enumerate(expert._tags) if tag == (0, "open")], 6]
+    assert opening.max() == pytest.approx(robot_model.GRIPPER_MAX_OPENING)
+    block = next(o for o in wedged if o.name == "red_block")
+    assert not expert._held(dataclasses.replace(block, position=block.position + [0.0, 0.0, -0.022]), q)  # 3 cm off
+    assert not expert._held(block, np.r_[q[:6], robot_model.GRIPPER_MAX_OPENING])    # fully open
+
+
+def test_a_block_that_rises_with_the_fingers_after_the_release_is_placed_again(make):
+    """The 65 mm release is narrower than a block turned onto a corner (69 mm): one was carried up by the
+    retreat (seen on `stack`, then held until the timeout). Seen rising above its place, it is held, and
+    placed again with the fingers let go fully open."""
+    import dataclasses
+
+    sim, expert = make("single", 0)
+    for _ in range(400):
+        job, phase = expert._tags[expert._i] if expert._tags else (None, "")
+        if phase == "retreat" and sim.tcp_pose()[0][2] > expert._planned_block_goal[0][2] + 0.03:
+            break
+        for a in expert.chunk(sim.joint_positions(), sim.objects(), 50)[:3]:
+            sim.set_arm_target(a[:6])
+            sim.set_gripper_target(a[6])
+            sim.step(8)
+    assert phase == "retreat", phase
+    q = sim.joint_positions()
+    tcp, _ = sim.tcp_pose()
+    risen = [dataclasses.replace(o, position=tcp + [0.0, 0.0, -0.006]) if o.name == "red_block" else o
+             for o in sim.objects()]
+    expert.chunk(q, risen, 10)
+    assert "still between the fingers after the release" in expert.last_replan_reason
+    phases = [phase for job, phase in expert._tags if job == 0]
+    assert "lower" in phases and not {"to_block", "descend", "close"} & set(phases), phases
+    opening = expert._plan[[k for k, tag in enumerate(expert._tags) if tag == (0, "open")], 6]
+    assert opening.max() == pytest.approx(robot_model.GRIPPER_MAX_OPENING)
+
+
 def test_a_job_out_of_reach_holds_the_arm_with_one_warning(make, caplog):
     import dataclasses
     import logging

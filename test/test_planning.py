@@ -122,6 +122,44 @@ def test_check_start_retreats_out_of_the_tray_after_a_release(planner):
     assert planner.world.valid(ctx.q_retreat)
 
 
+def test_a_transit_after_a_release_first_rises_clear_of_what_the_fingers_let_go(planner):
+    """The height ablation ends a place once the TCP rose a little above the block let go; the block is cut out
+    of the detection between the fingers, and the transit straight from there swept it away (seen on `multi`).
+    An open gripper that low first retreats straight up to release_clearance above the surface under it."""
+    cfg = planner.config
+    far_tray = [0.20, 0.25, 0.025, 0.16, 0.16, 0.05]
+    unseen = [0.30, 0.10, 0.02, 0.04, 0.04, 0.04]           # the block just put down, not among the boxes
+    request = pl.PlanRequest(np.append(top_down_at(planner, [0.30, 0.10, 0.04]), 0.065),
+                             np.array([BLOCK, far_tray]), 0)
+
+    def sweeps(p: pl.Planner, response) -> bool:
+        p.world.set_scene(np.array([BLOCK, far_tray, unseen]), cfg.table_height, 0.065, None,
+                          names=["block", "tray", "unseen"])
+        traj = response.trajectory
+        return any(not p.world.valid(traj.at(t)[0]) for t in np.arange(0.0, traj.duration, 0.005))
+
+    blind = pl.Planner(pl.PlannerConfig(release_clearance=0.0))
+    try:
+        without = blind.plan(request)
+        assert without.success and without.context.q_retreat is None and sweeps(blind, without)
+    finally:
+        blind.close()
+    response = planner.plan(request)
+    assert response.success, response.message
+    ctx = response.context
+    assert ctx.q_retreat is not None and "release_clearance" in response.message
+    start, end = planner.kin.fk(ctx.path[0])[0], planner.kin.fk(ctx.path[1])[0]
+    assert np.linalg.norm(end[:2] - start[:2]) < 3e-3                      # straight up
+    assert end[2] >= cfg.table_height + cfg.release_clearance - 1e-3
+    dense_check(planner, response)
+    assert not sweeps(planner, response)
+    # closed on a block, or open high above the surface: no retreat for it
+    grasped = planner.plan(pl.PlanRequest(np.append(top_down_at(planner, [0.30, 0.10, 0.04]), 0.04),
+                                          np.array([BLOCK, far_tray]), 0))
+    assert grasped.success and "release_clearance" not in grasped.message, grasped.message
+    assert planner.plan(pl.PlanRequest(home(), np.array([BLOCK, TRAY]), 0)).context.q_retreat is None
+
+
 def test_check_start_refuses_self_collision_and_an_inescapable_start(planner):
     folded = home()
     folded[:6] = [-1.7, 1.61, 0.42, -1.69, 0.17, -1.15]     # the gripper folded back onto link2

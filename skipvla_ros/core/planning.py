@@ -15,7 +15,9 @@ is a plain function ``stage(ctx: PlanningContext) -> None`` that reads and fills
 3. ``check_start``: the start state collision-free. A start inside or touching an obstacle the arm is
    leaving (the tray after a release, the table after a grasp) is fixed by a short straight retreat
    along the TCP's approach axis (up, for a top-down gripper) with those contacts allowed, up to
-   ``retreat_distance``; otherwise INVALID_START with the colliding pairs named.
+   ``retreat_distance``; otherwise INVALID_START with the colliding pairs named. With the gripper open
+   and the TCP less than ``release_clearance`` above the surface under it, the retreat reaches that
+   height at least (a post-place retreat): what the fingers just let go of is not among the obstacles.
 4. ``target_pose``: the hover pose (:func:`hover_pose`) above the target box, one per candidate yaw.
 5. ``goal_ik``: IK (``core.kinematics``, PyBullet DLS on the same URDF) from several seeds per yaw; the
    first solution within the joint limits that is collision-free is the goal (IK_FAILURE otherwise,
@@ -56,6 +58,10 @@ Collision model, held objects and the target (documented choices):
   detected (the detector cuts the points around the gripper out) a cube as wide as the opening is
   attached. The attached cuboid collides with the table, the boxes and the arm, not the gripper and
   fingers holding it. The held box cannot be the target (NO_TARGET).
+- Open fingers: an object the gripper just let go of is between them, where the detector cuts the points
+  out, so it is no obstacle. A transit from there would sweep it away (seen after the height ablation's
+  early end of a place). Hence the post-place retreat of ``check_start``: the fingertips rise above an
+  object as tall as the TCP's height over the surface under it allows.
 - Target: it stays an obstacle (a transit never passes through it), inflated by ``box_margin`` on its
   sides and below but not above its top face, so the hover pose ``clearance`` above the true top face
   is never invalidated by the target's margin.
@@ -118,6 +124,7 @@ class PlannerConfig:
     sample_period: float = 0.02       # [s] between trajectory samples
     bounds_tolerance: float = 0.01    # [rad] start excursion beyond a joint limit that is clipped
     retreat_distance: float = 0.12    # [m] longest retreat out of a start in contact (also lengthened)
+    release_clearance: float = 0.07   # [m] an open gripper's TCP lower than this above the surface under it retreats to it
     empty_grip_opening: float = 0.004  # [m] at or below: closed on nothing
     held_max_opening: float = 0.06    # [m] below (and above empty_grip_opening): closed on an object
     held_tolerance: float = 0.02      # [m] a box containing the TCP grown by this is the held one
@@ -127,7 +134,7 @@ class PlannerConfig:
         if self.clearance < 0.08:
             raise ValueError("clearance must be >= 0.08 m above the target's top face (a realistic hover)")
         for name in ("box_margin", "table_margin", "bounds_tolerance", "retreat_distance", "held_tolerance",
-                     "empty_grip_opening"):
+                     "empty_grip_opening", "release_clearance"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0")
         for name in ("check_resolution", "planning_time", "sample_period"):
@@ -595,26 +602,48 @@ def _retreat_pose(ctx: PlanningContext, d: float, seed: np.ndarray) -> np.ndarra
     return kin.ik(pos - d * approach, quat, seeds=[seed], n_seeds=1, pos_tol=IK_POS_TOL, rot_tol=IK_ROT_TOL)
 
 
+def _post_place_retreat(ctx: PlanningContext) -> float:
+    """How far [m] an open gripper's TCP is below ``release_clearance`` above the surface under it (the
+    highest top of the detected boxes whose footprint holds it and whose bottom is below it, else the
+    table); 0 with the gripper closed."""
+    cfg = ctx.config
+    if ctx.opening < cfg.held_max_opening:
+        return 0.0
+    tcp, _ = ctx.planner.kin.fk(ctx.q_start)
+    tops = [b[2] + b[5] / 2 for b in ctx.boxes
+            if np.all(np.abs(tcp[:2] - b[:2]) <= b[3:5] / 2) and b[2] - b[5] / 2 < tcp[2]]
+    surface = max(tops, default=cfg.table_height)
+    return max(0.0, surface + cfg.release_clearance - float(tcp[2]))
+
+
 def check_start(ctx: PlanningContext) -> None:
-    """The start collision-free, or a retreat along the approach axis out of the obstacles it touches."""
+    """The start collision-free, or a retreat along the approach axis out of the obstacles it touches; with
+    the gripper open and low, a retreat that also reaches ``release_clearance`` (:func:`_post_place_retreat`)."""
     cfg, world = ctx.config, ctx.planner.world
     contacts = world.contacts(ctx.q_start)
-    if not contacts:
+    least = min(_post_place_retreat(ctx), cfg.retreat_distance)
+    if not contacts and least == 0.0:
         return
     if any(obstacle < 0 for _, _, obstacle in contacts):
         raise PlanningError(Result.INVALID_START, f"start state in self-collision: {world.describe(ctx.q_start)}")
     allowed = frozenset(obstacle for _, _, obstacle in contacts)
+    why = [f"out of {world.describe(ctx.q_start)}"] if contacts else []
+    if least > 0.0:
+        why.append(f"the open fingers {least:.3f} m below release_clearance")
     q = ctx.q_start
     for d in np.arange(0.01, cfg.retreat_distance + 1e-9, 0.01):
         q = _retreat_pose(ctx, d, q)
         if q is None or not world.valid(q, allowed):
             break
-        if world.valid(q):
+        if d >= least - 1e-9 and world.valid(q):
             if world.segment_valid(ctx.q_start, q, cfg.check_resolution / 2, allowed):
                 ctx.q_retreat, ctx.retreat_allowed, ctx.retreat_length = q, allowed, float(d)
-                ctx.notes.append(f"retreat {d:.2f} m out of {world.describe(ctx.q_start)}")
+                ctx.notes.append(f"retreat {d:.2f} m ({'; '.join(why)})")
                 return
             break
+    if not contacts:                    # the start is free: plan from it, as before a post-place retreat
+        ctx.notes.append(f"no straight retreat of {least:.2f} m ({why[0]}): planned from the start")
+        return
     raise PlanningError(Result.INVALID_START, f"start state in collision ({world.describe(ctx.q_start)}) and no"
                         f" straight retreat out of it within {cfg.retreat_distance} m")
 

@@ -83,6 +83,10 @@ class PlannerParams(robot_model.LimitParams):
     retreat_distance: float = params.param(_C.retreat_distance, "longest straight retreat out of a start in"
                                            " contact (the table after a grasp, the tray after a release), also"
                                            " when lengthened for a free line to the goal [m]", low=0.0, high=0.5)
+    release_clearance: float = params.param(_C.release_clearance, "with the gripper open (at or above"
+                                            " held_max_opening), a TCP lower than this above the surface under it"
+                                            " first retreats straight up to it: what the fingers let go of is not"
+                                            " seen [m]", low=0.0, high=0.5)
     held_max_opening: float = params.param(_C.held_max_opening, "a gripper opening below this (above"
                                            " empty_grip_opening) holds an object [m]", low=0.0, high=0.2)
     empty_grip_opening: float = params.param(_C.empty_grip_opening, "a gripper opening at or below this is"

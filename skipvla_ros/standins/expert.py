@@ -16,7 +16,9 @@ ahead of the last one, preferring the latest of equals, so a gripper blocked by 
 it) and returns the next ``k`` samples, so it can be called chunk by chunk with the real (lagging) joint
 state, with any part of each chunk executed. It replans from the state when the arm is off the plan
 (e.g. another controller moved it), when the block moved before the grasp, slipped out of the grasp,
-or did not end up at its place, and when the gripper closed on nothing.
+or did not end up at its place, and when the gripper closed on nothing. A block turned onto an edge in the
+grasp stops the fingers wider than the release opening: it is held all the same, and let go fully open
+(also when it rises with the fingers after a release).
 
 Speed: teleoperation-like, one pick-and-place in about 8 s at ``speed=1`` (the paper's pi0.5 baseline
 takes 8.3 s on LIBERO-object); ``speed`` scales every velocity.
@@ -40,6 +42,13 @@ log = logging.getLogger(__name__)
 # Fingers at most this far apart, with a block between them, hold it: across its faces (40 mm) or, turned in
 # the grasp, its diagonal (56.6 mm, seen on `stack` after a transit); below the release opening (65 mm).
 HELD_OPENING = BLOCK_SIZE * np.sqrt(2) + 0.004
+# Turned onto an edge or a corner in the grasp, a block stops the fingers at up to its body diagonal (69.3 mm),
+# wider than the release opening: with its centre within WEDGED_DISTANCE of the TCP it is held as well, and let
+# go fully open (seen on `multi` in the carry: taken for "not held", the expert planned to go for it from
+# above, out of reach, and held until the timeout).
+WEDGED_OPENING = BLOCK_SIZE * np.sqrt(3) + 0.004
+WEDGED_DISTANCE = 0.02
+RELEASE_OPENING = min(BLOCK_SIZE + 0.025, robot_model.GRIPPER_MAX_OPENING)
 # `stack`: the demonstrator's order, bottom to top, fixed as `multi`'s is (the sim takes any order). The order
 # used to be the most central block first, then the nearest: a rule of the scene's geometry that the scorer
 # learnt poorly (0.52-0.60 top-1 at segment starts) and that sent held blocks to the wrong block's hover.
@@ -101,6 +110,7 @@ class ScriptedExpert:
         self._tags: list[tuple[int, str]] = []    # (job index, phase) per sample
         self._jobs: list[_Job] = []
         self._planned_block_pos: dict[int, np.ndarray] = {}
+        self._planned_block_goal: dict[int, np.ndarray] = {}    # where each job's block is let go [m]
         self._i = 0
         self._done = False
         self.replans = 0
@@ -174,7 +184,8 @@ class ScriptedExpert:
         return float(np.linalg.norm(block.position - tcp))
 
     def _held(self, block: SimObject, q: np.ndarray) -> bool:
-        return self._from_tcp(block, q) < 0.03 and q[6] < HELD_OPENING
+        d = self._from_tcp(block, q)
+        return (d < 0.03 and q[6] < HELD_OPENING) or (d < WEDGED_DISTANCE and q[6] < WEDGED_OPENING)
 
     # ----------------------------------------------------------------- progress and replanning
     def _match(self, q: np.ndarray, window: int) -> tuple[int, float]:
@@ -218,6 +229,10 @@ class ScriptedExpert:
             if not self._held(block, q):
                 return (f"{job.block} is not in the grasp ({phase}, {self._from_tcp(block, q):.3f} m"
                         f" from the TCP, opening {q[6]:.3f})")
+        elif phase == "retreat":
+            above = block.position[2] - self._planned_block_goal[job_index][2]
+            if above > 0.02:                   # let go, it rises with the fingers: wedged between them
+                return f"{job.block} still between the fingers after the release ({above:.3f} m above its place)"
         if i >= len(self._plan) - 1:
             if all(self._satisfied(j, objs) for j in self._jobs):
                 self._done = True
@@ -232,7 +247,7 @@ class ScriptedExpert:
             log.info("scripted expert (stand-in) replans: %s", self.last_replan_reason)
         self._jobs = [j for j in self._all_jobs if not self._satisfied(j, objs)]
         self._i = 0
-        self._plan, self._tags, self._planned_block_pos = None, [], {}
+        self._plan, self._tags, self._planned_block_pos, self._planned_block_goal = None, [], {}, {}
         segments = self._jobs_plan(q, objs) if self._jobs else self._release_plan(q)
         if segments:
             self._plan = np.concatenate([q[None, :]] + [seg for _, _, seg in segments])
@@ -251,8 +266,10 @@ class ScriptedExpert:
         for index, job in enumerate(self._jobs):
             self._planned_block_pos[index] = virtual[job.block].position.copy()
             held = index == 0 and self._held(virtual[job.block], state)
+            wedged = held and state[6] >= HELD_OPENING
+            release = robot_model.GRIPPER_MAX_OPENING if wedged else RELEASE_OPENING
             try:
-                segments, block_goal = self._job_plan(state, job, virtual, held)
+                segments, block_goal = self._job_plan(state, job, virtual, held, release)
             except _Unreachable as e:
                 if index == 0:                  # nothing to do from here: the arm holds (warned once per reason)
                     reason = f"job {job.block} -> {job.place} out of reach: {e}"
@@ -267,16 +284,15 @@ class ScriptedExpert:
                 self._hold_reason = ""
             out.extend((index, phase, seg) for phase, seg in segments)
             state = segments[-1][1][-1].copy()
-            virtual[job.block].position = block_goal
+            virtual[job.block].position = self._planned_block_goal[index] = block_goal
         return out
 
     def _release_plan(self, q: np.ndarray) -> list[tuple[int, str, np.ndarray]]:
         """All jobs done but the gripper still closed (e.g. replanned while placing): open, move up."""
-        release = min(BLOCK_SIZE + 0.025, robot_model.GRIPPER_MAX_OPENING)
-        if q[6] >= release - 0.005:
+        if q[6] >= RELEASE_OPENING - 0.005:
             return []
         tcp, quat = self.kin.fk(q[:6])
-        opened = self._hold(q, release, 0.1)
+        opened = self._hold(q, RELEASE_OPENING, 0.1)
         segments = [(-1, "release", opened)]
         try:
             segments.append((-1, "release", self._vertical(opened[-1], tcp[2] + 0.06, _yaw(quat))))
@@ -364,8 +380,9 @@ class ScriptedExpert:
         options.sort(key=lambda o: -o[0])
         return options[0][1], z_block, hover, options[0][2], 2
 
-    def _job_plan(self, q: np.ndarray, job: _Job, objs, held: bool):
-        """Segments [(phase, samples [n, 7])] of one job from state ``q``, and where the block ends."""
+    def _job_plan(self, q: np.ndarray, job: _Job, objs, held: bool, release: float = RELEASE_OPENING):
+        """Segments [(phase, samples [n, 7])] of one job from state ``q``, and where the block ends; the
+        gripper opens to ``release`` [m] at the place."""
         segs = []
         block = objs[job.block]
         top = block.position[2] + BLOCK_SIZE / 2
@@ -404,7 +421,6 @@ class ScriptedExpert:
         segs.append(("to_place", self._joint_move(q_now, q_place, q_now[6],
                                                   float(np.linalg.norm(place_pos - tcp_now)), self.transit_speed)))
         segs.append(("lower", self._vertical(segs[-1][1][-1], z_block - grasp_offset[2], yaw)))
-        release = min(BLOCK_SIZE + 0.025, robot_model.GRIPPER_MAX_OPENING)
         segs.append(("open", self._hold(segs[-1][1][-1], release, 0.1)))
         segs.append(("retreat", self._vertical(segs[-1][1][-1], place_hover, yaw)))
         goal = np.array([*place_xy, z_block - 0.004])
