@@ -166,8 +166,8 @@ def test_a_block_turned_in_the_grasp_is_carried_on_and_a_hold_keeps_squeezing_it
 
 def test_a_block_wedged_on_its_corners_is_carried_on_and_let_go_fully_open(make):
     """Squeezing fingers stop on a block turned onto a corner at up to its 69 mm body diagonal, wider than the
-    65 mm release (seen on `multi` in the carry: taken for "not held", then a plan to go for it from above,
-    out of reach, held until the timeout): it is held, carried on, and let go fully open."""
+    65 mm release (seen on `multi`, 10 mm from the TCP at 66 mm: taken for "not held", then a plan to go for it
+    from above, out of reach, held until the timeout): it is held, carried on, and let go fully open."""
     import dataclasses
 
     from scipy.spatial.transform import Rotation
@@ -185,6 +185,14 @@ def test_a_block_wedged_on_its_corners_is_carried_on_and_let_go_fully_open(make)
     assert np.all(actions[:, 6] < q[6])                     # squeezing it on the way
     opening = expert._plan[[k for k, tag in enumerate(expert._tags) if tag == (0, "open")], 6]
     assert opening.max() == pytest.approx(robot_model.GRIPPER_MAX_OPENING)
+    # carried on: followed with the fingers still stopped on it, the plan is found reached (no replan, no stall)
+    replans = expert.replans
+    for k in (12, 24):
+        q_k = np.r_[expert._plan[k, :6], 0.066]
+        tcp_k, _ = expert.kin.fk(q_k[:6])
+        expert.chunk(q_k, [dataclasses.replace(o, position=tcp_k + [0.0, 0.004, -0.008]) if o.name == "red_block"
+                           else o for o in wedged], 10)
+        assert expert.replans == replans and expert._i >= k - 1, (expert.last_replan_reason, expert._i)
     block = next(o for o in wedged if o.name == "red_block")
     assert not expert._held(dataclasses.replace(block, position=block.position + [0.0, 0.0, -0.022]), q)  # 3 cm off
     assert not expert._held(block, np.r_[q[:6], robot_model.GRIPPER_MAX_OPENING])    # fully open

@@ -124,8 +124,9 @@ def test_check_start_retreats_out_of_the_tray_after_a_release(planner):
 
 def test_a_transit_after_a_release_first_rises_clear_of_what_the_fingers_let_go(planner):
     """The height ablation ends a place once the TCP rose a little above the block let go; the block is cut out
-    of the detection between the fingers, and the transit straight from there swept it away (seen on `multi`).
-    An open gripper that low first retreats straight up to release_clearance above the surface under it."""
+    of the detection between the fingers, and the transit straight from there sweeps it away (one of two causes
+    a `multi` failure's logs leave open). An open gripper that low first retreats straight up to
+    release_clearance above the surface under it."""
     cfg = planner.config
     far_tray = [0.20, 0.25, 0.025, 0.16, 0.16, 0.05]
     unseen = [0.30, 0.10, 0.02, 0.04, 0.04, 0.04]           # the block just put down, not among the boxes

@@ -7,7 +7,8 @@ import time
 import numpy as np
 import pytest
 from arm_driver_helpers import (
-    connect, diagnostic_values, joint_state_rate, move_arm, move_gripper, q_now, send_bad_commands, towards_middle)
+    ARM, connect, diagnostic_values, joint_state_rate, move_arm, move_gripper, q_now, send_bad_commands,
+    towards_middle)
 from sensor_msgs.msg import CameraInfo, Image
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
@@ -69,6 +70,31 @@ def test_bad_commands_are_rejected_and_the_arm_holds(sim):
     after = q_now(sim)
     assert np.abs(after - held).max() < 2e-3
     diagnostic_values(sim, "sim_arm", lambda kv: int(kv["rejected_commands"]) >= sent)
+
+
+def test_an_arm_pinned_on_the_table_takes_a_command_from_where_it_is(sim):
+    """Pressed on the table, the arm's set-point lies inside it, farther from the joints than one step at the
+    velocity limits: a command from the measured joints (as the arbiter and the VLA send them) is checked
+    from there and lifts it. Checked from the set-point, each one was rejected and the arm held pinned."""
+    kin = Kinematics()
+    before = q_now(sim)[:6]
+    tcp, _ = kin.fk(before)
+    above = kin.ik([tcp[0], tcp[1], 0.03], top_down_quat(0.0), seeds=[before])
+    below = kin.ik([tcp[0], tcp[1], -0.10], top_down_quat(0.0), seeds=[above])
+    assert above is not None and below is not None
+    move_arm(sim, above, duration=1.5, settle=0.5)
+    move_arm(sim, below, duration=1.0, settle=1.0)
+    pinned = q_now(sim)[:6]
+    step = robot_model.joint_limits().velocity[:6] / 30.0
+    assert np.any(np.abs(below - pinned) > step), "pressed on the table, the set-point is farther than a step"
+    sim.diag.clear()
+    rejected = int(diagnostic_values(sim, "sim_arm", lambda kv: True)["rejected_commands"])
+    sim.arm.publish(conversions.trajectory_msg(ARM, [1 / 30, 1.5], [pinned, above], stamp=sim.now().to_msg()))
+    time.sleep(2.0)
+    assert np.abs(q_now(sim)[:6] - above).max() < 2e-3
+    sim.diag.clear()
+    assert int(diagnostic_values(sim, "sim_arm", lambda kv: True)["rejected_commands"]) == rejected
+    move_arm(sim, before, duration=1.5, settle=0.5)
 
 
 def test_gripper_grasps_a_block(sim):

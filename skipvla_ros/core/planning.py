@@ -59,9 +59,10 @@ Collision model, held objects and the target (documented choices):
   attached. The attached cuboid collides with the table, the boxes and the arm, not the gripper and
   fingers holding it. The held box cannot be the target (NO_TARGET).
 - Open fingers: an object the gripper just let go of is between them, where the detector cuts the points
-  out, so it is no obstacle. A transit from there would sweep it away (seen after the height ablation's
-  early end of a place). Hence the post-place retreat of ``check_start``: the fingertips rise above an
-  object as tall as the TCP's height over the surface under it allows.
+  out, so it is no obstacle, and a transit from there can sweep it away (the height ablation ends a place
+  that low). Hence the post-place retreat of ``check_start``: the TCP first rises to ``release_clearance``
+  above the surface under it; the fingertips, 1.5 cm below the TCP, then clear an object of up to about
+  5 cm at the default 0.07 m.
 - Target: it stays an obstacle (a transit never passes through it), inflated by ``box_margin`` on its
   sides and below but not above its top face, so the hover pose ``clearance`` above the true top face
   is never invalidated by the target's margin.

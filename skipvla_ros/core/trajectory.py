@@ -129,7 +129,9 @@ def build(limits: JointLimits, current: np.ndarray, start_time: float, joint_nam
     ``position_tolerance``: how far [rad or m] a point may lie outside its limits (it is clipped to them).
     ``measured``: where the joints physically are, if that is not ``current`` (the set-point); the first
     segment's velocity is then checked from it. A gripper squeezing a block has its set-point at 0 but its
-    fingers at the block's width: a command from there moves the fingers from where they are.
+    fingers at the block's width, and an arm pressing on an obstacle has its set-point inside it: a command
+    from where they are moves them from there (checked from the set-point, every command a sender makes
+    from the measured joints was rejected, and the held set-point kept the arm pinned: seen on `multi`).
     Raises :class:`TrajectoryRejected` with the reason.
     """
     index = limits.index(list(joint_names))

@@ -145,7 +145,8 @@ class SimArm(Node):
             # so that a gripper squeezing a block or an arm lagging its command moves on without a jump.
             active = self.arm_traj if which == "arm" else self.grip_traj
             current = active.sample(now)
-            measured = self.sim.joint_positions()[6:] if which == "gripper" else None
+            q = self.sim.joint_positions()          # the first segment is checked from here (core/trajectory.build)
+            measured = q[6:] if which == "gripper" else q[:6]
             try:
                 times, positions, velocities = conversions.trajectory_arrays(msg)
                 new = traj.build(limits, current, start, msg.joint_names, times, positions, velocities,

@@ -19,7 +19,8 @@ Safety at the driver, whoever sends the commands:
   that do not increase (run backwards). A rejected command is logged with the reason, counted on
   /diagnostics, and the joints hold the current set-point.
 - A new trajectory starts from the current set-point (not the measured position, so replacing a
-  trajectory never makes the set-point jump). Start time: the package's one rule for both drivers
+  trajectory never makes the set-point jump); its first segment's velocity is checked from the measured
+  position, so a set-point pressed into an obstacle moves back to the joints fast. Start time: the package's one rule for both drivers
   (``core.trajectory.start_time``: the header stamp, or the receipt when it is zero; a stamp in the
   future holds until then). NOTE: a stamp in the past skips the elapsed part of the command, a set-point
   jump on the real arm; the graph's senders stamp zero (the arbiter) or now (the expert driver).
@@ -188,8 +189,8 @@ class YamDriver(Node):
         start = traj.start_time(conversions.from_time(msg.header.stamp), now)
         with self.lock:
             current = self.setpoint[ctrl.index].copy()
-            # The gripper's first segment is checked from where the fingers are (see core/trajectory.build).
-            measured = self.measured[ctrl.index].copy() if which == "gripper" else None
+            # The first segment is checked from where the joints are (see core/trajectory.build).
+            measured = self.measured[ctrl.index].copy()
             try:
                 times, positions, velocities = conversions.trajectory_arrays(msg)
                 ctrl.trajectory = traj.build(ctrl.limits, current, start, msg.joint_names, times, positions,

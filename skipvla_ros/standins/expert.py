@@ -44,10 +44,12 @@ log = logging.getLogger(__name__)
 HELD_OPENING = BLOCK_SIZE * np.sqrt(2) + 0.004
 # Turned onto an edge or a corner in the grasp, a block stops the fingers at up to its body diagonal (69.3 mm),
 # wider than the release opening: with its centre within WEDGED_DISTANCE of the TCP it is held as well, and let
-# go fully open (seen on `multi` in the carry: taken for "not held", the expert planned to go for it from
-# above, out of reach, and held until the timeout).
+# go fully open (seen on `multi` and `stack`, 10 mm from the TCP at 66 mm: taken for "not held", the expert
+# planned to go for it from above, out of reach, and held until the timeout).
 WEDGED_OPENING = BLOCK_SIZE * np.sqrt(3) + 0.004
 WEDGED_DISTANCE = 0.02
+SQUEEZE_CONTACT = BLOCK_SIZE + 0.008  # a squeezing reference is reached once the fingers are this close (or a
+#                                     wedged block's job: where they stopped on it, when it was planned)
 RELEASE_OPENING = min(BLOCK_SIZE + 0.025, robot_model.GRIPPER_MAX_OPENING)
 # `stack`: the demonstrator's order, bottom to top, fixed as `multi`'s is (the sim takes any order). The order
 # used to be the most central block first, then the nearest: a rule of the scene's geometry that the scorer
@@ -111,6 +113,7 @@ class ScriptedExpert:
         self._jobs: list[_Job] = []
         self._planned_block_pos: dict[int, np.ndarray] = {}
         self._planned_block_goal: dict[int, np.ndarray] = {}    # where each job's block is let go [m]
+        self._contact: dict[int, float] = {}                    # jobs whose block is wedged: SQUEEZE_CONTACT
         self._i = 0
         self._done = False
         self.replans = 0
@@ -178,6 +181,14 @@ class ScriptedExpert:
             return self._in_box(objs[job.block], objs["box"])
         return self._on_stack(job, objs)
 
+    @staticmethod
+    def _where(job: _Job, objs) -> str:
+        """Where a job's block is, for a log line."""
+        where = f"at {np.round(objs[job.block].position, 3).tolist()}"
+        if job.place == "stack":
+            return f"{where}, the base at {np.round(objs[STACK_ORDER[0]].position, 3).tolist()}, level {job.level}"
+        return f"{where}, the box at {np.round(objs['box'].position, 3).tolist()}"
+
     def _from_tcp(self, block: SimObject, q: np.ndarray) -> float:
         """Distance [m] of the block's centre from the TCP at ``q``."""
         tcp, _ = self.kin.fk(q[:6])
@@ -194,7 +205,8 @@ class ScriptedExpert:
         one way where the reference squeezes (a block between the fingers stops them short of it)."""
         ref = self._plan[self._i:min(len(self._plan), self._i + window)]
         d = np.linalg.norm(ref[:, :6] - q[:6], axis=1)
-        contact = BLOCK_SIZE + 0.008           # a squeezing reference is reached once the fingers are this close
+        tags = self._tags[self._i:self._i + len(ref)]
+        contact = np.array([self._contact.get(job, SQUEEZE_CONTACT) for job, _ in tags])
         g = np.where(ref[:, 6] < contact, np.maximum(0.0, q[6] - contact), np.abs(ref[:, 6] - q[6]))
         d = d + 10.0 * g                       # 1 cm of opening weighs like 0.1 rad
         best = float(d.min())
@@ -221,7 +233,7 @@ class ScriptedExpert:
         block = objs[job.block]
         for earlier in self._jobs[:job_index]:
             if not self._satisfied(earlier, objs):
-                return f"{earlier.block} is no longer at its place"
+                return f"{earlier.block} is no longer at its place ({self._where(earlier, objs)})"
         if phase in ("to_block", "descend"):
             if np.linalg.norm(block.position - self._planned_block_pos[job_index]) > 0.01:
                 return f"{job.block} moved before the grasp"
@@ -237,17 +249,20 @@ class ScriptedExpert:
             if all(self._satisfied(j, objs) for j in self._jobs):
                 self._done = True
                 return ""
-            return "the plan ended with a job not done"
+            undone = next(j for j in self._jobs if not self._satisfied(j, objs))
+            return f"the plan ended with {undone.block} not at its place ({self._where(undone, objs)})"
         return ""
 
     def _replan(self, q: np.ndarray, objs) -> None:
         t0 = time.perf_counter()
         self.replans += 1
-        if self._plan is not None or self.replans == 1:   # a hold tries again every chunk: it warns once instead
-            log.info("scripted expert (stand-in) replans: %s", self.last_replan_reason)
         self._jobs = [j for j in self._all_jobs if not self._satisfied(j, objs)]
+        if self._plan is not None or self.replans == 1:   # a hold tries again every chunk: it warns once instead
+            log.info("scripted expert (stand-in) replans: %s; jobs left: %s", self.last_replan_reason,
+                     ", ".join(f"{j.block} -> {j.place}" for j in self._jobs) or "none")
         self._i = 0
         self._plan, self._tags, self._planned_block_pos, self._planned_block_goal = None, [], {}, {}
+        self._contact = {}
         segments = self._jobs_plan(q, objs) if self._jobs else self._release_plan(q)
         if segments:
             self._plan = np.concatenate([q[None, :]] + [seg for _, _, seg in segments])
@@ -268,6 +283,8 @@ class ScriptedExpert:
             held = index == 0 and self._held(virtual[job.block], state)
             wedged = held and state[6] >= HELD_OPENING
             release = robot_model.GRIPPER_MAX_OPENING if wedged else RELEASE_OPENING
+            if wedged:        # the squeeze stops where it is: else the plan is never found reached, and stalls
+                self._contact[index] = float(state[6]) + 0.004
             try:
                 segments, block_goal = self._job_plan(state, job, virtual, held, release)
             except _Unreachable as e:
