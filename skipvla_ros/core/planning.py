@@ -125,7 +125,7 @@ class PlannerConfig:
     sample_period: float = 0.02       # [s] between trajectory samples
     bounds_tolerance: float = 0.01    # [rad] start excursion beyond a joint limit that is clipped
     retreat_distance: float = 0.12    # [m] longest retreat out of a start in contact (also lengthened)
-    release_clearance: float = 0.07   # [m] an open gripper's TCP lower than this above the surface under it retreats to it
+    release_clearance: float = 0.07   # [m] an open gripper's TCP below this above the surface under it rises to it
     empty_grip_opening: float = 0.004  # [m] at or below: closed on nothing
     held_max_opening: float = 0.06    # [m] below (and above empty_grip_opening): closed on an object
     held_tolerance: float = 0.02      # [m] a box containing the TCP grown by this is the held one

@@ -18,11 +18,11 @@ Safety at the driver, whoever sends the commands:
   NaN or Inf, positions outside the joint limits, implied velocities beyond the velocity limits, times
   that do not increase (run backwards). A rejected command is logged with the reason, counted on
   /diagnostics, and the joints hold the current set-point.
-- A new trajectory starts from the current set-point (not the measured position, so replacing a
-  trajectory never makes the set-point jump); its first segment's velocity is checked from the measured
-  position, so a set-point pressed into an obstacle moves back to the joints fast. Start time: the package's one rule for both drivers
-  (``core.trajectory.start_time``: the header stamp, or the receipt when it is zero; a stamp in the
-  future holds until then). NOTE: a stamp in the past skips the elapsed part of the command, a set-point
+- A new trajectory starts from the current set-point (not the measured position, so replacing a trajectory
+  never makes the set-point jump); its first segment's velocity is checked from the measured position, so a
+  set-point pressed into an obstacle moves back to the joints fast. Start time: the package's one rule for
+  both drivers (``core.trajectory.start_time``: the header stamp, or the receipt when it is zero; a stamp in
+  the future holds until then). NOTE: a stamp in the past skips the elapsed part of the command, a set-point
   jump on the real arm; the graph's senders stamp zero (the arbiter) or now (the expert driver).
 - ``cmd_timeout`` [s], per controller (arm, gripper): when a trajectory is still moving and no new
   command for that controller has been received for ``cmd_timeout`` seconds, the driver abandons it and
