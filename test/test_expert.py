@@ -226,6 +226,60 @@ def test_a_block_that_rises_with_the_fingers_after_the_release_is_placed_again(m
     assert opening.max() == pytest.approx(robot_model.GRIPPER_MAX_OPENING)
 
 
+def test_a_block_under_another_is_uncovered_first(make, caplog):
+    """`stack` with the blue block resting on the green one, whose turn comes first (seen: the expert went
+    down for the green block through the blue one, and stalled): the blue block is put down on the table
+    first, then the tower is built."""
+    import logging
+
+    from skipvla_ros.standins.yam_sim import BLOCK_SIZE
+
+    sim, expert = make("stack", 4)
+    green = next(o for o in sim.objects() if o.name == "green_block")
+    sim.set_object_pose("blue_block", green.position + [0.0, 0.0, BLOCK_SIZE + 0.001], green.quat_xyzw)
+    sim.step(120)
+    with caplog.at_level(logging.INFO, logger="skipvla_ros.standins.expert"):
+        expert.chunk(sim.joint_positions(), sim.objects(), 10)
+        assert [(j.block, j.place) for j in expert._jobs] == [
+            ("blue_block", "table"), ("green_block", "stack"), ("blue_block", "stack")]
+        result = run_episode(sim, expert, timeout_s=60.0)
+    assert result["success"], result
+    assert not [r for r in caplog.records if "no progress" in r.getMessage()]
+
+
+@pytest.mark.parametrize("green_dx,blue_dx", [(0.015, 0.015), (0.019, -0.021), (0.0, 0.025), (-0.012, 0.0)])
+def test_a_tower_is_done_as_the_sims_success_has_it(make, green_dx, blue_dx):
+    """The expert's `stack` jobs are satisfied exactly when the sim's tower predicate holds: each block on the
+    one below it (a blue block over the base but 21 mm off the green one is not; the expert took it for done
+    and held, silent, while the task was not)."""
+    from skipvla_ros.standins.expert import STACK_ORDER
+    from skipvla_ros.standins.yam_sim import BLOCK_SIZE
+
+    sim, expert = make("stack", 4)
+    base = next(o for o in sim.objects() if o.name == "red_block").position
+    for level, (name, dx) in enumerate(zip(STACK_ORDER[1:], (green_dx, green_dx + blue_dx)), start=1):
+        sim.set_object_pose(name, base + [dx, 0.0, level * BLOCK_SIZE])
+    objs = {o.name: o for o in sim.objects()}
+    assert all(expert._satisfied(job, objs) for job in expert._all_jobs) == sim.tower()
+
+
+def test_no_progress_along_the_plan_replans(make, caplog):
+    """An arm that stays where it is (blocked by something) while its chunks lead on: the plan is made again
+    from the state after STALL_CHUNKS chunks, with the reason logged."""
+    import logging
+
+    from skipvla_ros.standins.expert import STALL_CHUNKS
+
+    sim, expert = make("single", 0)
+    q, objects = sim.joint_positions(), sim.objects()
+    with caplog.at_level(logging.INFO, logger="skipvla_ros.standins.expert"):
+        for _ in range(STALL_CHUNKS + 3):
+            expert.chunk(q, objects, 25)
+    stalls = [r.getMessage() for r in caplog.records if "no progress along the plan" in r.getMessage()]
+    assert stalls and "(red_block -> box, start: blocked?)" in stalls[0], stalls
+    assert expert.replans >= 2
+
+
 def test_a_job_out_of_reach_holds_the_arm_with_one_warning(make, caplog):
     import dataclasses
     import logging

@@ -523,6 +523,7 @@ class PlanningContext:
     config: PlannerConfig
     planner: "Planner"
     q_start: np.ndarray | None = None         # [6] (clipped into the bounds)
+    start_pose: tuple | None = None           # its TCP (position [3], quaternion xyzw [4]), base frame
     opening: float = 0.0
     boxes: np.ndarray | None = None           # [M, 6] as requested
     attached: Attached | None = None
@@ -553,6 +554,7 @@ def check_request(ctx: PlanningContext) -> None:
         raise PlanningError(Result.INVALID_START, f"start {robot_model.ARM_JOINTS[j]}={q[j]:.4f} outside its"
                             f" limits [{lo[j]:.4f}, {hi[j]:.4f}] by more than {cfg.bounds_tolerance}")
     ctx.q_start = np.clip(q[:N_ARM], lo, hi)
+    ctx.start_pose = ctx.planner.kin.fk(ctx.q_start)
     ctx.opening = float(q[N_ARM])
     boxes = np.asarray(req.boxes, dtype=float).reshape(-1, 6)
     if not np.all(np.isfinite(boxes)) or np.any(boxes[:, 3:] <= 0):
@@ -567,7 +569,7 @@ def check_request(ctx: PlanningContext) -> None:
 def load_scene(ctx: PlanningContext) -> None:
     """The collision scene: table, inflated boxes (the target not above its top), the held object."""
     cfg, world = ctx.config, ctx.planner.world
-    tcp, quat = ctx.planner.kin.fk(ctx.q_start)
+    tcp, quat = ctx.start_pose
     closed = cfg.empty_grip_opening < ctx.opening < cfg.held_max_opening
     if closed:
         inside = [k for k, b in enumerate(ctx.boxes)
@@ -597,10 +599,9 @@ def load_scene(ctx: PlanningContext) -> None:
 
 def _retreat_pose(ctx: PlanningContext, d: float, seed: np.ndarray) -> np.ndarray | None:
     """IK of the start's TCP moved ``d`` [m] back along its approach axis (up, for a top-down gripper)."""
-    kin = ctx.planner.kin
-    pos, quat = kin.fk(ctx.q_start)
+    pos, quat = ctx.start_pose
     approach = Rotation.from_quat(quat).as_matrix()[:, 2]
-    return kin.ik(pos - d * approach, quat, seeds=[seed], n_seeds=1, pos_tol=IK_POS_TOL, rot_tol=IK_ROT_TOL)
+    return ctx.planner.kin.ik(pos - d * approach, quat, seeds=[seed], n_seeds=1, pos_tol=IK_POS_TOL, rot_tol=IK_ROT_TOL)
 
 
 def _post_place_retreat(ctx: PlanningContext) -> float:
@@ -610,7 +611,7 @@ def _post_place_retreat(ctx: PlanningContext) -> float:
     cfg = ctx.config
     if ctx.opening < cfg.held_max_opening:
         return 0.0
-    tcp, _ = ctx.planner.kin.fk(ctx.q_start)
+    tcp, _ = ctx.start_pose
     tops = [b[2] + b[5] / 2 for b in ctx.boxes
             if np.all(np.abs(tcp[:2] - b[:2]) <= b[3:5] / 2) and b[2] - b[5] / 2 < tcp[2]]
     surface = max(tops, default=cfg.table_height)
@@ -652,7 +653,7 @@ def check_start(ctx: PlanningContext) -> None:
 def target_pose(ctx: PlanningContext) -> None:
     """Hover poses above the target box, one per candidate yaw (nearest the current wrist yaw first)."""
     box = ctx.boxes[int(ctx.request.target)]
-    _, quat = ctx.planner.kin.fk(ctx.q_start)
+    _, quat = ctx.start_pose
     for yaw in hover_yaws(box, tcp_yaw(quat), ctx.config.square_tolerance):
         pos, q = hover_pose(box, ctx.config.clearance, yaw)
         ctx.hover_poses.append((pos, q, yaw))

@@ -16,9 +16,11 @@ ahead of the last one, preferring the latest of equals, so a gripper blocked by 
 it) and returns the next ``k`` samples, so it can be called chunk by chunk with the real (lagging) joint
 state, with any part of each chunk executed. It replans from the state when the arm is off the plan
 (e.g. another controller moved it), when the block moved before the grasp, slipped out of the grasp,
-or did not end up at its place, and when the gripper closed on nothing. A block turned onto an edge in the
-grasp stops the fingers wider than the release opening: it is held all the same, and let go fully open
-(also when it rises with the fingers after a release).
+or did not end up at its place, when the gripper closed on nothing, and when the arm makes no progress
+along it for STALL_CHUNKS calls (blocked by something). A block turned onto an edge in the grasp stops the
+fingers wider than the release opening: it is held all the same, and let go fully open (also when it rises
+with the fingers after a release). A block to be moved that has another block resting on it is uncovered
+first: the block on top is put down on a free spot of the table.
 
 Speed: teleoperation-like, one pick-and-place in about 8 s at ``speed=1`` (the paper's pi0.5 baseline
 takes 8.3 s on LIBERO-object); ``speed`` scales every velocity.
@@ -36,7 +38,8 @@ from scipy.spatial.transform import Rotation
 from skipvla_ros.core import robot_model
 from skipvla_ros.core.kinematics import Kinematics
 from skipvla_ros.core.trajectory import JointLimits
-from skipvla_ros.standins.yam_sim import BLOCK_SIZE, BOX_WALL, MULTI_COLOURS, TASKS, SimObject
+from skipvla_ros.standins.yam_sim import (BLOCK_RADIUS, BLOCK_SIZE, BOX_WALL, LAYOUT_ANGLE, MIN_BLOCK_BOX_GAP,
+                                          MIN_BLOCK_DISTANCE, MULTI_COLOURS, TASKS, SimObject, box_gap)
 
 log = logging.getLogger(__name__)
 # Fingers at most this far apart, with a block between them, hold it: across its faces (40 mm) or, turned in
@@ -55,12 +58,16 @@ RELEASE_OPENING = min(BLOCK_SIZE + 0.025, robot_model.GRIPPER_MAX_OPENING)
 # used to be the most central block first, then the nearest: a rule of the scene's geometry that the scorer
 # learnt poorly (0.52-0.60 top-1 at segment starts) and that sent held blocks to the wrong block's hover.
 STACK_ORDER = ("red_block", "green_block", "blue_block")
+# An arm that advanced less than STALL_SAMPLES along the plan over the last STALL_CHUNKS calls (chunks) is blocked
+# (seen: `stack`, going down through a block resting on the one to pick): the plan is made again from the state.
+STALL_CHUNKS = 3
+STALL_SAMPLES = 3
 
 
 @dataclass
 class _Job:
     block: str                 # name of the block to move, e.g. "red_block"
-    place: str                 # "box" or "stack"
+    place: str                 # "box", "stack" or "table" (a free spot: a block moved off another, not a task's job)
     level: int = 0             # stack: how many blocks are below it
 
 
@@ -115,6 +122,7 @@ class ScriptedExpert:
         self._planned_block_goal: dict[int, np.ndarray] = {}    # where each job's block is let go [m]
         self._contact: dict[int, float] = {}                    # jobs whose block is wedged: SQUEEZE_CONTACT
         self._i = 0
+        self._track = [0]                # where the arm was on the plan at each call since it was made
         self._done = False
         self.replans = 0
         self.last_replan_reason = ""
@@ -168,13 +176,16 @@ class ScriptedExpert:
         inner = box.size[:2] / 2 - BOX_WALL
         return bool(np.all(np.abs(local[:2]) < inner) and local[2] < box.size[2] / 2)
 
-    def _on_stack(self, job: _Job, objs) -> bool:
-        base = objs[STACK_ORDER[0]].position
-        if abs(base[2] - BLOCK_SIZE / 2) > 0.01:
+    @staticmethod
+    def _on_stack(job: _Job, objs) -> bool:
+        """The job's block and each one below it in STACK_ORDER stacked as the sim's success predicate has it:
+        the base on the table, each centre within half a block (in the table plane) of the one below it and one
+        block higher (+-1 cm)."""
+        chain = [objs[name].position for name in STACK_ORDER[:job.level + 1]]
+        if abs(chain[0][2] - BLOCK_SIZE / 2) > 0.01:
             return False
-        pos = objs[job.block].position
-        return bool(np.linalg.norm(pos[:2] - base[:2]) < BLOCK_SIZE / 2
-                    and abs(pos[2] - base[2] - job.level * BLOCK_SIZE) < 0.01)
+        return all(np.linalg.norm(upper[:2] - lower[:2]) < BLOCK_SIZE / 2
+                   and abs(upper[2] - lower[2] - BLOCK_SIZE) < 0.01 for lower, upper in zip(chain, chain[1:]))
 
     def _satisfied(self, job: _Job, objs) -> bool:
         if job.place == "box":
@@ -188,6 +199,32 @@ class ScriptedExpert:
         if job.place == "stack":
             return f"{where}, the base at {np.round(objs[STACK_ORDER[0]].position, 3).tolist()}, level {job.level}"
         return f"{where}, the box at {np.round(objs['box'].position, 3).tolist()}"
+
+    @staticmethod
+    def _covering(name: str, objs) -> str | None:
+        """The block resting on block ``name`` (its centre within a block's width in the table plane and half
+        to one and a half blocks higher), if any."""
+        pos = objs[name].position
+        for other in objs.values():
+            d = other.position - pos
+            if other.kind == "block" and other.name != name and np.linalg.norm(d[:2]) < BLOCK_SIZE \
+                    and 0.5 * BLOCK_SIZE < d[2] < 1.5 * BLOCK_SIZE:
+                return other.name
+        return None
+
+    @staticmethod
+    def _table_spot(name: str, objs) -> np.ndarray:
+        """A free spot [x, y] on the table for block ``name``: the nearest to it of a grid over the layout
+        region that is as far from the other blocks and the box as the layouts keep them."""
+        box = objs["box"]
+        others = [o.position[:2] for o in objs.values() if o.kind == "block" and o.name != name]
+        spots = [np.array([r * np.cos(a), r * np.sin(a)]) for r in np.linspace(*BLOCK_RADIUS, 5)
+                 for a in np.linspace(*LAYOUT_ANGLE, 11)]
+        free = [xy for xy in spots if box_gap(xy, box.position[:2], _yaw(box.quat_xyzw)) >= MIN_BLOCK_BOX_GAP
+                and all(np.linalg.norm(xy - o) >= MIN_BLOCK_DISTANCE for o in others)]
+        if not free:
+            raise _Unreachable("no free spot on the table")
+        return min(free, key=lambda xy: float(np.linalg.norm(xy - objs[name].position[:2])))
 
     def _from_tcp(self, block: SimObject, q: np.ndarray) -> float:
         """Distance [m] of the block's centre from the TCP at ``q``."""
@@ -224,15 +261,21 @@ class ScriptedExpert:
         i, dist = self._match(q, window=int(3 * self.rate))
         if dist > 0.08:
             return f"off the plan by {dist:.3f} (another controller moved the arm?)"
+        at_end = i >= len(self._plan) - 1
+        self._track = [*self._track[-STALL_CHUNKS:], i]
+        stalled = not at_end and len(self._track) > STALL_CHUNKS and i - self._track[0] < STALL_SAMPLES
         self._i = i
         job_index, phase = self._tags[i]
         if job_index < 0:                      # releasing after the last job
-            self._done = i >= len(self._plan) - 1
+            self._done = at_end
             return ""
         job = self._jobs[job_index]
         block = objs[job.block]
+        if stalled:
+            return f"no progress along the plan in {STALL_CHUNKS} chunks ({job.block} -> {job.place}, {phase}:" \
+                   " blocked?)"
         for earlier in self._jobs[:job_index]:
-            if not self._satisfied(earlier, objs):
+            if earlier.place != "table" and not self._satisfied(earlier, objs):
                 return f"{earlier.block} is no longer at its place ({self._where(earlier, objs)})"
         if phase in ("to_block", "descend"):
             if np.linalg.norm(block.position - self._planned_block_pos[job_index]) > 0.01:
@@ -245,22 +288,27 @@ class ScriptedExpert:
             above = block.position[2] - self._planned_block_goal[job_index][2]
             if above > 0.02:                   # let go, it rises with the fingers: wedged between them
                 return f"{job.block} still between the fingers after the release ({above:.3f} m above its place)"
-        if i >= len(self._plan) - 1:
-            if all(self._satisfied(j, objs) for j in self._jobs):
+        if at_end:
+            if all(self._satisfied(j, objs) for j in self._all_jobs):
                 self._done = True
                 return ""
-            undone = next(j for j in self._jobs if not self._satisfied(j, objs))
+            undone = next(j for j in self._all_jobs if not self._satisfied(j, objs))
             return f"the plan ended with {undone.block} not at its place ({self._where(undone, objs)})"
         return ""
 
     def _replan(self, q: np.ndarray, objs) -> None:
         t0 = time.perf_counter()
         self.replans += 1
-        self._jobs = [j for j in self._all_jobs if not self._satisfied(j, objs)]
+        self._jobs = []
+        for job in (j for j in self._all_jobs if not self._satisfied(j, objs)):
+            cover = self._covering(job.block, objs)
+            if cover and cover not in {j.block for j in self._jobs}:
+                self._jobs.append(_Job(cover, "table"))     # uncovered first, put down beside
+            self._jobs.append(job)
         if self._plan is not None or self.replans == 1:   # a hold tries again every chunk: it warns once instead
             log.info("scripted expert (stand-in) replans: %s; jobs left: %s", self.last_replan_reason,
                      ", ".join(f"{j.block} -> {j.place}" for j in self._jobs) or "none")
-        self._i = 0
+        self._i, self._track = 0, [0]
         self._plan, self._tags, self._planned_block_pos, self._planned_block_goal = None, [], {}, {}
         self._contact = {}
         segments = self._jobs_plan(q, objs) if self._jobs else self._release_plan(q)
@@ -371,12 +419,14 @@ class ScriptedExpert:
 
     def _place_target(self, job: _Job, objs):
         """(TCP xy of the block's goal, block-centre z at release, hover z, yaw and symmetry of the grasp)."""
-        if job.place == "stack":
-            base = objs[STACK_ORDER[0]]
-            z_block = base.position[2] + job.level * BLOCK_SIZE + 0.004
-            tower_top = base.position[2] - BLOCK_SIZE / 2 + job.level * BLOCK_SIZE
-            hover = tower_top + self.clearance
-            return base.position[:2].copy(), z_block, hover, _yaw(base.quat_xyzw), 4
+        if job.place == "table":
+            spot = self._table_spot(job.block, objs)
+            return spot, BLOCK_SIZE / 2 + 0.004, BLOCK_SIZE + self.clearance, _yaw(objs[job.block].quat_xyzw), 4
+        if job.place == "stack":          # on the block below it (planned at its place, or where it is), as the base
+            below = objs[STACK_ORDER[job.level - 1]].position   # is turned (a planned place keeps the quaternion)
+            z_block = below[2] + BLOCK_SIZE + 0.004
+            hover = below[2] + BLOCK_SIZE / 2 + self.clearance
+            return below[:2].copy(), z_block, hover, _yaw(objs[STACK_ORDER[0]].quat_xyzw), 4
         box = objs["box"]
         box_yaw = _yaw(box.quat_xyzw)
         floor = box.position[2] - box.size[2] / 2 + BOX_WALL

@@ -86,6 +86,13 @@ def task_text(task: str, colour: str = "red") -> str:
     raise ValueError(f"unknown task {task!r}; one of {TASKS}")
 
 
+def box_gap(xy, box_xy, box_yaw: float) -> float:
+    """Distance [m] in the table plane from ``xy`` to the box's outer footprint (-1 inside it)."""
+    rot = np.array([[np.cos(box_yaw), np.sin(box_yaw)], [-np.sin(box_yaw), np.cos(box_yaw)]])
+    local = np.abs(rot @ (np.asarray(xy) - box_xy)) - np.array(BOX_SIZE[:2]) / 2
+    return float(np.linalg.norm(np.maximum(local, 0.0))) if np.any(local > 0) else -1.0
+
+
 def _look_at(position, look_at, up) -> np.ndarray:
     """T_base_optical of a camera at ``position`` looking at ``look_at`` (ROS optical: z forward, x right, y down)."""
     position, look_at, up = (np.asarray(v, float) for v in (position, look_at, up))
@@ -198,14 +205,11 @@ class YamSim(robot_model.PyBulletClient):
 
         for _ in range(1000):
             box_xy, box_yaw = polar(BOX_RADIUS), rng.uniform(-np.pi / 4, np.pi / 4)
-            rot = np.array([[np.cos(box_yaw), np.sin(box_yaw)], [-np.sin(box_yaw), np.cos(box_yaw)]])
             blocks = {}
             for name in COLOURS:
                 for _ in range(200):
                     xy = polar(BLOCK_RADIUS)
-                    local = np.abs(rot @ (xy - box_xy)) - np.array(BOX_SIZE[:2]) / 2
-                    gap = np.linalg.norm(np.maximum(local, 0.0)) if np.any(local > 0) else -1.0
-                    if gap < MIN_BLOCK_BOX_GAP:
+                    if box_gap(xy, box_xy, box_yaw) < MIN_BLOCK_BOX_GAP:
                         continue
                     if any(np.linalg.norm(xy - b[:2]) < MIN_BLOCK_DISTANCE for b in blocks.values()):
                         continue
