@@ -39,7 +39,8 @@ from skipvla_ros.core import robot_model
 from skipvla_ros.core.kinematics import Kinematics
 from skipvla_ros.core.trajectory import JointLimits
 from skipvla_ros.standins.yam_sim import (BLOCK_RADIUS, BLOCK_SIZE, BOX_WALL, LAYOUT_ANGLE, MIN_BLOCK_BOX_GAP,
-                                          MIN_BLOCK_DISTANCE, MULTI_COLOURS, TASKS, SimObject, box_gap)
+                                          MIN_BLOCK_DISTANCE, MULTI_COLOURS, TASKS, SimObject, box_gap,
+                                          stacked)
 
 log = logging.getLogger(__name__)
 # Fingers at most this far apart, with a block between them, hold it: across its faces (40 mm) or, turned in
@@ -176,21 +177,11 @@ class ScriptedExpert:
         inner = box.size[:2] / 2 - BOX_WALL
         return bool(np.all(np.abs(local[:2]) < inner) and local[2] < box.size[2] / 2)
 
-    @staticmethod
-    def _on_stack(job: _Job, objs) -> bool:
-        """The job's block and each one below it in STACK_ORDER stacked as the sim's success predicate has it:
-        the base on the table, each centre within half a block (in the table plane) of the one below it and one
-        block higher (+-1 cm)."""
-        chain = [objs[name].position for name in STACK_ORDER[:job.level + 1]]
-        if abs(chain[0][2] - BLOCK_SIZE / 2) > 0.01:
-            return False
-        return all(np.linalg.norm(upper[:2] - lower[:2]) < BLOCK_SIZE / 2
-                   and abs(upper[2] - lower[2] - BLOCK_SIZE) < 0.01 for lower, upper in zip(chain, chain[1:]))
-
     def _satisfied(self, job: _Job, objs) -> bool:
         if job.place == "box":
             return self._in_box(objs[job.block], objs["box"])
-        return self._on_stack(job, objs)
+        # the job's block and each one below it in STACK_ORDER: stacked as the sim's success predicate has it
+        return stacked([objs[name].position for name in STACK_ORDER[:job.level + 1]])
 
     @staticmethod
     def _where(job: _Job, objs) -> str:

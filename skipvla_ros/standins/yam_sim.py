@@ -93,6 +93,15 @@ def box_gap(xy, box_xy, box_yaw: float) -> float:
     return float(np.linalg.norm(np.maximum(local, 0.0))) if np.any(local > 0) else -1.0
 
 
+def stacked(positions) -> bool:
+    """Block centres [m], bottom to top, form a tower: the lowest on the table, each within half a block (in
+    the table plane) of the one below it and one block higher (+-1 cm)."""
+    if abs(positions[0][2] - BLOCK_SIZE / 2) > 0.01:
+        return False
+    return all(np.linalg.norm(upper[:2] - lower[:2]) <= BLOCK_SIZE / 2 and abs(upper[2] - lower[2] - BLOCK_SIZE) <= 0.01
+               for lower, upper in zip(positions, positions[1:]))
+
+
 def _look_at(position, look_at, up) -> np.ndarray:
     """T_base_optical of a camera at ``position`` looking at ``look_at`` (ROS optical: z forward, x right, y down)."""
     position, look_at, up = (np.asarray(v, float) for v in (position, look_at, up))
@@ -327,12 +336,7 @@ class YamSim(robot_model.PyBulletClient):
         bodies = sorted(self._blocks.values(),
                         key=lambda b: p.getBasePositionAndOrientation(b, physicsClientId=self._client)[0][2])
         pos = [np.array(p.getBasePositionAndOrientation(b, physicsClientId=self._client)[0]) for b in bodies]
-        if abs(pos[0][2] - BLOCK_SIZE / 2) > 0.01:
-            return False
-        for lower, upper in zip(pos, pos[1:]):
-            if np.linalg.norm(upper[:2] - lower[:2]) > BLOCK_SIZE / 2 or abs(upper[2] - lower[2] - BLOCK_SIZE) > 0.01:
-                return False
-        return not any(self._touching_gripper(b) for b in bodies)
+        return stacked(pos) and not any(self._touching_gripper(b) for b in bodies)
 
     def task_success(self) -> bool:
         if self.task == "single":
