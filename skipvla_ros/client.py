@@ -102,11 +102,19 @@ class RosClient:
     def publisher(self, topic: str, msg_type, qos: str = "state"):
         return self.node.create_publisher(msg_type, topic, topics.qos(qos))
 
-    def wait_for_subscribers(self, publisher, count: int = 1, timeout: float = 10.0) -> None:
+    def wait_for_subscribers(self, publisher, count: int = 1, timeout: float = 10.0, nodes=()) -> None:
+        """Until ``publisher`` has matched ``count`` subscriptions and a subscription of each node named in
+        ``nodes``, its own or a helper node's (named ``<node>_...``, as the arbiter's e-stop node); a reliable,
+        transient local message still reaches a late one, but late."""
         deadline = time.monotonic() + timeout
-        while publisher.get_subscription_count() < count:
+        while True:
+            found = [info.node_name for info in self.node.get_subscriptions_info_by_topic(publisher.topic_name)]
+            missing = sorted(n for n in set(nodes) if not any(f == n or f.startswith(n + "_") for f in found))
+            if not missing and publisher.get_subscription_count() >= max(count, len(set(nodes))):
+                return
             if time.monotonic() > deadline:
-                raise TimeoutError(f"no subscriber on {publisher.topic_name} within {timeout:.0f} s")
+                raise TimeoutError(f"no subscriber on {publisher.topic_name} within {timeout:.0f} s"
+                                   + (f" from {missing}" if missing else ""))
             time.sleep(0.05)
 
     def call(self, service: str, srv_type, request=None, timeout: float = 10.0):

@@ -42,8 +42,10 @@ def metrics_values(msg: DiagnosticArray) -> dict | None:
 
 
 class EpisodeRunner:
-    def __init__(self, ros: RosClient):
-        self.ros = ros
+    """``readers``: the nodes that must have the task before it counts as given (:func:`task_readers`)."""
+
+    def __init__(self, ros: RosClient, readers=()):
+        self.ros, self.readers = ros, tuple(readers)
         self.modes = ros.subscribe(topics.MODE, String, qos="latched", maxlen=1000)
         self.metrics = ros.subscribe(topics.METRICS, DiagnosticArray, qos="events", maxlen=100)
         self.task_pub = ros.publisher(topics.TASK, String, qos="latched")
@@ -54,7 +56,7 @@ class EpisodeRunner:
         last = self.metrics.last()
         previous = int(metrics_values(last)["episode"]) if last is not None and metrics_values(last) else 0
         self.modes.clear()
-        self.ros.wait_for_subscribers(self.task_pub)
+        self.ros.wait_for_subscribers(self.task_pub, nodes=self.readers)
         self.task_pub.publish(String(data=task))
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
@@ -68,3 +70,8 @@ class EpisodeRunner:
                 modes = modes[first:]
                 return EpisodeRecord(values["result"] == "success", values["result"], values, modes, layout)
         raise TimeoutError(f"episode of {task!r} not finished within {timeout_s:.0f} s")
+
+
+def task_readers(graph) -> list[str]:
+    """The nodes of a running :class:`~skipvla_ros.runner.Graph` that read the task."""
+    return [name for name in graph.nodes if name in topics.TASK_READERS]

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from skipvla_ros import topics
-from skipvla_ros.episodes import EpisodeRecord, EpisodeRunner
+from skipvla_ros.episodes import EpisodeRecord, EpisodeRunner, task_readers
 from skipvla_ros.runner import Graph
 
 TASKS = {"single": "put the red block in the box", "multi": "put the red block and the blue block in the box",
@@ -136,7 +136,7 @@ def run_modes(graph: Graph, task: str, modes: list[str], episodes: int, latency_
             graph.start("sim_arm")
         graph.start("arbiter", params=params)
         with graph.client("experiment_" + re.sub(r"\W", "_", mode)) as ros:
-            runner = EpisodeRunner(ros)
+            runner = EpisodeRunner(ros, task_readers(graph))
             records = []
             for i in range(episodes):
                 record = runner.run(TASKS[task], timeout_s=TIMEOUTS[task] + 30.0)

@@ -30,6 +30,9 @@ OBS_WORKSPACE_DEPTH = "/skipvla/obs/workspace/depth"          # 32FC1 metres, re
 OBS_WORKSPACE_INFO = "/skipvla/obs/workspace/camera_info"
 OBS_WRIST_RGB = "/skipvla/obs/wrist/rgb"
 TASK = "/skipvla/task"
+# The nodes that read the task: a client that publishes one waits until it has matched each of them that runs
+# (a fresh publisher's first task reached the VLA node 2 s after the arbiter, whose first plan then failed).
+TASK_READERS = ("arbiter", "vla", "planner", "box_detector", "recorder")
 
 # Box detector: MarkerArray of the object boxes (base frame), and requests for the latest at once.
 BOXES = "/skipvla/boxes"

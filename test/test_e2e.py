@@ -14,7 +14,7 @@ from std_msgs.msg import Bool
 from trajectory_msgs.msg import JointTrajectory
 
 from skipvla_ros import experiment, topics
-from skipvla_ros.episodes import EpisodeRunner
+from skipvla_ros.episodes import EpisodeRunner, task_readers
 from vla_fixtures import graph_assets, tiny_policy  # noqa: F401  (pytest fixtures)
 
 
@@ -38,7 +38,7 @@ def test_full_graph_completes_single_planner_vla_planner_vla_done(graph, graph_a
         plans = ros.subscribe(topics.PLANNER_TRAJECTORY, JointTrajectory, qos="events")
         chunks = ros.subscribe(topics.VLA_ACTION_CHUNK, JointTrajectory, qos="events")
         success = ros.subscribe(topics.SIM_TASK_SUCCESS, Bool, qos="latched")
-        record = EpisodeRunner(ros).run(experiment.TASKS["single"], timeout_s=150.0)
+        record = EpisodeRunner(ros, task_readers(graph)).run(experiment.TASKS["single"], timeout_s=150.0)
         assert record.success, (record.result, record.metrics, graph.logs())
         # planner -> vla -> planner -> vla -> done. The untrained scorer's pick can be a wrong box: the VLA
         # stand-in then goes on to the right one, and a dropped or missed block adds a grasp-and-place cycle.
@@ -64,7 +64,7 @@ def test_with_the_planner_failing_the_vla_takes_every_transit(graph, graph_asset
     # A hover half a metre above the target is out of the arm's top-down reach: every plan fails (IK).
     start_graph(graph, graph_assets, planner={"clearance": 0.5})
     with graph.client("test_e2e_fallback") as ros:
-        record = EpisodeRunner(ros).run(experiment.TASKS["single"], timeout_s=150.0)
+        record = EpisodeRunner(ros, task_readers(graph)).run(experiment.TASKS["single"], timeout_s=150.0)
     assert record.success, (record.result, record.metrics)
     assert int(record.metrics["planner_fallbacks"]) >= 1
     assert "vla" in record.modes and float(record.metrics["time_vla_s"]) > 0

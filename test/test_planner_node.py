@@ -66,7 +66,7 @@ def planner_graph(module_graph, tmp_path_factory):
             status = inbox["status"].wait(lambda m: m.name == request_id, timeout=20)
             return status, {kv.key: kv.value for kv in status.values}
 
-        yield request, inbox, scorer, features, (latent_pub, now_ns)
+        yield request, inbox, scorer, features, (latent_pub, now_ns, vla_status_pub)
 
 
 def box(center, extents=(0.04, 0.04, 0.04)):
@@ -120,11 +120,24 @@ def test_a_vla_error_on_the_features_request_fails_the_request_at_once_with_its_
     assert float(values["total_ms"]) < 2000.0          # not the latent_wait_s timeout (3 s)
 
 
+def test_an_answer_kept_from_a_restarted_arbiters_request_of_the_same_id_is_not_this_ones(planner_graph):
+    """A restarted arbiter numbers its requests from 1 again while this node lives on: the VLA's error for the
+    last arbiter's request of the same id is not an answer to this one (in a benchmark run, the height mode's
+    first plan failed so with the error of the skipvla mode's first)."""
+    request, _, _, features, (_, _, vla_status_pub) = planner_graph
+    vla_status_pub.publish(DiagnosticStatus(level=DiagnosticStatus.ERROR, name="vla: request",
+                                            message="no task", hardware_id="plan-again/features"))
+    time.sleep(0.2)
+    status, values = request("plan-again", [box([0.30, -0.15, 0.02])], [1])
+    assert values["result"] == "success", status.message
+    assert "plan-again/features" in [m.frame_id for m in features]
+
+
 def test_a_latent_from_before_the_request_stamp_is_refreshed(planner_graph):
     """The arbiter stamps a request with the switch (a gripper event): tokens of the scene before it belong to
     the segment before it, so a latent of an older observation is not used however fresh, and the features
     request asks the VLA for an observation at or after the stamp."""
-    request, _, _, features, (latent_pub, now_ns) = planner_graph
+    request, _, _, features, (latent_pub, now_ns, _) = planner_graph
     before = now_ns()
     latent_pub.publish(conversions.latent_msg(TOKENS, "chunk-before-the-switch", before))   # 0.2 s old at planning
     status, values = request("after-switch", [box([0.30, -0.15, 0.02])], [1])

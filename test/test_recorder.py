@@ -74,7 +74,7 @@ def live(graph, tmp_path):
         ros.image_pub = ros.publisher(topics.OBS_WORKSPACE_RGB, Image, qos="sensor")
         ros.modes = ros.subscribe(topics.MODE, String, qos="latched")
         ros.subscribe(topics.JOINT_STATES, JointState).wait(timeout=10)
-        ros.wait_for_subscribers(ros.task_pub, count=2)  # the arbiter and the recorder
+        ros.wait_for_subscribers(ros.task_pub, nodes=("arbiter", "recorder"))
         ros.wait_for_subscribers(ros.image_pub)
         # The recorder's subscriptions to the arbiter's outputs are in the graph (discovery is slow on a loaded
         # machine: a request published before the match would be missing from the bag).

@@ -98,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     from diagnostic_msgs.msg import DiagnosticArray
 
     from skipvla_ros import experiment, recording, topics
-    from skipvla_ros.episodes import EpisodeRunner
+    from skipvla_ros.episodes import EpisodeRunner, task_readers
     from skipvla_ros.runner import Graph, node_names
 
     if bool(args.policy) != bool(args.scorer):
@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
                 diagnostics.clear()
                 return diagnostics_counts(latest)
 
-            runner = EpisodeRunner(ros)
+            runner = EpisodeRunner(ros, task_readers(graph))
             timeout = experiment.TIMEOUTS[args.task] + 30.0
             first = runner.run(experiment.TASKS[args.task], timeout_s=timeout)  # warm-up: caches, allocators
             log(f"warm-up episode: {first.result} in {first.wall_s:.1f} s")

@@ -304,13 +304,18 @@ class PlannerNode(Node):
         if fresh(latent):
             return latent[1]
         features_id = f"{request_id}/features"
+        # Only an answer to this request counts: an arbiter restarted beside this node numbers its requests
+        # from 1 again, and an error or a latent kept from its predecessor's request of the same id is not one.
+        with self.cond:
+            self.vla_error, asked = None, time.monotonic()
+        answered = lambda latent: latent[0] >= asked and latent[2] == features_id or fresh(latent)  # noqa: E731
         self.features_pub.publish(Header(stamp=not_before, frame_id=features_id))
         with self.cond:
             failed = lambda: self.vla_error is not None and self.vla_error[0] == features_id  # noqa: E731
-            self.cond.wait_for(lambda: failed() or self.latent is not None
-                               and (self.latent[2] == features_id or fresh(self.latent)), self.p.latent_wait_s)
+            self.cond.wait_for(lambda: failed() or self.latent is not None and answered(self.latent),
+                               self.p.latent_wait_s)
             latent, error = self.latent, self.vla_error[1] if failed() else None
-        if latent is None or not (latent[2] == features_id or fresh(latent)):
+        if latent is None or not answered(latent):
             if error is not None:
                 raise InputError(planning.Result.NO_TARGET, f"no VL latent: features request {features_id!r}: {error}")
             raise InputError(planning.Result.NO_TARGET, f"no VL latent: features request {features_id!r} not answered"
