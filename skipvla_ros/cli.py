@@ -29,6 +29,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "record": ("skipvla_ros.training.record", "record scripted sim expert (stand-in) demonstrations as a LeRobotDataset"),
     "label": ("skipvla_ros.training.label", "target labels at gripper events (boxes from the detector core)"),
     "train-scorer": ("skipvla_ros.training.train_scorer", "train the target scorer on frozen VL tokens of a policy"),
+    "dataset-from-bags": ("skipvla_ros.training.from_bags",
+                          "the recorder's episode bags (observation, joint states) as a LeRobotDataset to label"),
 }
 
 import skipvla_ros.bench as _bench_pkg  # noqa: E402  (a namespace of benchmark modules)

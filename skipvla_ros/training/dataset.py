@@ -59,6 +59,24 @@ def features(workspace_hw: tuple[int, int], wrist_hw: tuple[int, int], schema: S
     }
 
 
+def create(out: str | Path, fps: float, workspace_hw: tuple[int, int], wrist_hw: tuple[int, int],
+           overwrite: bool = False):
+    """A new, empty LeRobotDataset of the schema at ``out`` (PNG images, no videos); an existing ``out`` is
+    an error unless ``overwrite``."""
+    import shutil
+
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    out = Path(out).expanduser().resolve()
+    if out.exists():
+        if not overwrite:
+            raise FileExistsError(f"{out} exists (pass --overwrite to replace it)")
+        shutil.rmtree(out)
+    return LeRobotDataset.create(repo_id=f"local/{out.name}", fps=int(round(fps)), root=out, robot_type="yam",
+                                 features=features(workspace_hw, wrist_hw), use_videos=False, image_writer_threads=2)
+
+
 def encode_depth(depth_m: np.ndarray) -> np.ndarray:
     """float metres [H, W] (0 or NaN = unknown) -> the 3-channel uint8 image of the schema."""
     d = np.nan_to_num(np.asarray(depth_m, dtype=np.float64), nan=0.0)

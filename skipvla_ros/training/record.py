@@ -13,7 +13,6 @@ field of view, and the wrist camera.
 from __future__ import annotations
 
 import argparse
-import shutil
 import time
 from pathlib import Path
 
@@ -67,10 +66,6 @@ def record(tasks: list[str], episodes: int, out: str | Path, seed: int = 0, colo
            frame_stride: int = 1, workspace_size=(320, 240), wrist_size=(160, 120), speed: float = 1.0,
            overwrite: bool = False, progress: bool = True) -> dict:
     """Record ``episodes`` successful episodes of each task into ``out``; returns a summary dict."""
-    import os
-
-    os.environ.setdefault("HF_HUB_OFFLINE", "1")
-    from lerobot.datasets.lerobot_dataset import LeRobotDataset
     from lerobot.utils.utils import SuppressProgressBars
     from tqdm import tqdm
 
@@ -87,14 +82,8 @@ def record(tasks: list[str], episodes: int, out: str | Path, seed: int = 0, colo
     if abs(fps - round(fps)) > 1e-9:
         raise ValueError(f"frame_stride {frame_stride} does not divide the {CONTROL_RATE_HZ:g} Hz control rate")
     out = Path(out).expanduser().resolve()
-    if out.exists():
-        if not overwrite:
-            raise FileExistsError(f"{out} exists (pass --overwrite to replace it)")
-        shutil.rmtree(out)
     (ww, wh), (rw, rh) = workspace_size, wrist_size
-    ds = LeRobotDataset.create(repo_id=f"local/{out.name}", fps=int(round(fps)), root=out, robot_type="yam",
-                               features=schema.features((wh, ww), (rh, rw)), use_videos=False,
-                               image_writer_threads=2)
+    ds = schema.create(out, fps, (wh, ww), (rh, rw), overwrite=overwrite)
     sim = YamSim(tasks[0], seed=seed, camera_config=sim_camera())
     fx, fy, cx, cy = sim.intrinsics(ww, wh)
     wfx, wfy, wcx, wcy = sim.intrinsics(rw, rh, wrist=True)

@@ -1,0 +1,204 @@
+"""``skipvla dataset-from-bags EPISODES --out DIR``: the recorder's episode bags (on the robot: its own
+demonstrations or the base VLA's rollouts) as a LeRobotDataset of the schema in
+:mod:`skipvla_ros.training.dataset`, for ``skipvla label`` and ``skipvla train-scorer``.
+
+The bags must hold camera_bridge's synchronised observation (``/skipvla/obs/workspace/rgb``, ``.../depth``,
+``.../camera_info``, ``/skipvla/obs/wrist/rgb``) and ``/joint_states``: the recorder keeps them when its
+``downsampled_topics`` name them (README, "Training the scorer on your own demonstrations"). For each
+episode folder (``metadata.yaml`` and ``summary.json``, as the recorder writes them; a bag of a killed
+recorder is repaired when the recorder starts again):
+
+- a frame is an observation whose three images carry the same stamp (an incomplete one is dropped and
+  counted: the recorder downsamples each topic on its own), at most ``fps`` a second;
+- its state is the joint state nearest that stamp (none within ``max_state_gap_s``: the frame is dropped and
+  counted), its action the next frame's state (where the arm was at the next frame: the bags hold the arm's
+  commands as trajectories, not as targets per frame), its task the episode's (``summary.json``);
+- an episode whose result is not ``success`` is skipped unless ``include_failures``.
+
+The sidecar: the workspace camera's intrinsics from its camera_info, its extrinsics from the
+``box_detector`` section of a params file (``camera_translation``, ``camera_quaternion``: the calibration
+the detector uses online), the wrist camera's image size (no wrist camera_info reaches the observation).
+"""
+
+from __future__ import annotations
+
+import argparse
+import bisect
+import json
+from pathlib import Path
+
+import numpy as np
+
+from skipvla_ros.training import dataset as schema
+
+OBSERVATION = ("workspace", "depth", "wrist")
+
+
+def _topics():
+    from sensor_msgs.msg import CameraInfo, Image, JointState
+
+    from skipvla_ros import topics
+
+    return {topics.OBS_WORKSPACE_RGB: ("workspace", Image), topics.OBS_WORKSPACE_DEPTH: ("depth", Image),
+            topics.OBS_WRIST_RGB: ("wrist", Image), topics.OBS_WORKSPACE_INFO: ("info", CameraInfo),
+            topics.JOINT_STATES: ("joints", JointState)}
+
+
+def episode_folders(root: str | Path) -> list[Path]:
+    """The episode folders under ``root`` (each with a bag's ``metadata.yaml``), in name order (the recorder
+    names them ``ep<number>_<start time>``); ``root`` itself when it is one."""
+    root = Path(root).expanduser()
+    if (root / "metadata.yaml").is_file():
+        return [root]
+    return sorted(p.parent for p in root.glob("*/metadata.yaml"))
+
+
+def read_episode(folder: Path, fps: float, max_state_gap_s: float) -> tuple[list[dict], dict]:
+    """(frames, counts) of one bag: each frame {workspace, depth (float metres), wrist, state, stamp}, and
+    the camera_info of the workspace as ``counts["info"]``."""
+    from rclpy.serialization import deserialize_message
+    from rosbags.rosbag2 import Reader
+
+    from skipvla_ros import conversions
+    from skipvla_ros.core import robot_model
+
+    wanted = _topics()
+    states_t, states, info = [], [], None
+    images: dict[int, dict] = {}
+    with Reader(folder) as reader:
+        connections = [c for c in reader.connections if c.topic in wanted]
+        for connection, _, raw in reader.messages(connections=connections):
+            kind, cls = wanted[connection.topic]
+            msg = deserialize_message(raw, cls)
+            if kind == "joints":
+                try:
+                    q = conversions.joint_positions(msg, robot_model.ALL_JOINTS)
+                except conversions.ConversionError:
+                    continue
+                states_t.append(conversions.from_time(msg.header.stamp))
+                states.append(q)
+            elif kind == "info":
+                info = info or msg
+            else:
+                images.setdefault(conversions.time_ns(msg.header.stamp), {})[kind] = msg
+    order = np.argsort(states_t)
+    states_t, states = [states_t[k] for k in order], [states[k] for k in order]
+    counts = {"observations": len(images), "incomplete": 0, "no_state": 0, "info": info}
+    frames, last = [], -np.inf
+    for stamp_ns in sorted(images):
+        observation = images.pop(stamp_ns)      # the messages go as their arrays come
+        if any(k not in observation for k in OBSERVATION):
+            counts["incomplete"] += 1
+            continue
+        t = stamp_ns * 1e-9
+        if t - last < 1.0 / fps - 1e-3:
+            continue
+        k = bisect.bisect_left(states_t, t)
+        near = [j for j in (k - 1, k) if 0 <= j < len(states_t)]
+        j = min(near, key=lambda j: abs(states_t[j] - t)) if near else None
+        if j is None or abs(states_t[j] - t) > max_state_gap_s:
+            counts["no_state"] += 1
+            continue
+        frames.append({"workspace": conversions.msg_to_image(observation["workspace"], "rgb8"),
+                       "depth": conversions.depth_metres(observation["depth"]),
+                       "wrist": conversions.msg_to_image(observation["wrist"], "rgb8"),
+                       "state": states[j].astype(np.float32), "stamp": t})
+        last = t
+    return frames, counts
+
+
+def convert(episodes: str | Path, out: str | Path, params_file: str = "yam.yaml", fps: int = 5,
+            include_failures: bool = False, max_state_gap_s: float = 0.05, overwrite: bool = False,
+            progress: bool = True) -> dict:
+    """Write the episodes under ``episodes`` to ``out``; returns a summary (episodes written and skipped, with
+    the reasons, frames, dropped observations)."""
+    import yaml
+    from lerobot.utils.utils import SuppressProgressBars
+    from tqdm import tqdm
+
+    from skipvla_ros import rosenv
+    from skipvla_ros.core import transforms
+    from skipvla_ros.nodes.box_detector import BoxDetectorParams
+
+    folders = episode_folders(episodes)
+    if not folders:
+        raise FileNotFoundError(f"{episodes}: no episode bags (folders with metadata.yaml) under it")
+    section = yaml.safe_load(rosenv.config_path(params_file).read_text()).get("box_detector", {})
+    extrinsics = {**{k: getattr(BoxDetectorParams(), k) for k in ("camera_translation", "camera_quaternion")},
+                  **section.get("ros__parameters", {})}
+    T = transforms.pose_matrix(extrinsics["camera_translation"], extrinsics["camera_quaternion"])
+    names = schema.Schema()
+    ds, sizes = None, None
+    summary = {"dataset": str(Path(out).expanduser().resolve()), "fps": int(fps), "episodes": 0, "frames": 0,
+               "skipped": {}, "incomplete": 0, "no_state": 0}
+    try:
+        for folder in tqdm(folders, desc="convert", unit="episode", disable=not progress):
+            summary_file = folder / "summary.json"
+            meta = json.loads(summary_file.read_text()) if summary_file.is_file() else {}
+            if meta.get("result") != "success" and not include_failures:
+                summary["skipped"][folder.name] = f"result {meta.get('result', 'unknown')!r}"
+                continue
+            if not meta.get("task"):
+                summary["skipped"][folder.name] = "no task in summary.json"
+                continue
+            frames, counts = read_episode(folder, fps, max_state_gap_s)
+            summary["incomplete"] += counts["incomplete"]
+            summary["no_state"] += counts["no_state"]
+            if len(frames) < 2:
+                summary["skipped"][folder.name] = f"{len(frames)} complete observations"
+                continue
+            shape = (frames[0]["workspace"].shape[:2], frames[0]["wrist"].shape[:2])
+            if ds is None:
+                info = counts["info"]
+                if info is None:
+                    raise ValueError(f"{folder}: no workspace camera_info in the bag: let the recorder keep it too")
+                ds = schema.create(out, fps, *shape, overwrite=overwrite)
+                sizes = shape
+                (h, w), (rh, rw) = shape
+                k = np.asarray(info.k, float)
+                schema.write_sidecar(
+                    out, {"width": w, "height": h, "fx": k[0], "fy": k[4], "cx": k[2], "cy": k[5],
+                          "T_base_camera_optical": T},
+                    {"width": rw, "height": rh},
+                    source=f"recorder bags of {Path(episodes).expanduser().resolve()}",
+                    params_file=str(params_file), fps=int(fps))
+            elif shape != sizes:
+                raise ValueError(f"{folder}: images {shape} differ from the first episode's {sizes}")
+            for k, frame in enumerate(frames):
+                action = frames[min(k + 1, len(frames) - 1)]["state"]
+                ds.add_frame({names.workspace: frame["workspace"], names.wrist: frame["wrist"],
+                              names.depth: schema.encode_depth(frame["depth"]), names.state: frame["state"],
+                              names.action: action, "task": meta["task"]})
+            with SuppressProgressBars():
+                ds.save_episode()
+            summary["episodes"] += 1
+            summary["frames"] += len(frames)
+    finally:
+        if ds is not None:
+            ds.stop_image_writer()
+            ds.finalize()
+    if ds is None:
+        raise ValueError(f"{episodes}: no episode to write ({summary['skipped']})")
+    return summary
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("episodes", help="the recorder's output_dir (or one episode folder)")
+    parser.add_argument("--out", required=True, help="dataset folder to create (a LeRobotDataset)")
+    parser.add_argument("--params", default="yam.yaml",
+                        help="ROS params file whose box_detector section holds the camera extrinsics")
+    parser.add_argument("--fps", type=int, default=5, help="frames per second at most (the recorded rate caps it)")
+    parser.add_argument("--all", action="store_true", help="episodes of every result, not only successes")
+    parser.add_argument("--max-state-gap", type=float, default=0.05,
+                        help="largest gap between an observation's stamp and the nearest joint state [s]")
+    parser.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
+
+
+def run_cli(args) -> int:
+    summary = convert(args.episodes, args.out, params_file=args.params, fps=args.fps, include_failures=args.all,
+                      max_state_gap_s=args.max_state_gap, overwrite=args.overwrite)
+    for name, why in summary["skipped"].items():
+        print(f"skipped {name}: {why}")
+    print(f"{summary['dataset']}: {summary['episodes']} episodes, {summary['frames']} frames at {summary['fps']} fps;"
+          f" observations dropped: {summary['incomplete']} incomplete, {summary['no_state']} without a joint state")
+    return 0

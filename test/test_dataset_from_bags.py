@@ -1,0 +1,114 @@
+"""The recorder's episode bags -> a LeRobotDataset of the schema -> labels. The bags are written as the recorder
+writes them (``recording.EpisodeBag``, serialized messages of the observation topics and /joint_states, a
+summary.json beside them) from a scripted-expert (stand-in) episode on the PyBullet YAM stand-in."""
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from rclpy.serialization import serialize_message
+from std_msgs.msg import String
+
+from skipvla_ros import cli, conversions, recording, topics
+from skipvla_ros.core import robot_model
+
+CAMERA_EVERY = 6          # control steps (30 Hz) per observation: 5 Hz, as a recorder downsampled to 5 Hz keeps
+
+
+def write_episode_bag(folder, seed: int, drop_wrist_at: int) -> int:
+    """One `single` episode of the stand-in expert as a recorder bag; returns the observations written. The
+    wrist image of observation ``drop_wrist_at`` is left out (the recorder downsamples each topic on its own)."""
+    from skipvla_ros.bench.detector import sim_camera
+    from skipvla_ros.standins.expert import ScriptedExpert, run_episode
+    from skipvla_ros.standins.yam_sim import YamSim
+
+    sim = YamSim("single", seed=seed, colour="red", camera_config=sim_camera())
+    expert = ScriptedExpert("single", colour="red", control_rate_hz=30.0)
+    bag = recording.EpisodeBag(folder)
+    step = {"n": 0, "obs": 0}
+
+    def write(topic, msg, t):
+        bag.write(topic, recording.msgtype_name(type(msg)), serialize_message(msg), int(t * 1e9))
+
+    def on_action(_action):
+        t = 100.0 + sim.time
+        stamp = conversions.to_time(t)
+        q = sim.joint_positions()
+        write(topics.JOINT_STATES, conversions.joint_state_msg(robot_model.ALL_JOINTS, q, np.zeros(7), stamp), t)
+        if step["n"] % CAMERA_EVERY == 0:
+            rgb, depth = sim.render_workspace(320, 240)
+            fx, fy, cx, cy = sim.intrinsics(320, 240)
+            write(topics.OBS_WORKSPACE_INFO, conversions.camera_info_msg(320, 240, fx, fy, cx, cy, stamp, "ws"), t)
+            write(topics.OBS_WORKSPACE_RGB, conversions.image_to_msg(rgb, "rgb8", stamp, "ws"), t)
+            write(topics.OBS_WORKSPACE_DEPTH, conversions.image_to_msg(np.nan_to_num(depth), "32FC1", stamp, "ws"), t)
+            if step["obs"] != drop_wrist_at:
+                wrist = sim.render_wrist(160, 120)
+                write(topics.OBS_WRIST_RGB, conversions.image_to_msg(wrist, "rgb8", stamp, "wr"), t)
+            step["obs"] += 1
+        step["n"] += 1
+
+    write(topics.TASK, String(data=sim.task_text()), 100.0)
+    try:
+        result = run_episode(sim, expert, timeout_s=40.0, on_action=on_action, stop_at_success=False)
+    finally:
+        expert.close()
+        sim.close()
+        bag.close()
+    assert result["success"]
+    recording.write_json(folder / "summary.json", {"episode": 1, "task": "put the red block in the box",
+                                                   "result": "success", "reason": "/sim/task_success"})
+    return step["obs"]
+
+
+@pytest.fixture(scope="module")
+def converted(tmp_path_factory):
+    episodes = tmp_path_factory.mktemp("episodes")
+    observations = write_episode_bag(episodes / "ep1_20261218T000000", seed=0, drop_wrist_at=3)
+    failed = episodes / "ep2_20261218T000100"
+    shutil.copytree(episodes / "ep1_20261218T000000", failed)
+    summary = json.loads((failed / "summary.json").read_text())
+    recording.write_json(failed / "summary.json", {**summary, "episode": 2, "result": "timeout"})
+    out = tmp_path_factory.mktemp("ds") / "ds"
+    assert cli.main(["dataset-from-bags", str(episodes), "--out", str(out), "--params", "sim.yaml"]) == 0
+    assert cli.main(["label", str(out)]) == 0
+    return out, observations
+
+
+def test_bags_become_a_dataset_of_the_schema(converted):
+    from skipvla_ros.training.dataset import SIDECAR, DemoDataset
+
+    out, observations = converted
+    ds = DemoDataset(out)
+    assert ds.fps == 5 and len(ds.episodes) == 1                      # the timed-out episode is skipped
+    assert len(ds) == observations - 1                               # the one without its wrist image dropped
+    assert set(ds.tasks) == {"put the red block in the box"}
+    rgb, depth = ds.workspace(0)
+    assert rgb.shape == (240, 320, 3) and 0.3 < np.median(depth[depth > 0]) < 1.5
+    assert ds.images(0)["wrist"].shape == (120, 160, 3)
+    # actions: the next frame's state
+    actions = np.stack(ds.lerobot.hf_dataset.with_format("numpy", columns=["action"])[:]["action"])
+    assert np.allclose(actions[:-1], ds.state[1:], atol=1e-6)
+    meta = json.loads((out / SIDECAR).read_text())
+    T = np.asarray(meta["cameras"]["workspace"]["T_base_camera_optical"])
+    assert np.allclose(T[:3, 3], [0.58, -0.25, 0.55])               # sim.yaml's box_detector calibration
+    assert meta["cameras"]["workspace"]["width"] == 320 and meta["cameras"]["workspace"]["fx"] > 0
+
+
+def test_labels_of_the_converted_bags_find_the_grasp_and_the_release(converted):
+    from skipvla_ros.training.label import load_labels
+
+    labels = load_labels(converted[0])
+    assert list(labels["seg_kind"]) == ["grasp", "release"]
+    assert np.mean(labels["target"] >= 0) > 0.6
+    for seg, kind in enumerate(labels["seg_kind"]):
+        rows = np.flatnonzero((labels["segment"] == seg) & (labels["target"] >= 0))
+        width = labels["boxes"][rows, labels["target"][rows], 3]
+        assert np.all(width > 0.12) if kind == "release" else np.all(width < 0.07)
+
+
+def test_no_episode_bag_is_a_clear_error(tmp_path):
+    from skipvla_ros.training.from_bags import convert
+
+    with pytest.raises(FileNotFoundError, match="no episode bags"):
+        convert(tmp_path, tmp_path / "ds", params_file="sim.yaml")
