@@ -17,8 +17,10 @@ CAMERA_EVERY = 6          # control steps (30 Hz) per observation: 5 Hz, as a re
 
 
 def write_episode_bag(folder, seed: int, drop_wrist_at: int) -> int:
-    """One `single` episode of the stand-in expert as a recorder bag; returns the observations written. The
-    wrist image of observation ``drop_wrist_at`` is left out (the recorder downsamples each topic on its own)."""
+    """One `single` episode of the stand-in expert as a recorder bag, with a pre-roll (an observation before
+    the first mode of the episode) and a post-roll (observations after "done", the stand-in reset); returns
+    the observations written while the episode ran. The wrist image of the ``drop_wrist_at``-th of those is
+    left out (the recorder downsamples each topic on its own)."""
     from skipvla_ros.bench.detector import sim_camera
     from skipvla_ros.standins.expert import ScriptedExpert, run_episode
     from skipvla_ros.standins.yam_sim import YamSim
@@ -31,26 +33,40 @@ def write_episode_bag(folder, seed: int, drop_wrist_at: int) -> int:
     def write(topic, msg, t):
         bag.write(topic, recording.msgtype_name(type(msg)), serialize_message(msg), int(t * 1e9))
 
-    def on_action(_action):
-        t = 100.0 + sim.time
+    def observe(t, wrist=True):
         stamp = conversions.to_time(t)
         q = sim.joint_positions()
         write(topics.JOINT_STATES, conversions.joint_state_msg(robot_model.ALL_JOINTS, q, np.zeros(7), stamp), t)
+        rgb, depth = sim.render_workspace(320, 240)
+        fx, fy, cx, cy = sim.intrinsics(320, 240)
+        write(topics.OBS_WORKSPACE_INFO, conversions.camera_info_msg(320, 240, fx, fy, cx, cy, stamp, "ws"), t)
+        write(topics.OBS_WORKSPACE_RGB, conversions.image_to_msg(rgb, "rgb8", stamp, "ws"), t)
+        write(topics.OBS_WORKSPACE_DEPTH, conversions.image_to_msg(np.nan_to_num(depth), "32FC1", stamp, "ws"), t)
+        if wrist:
+            write(topics.OBS_WRIST_RGB, conversions.image_to_msg(sim.render_wrist(160, 120), "rgb8", stamp, "wr"), t)
+
+    def on_action(_action):
+        t = 100.0 + sim.time
         if step["n"] % CAMERA_EVERY == 0:
-            rgb, depth = sim.render_workspace(320, 240)
-            fx, fy, cx, cy = sim.intrinsics(320, 240)
-            write(topics.OBS_WORKSPACE_INFO, conversions.camera_info_msg(320, 240, fx, fy, cx, cy, stamp, "ws"), t)
-            write(topics.OBS_WORKSPACE_RGB, conversions.image_to_msg(rgb, "rgb8", stamp, "ws"), t)
-            write(topics.OBS_WORKSPACE_DEPTH, conversions.image_to_msg(np.nan_to_num(depth), "32FC1", stamp, "ws"), t)
-            if step["obs"] != drop_wrist_at:
-                wrist = sim.render_wrist(160, 120)
-                write(topics.OBS_WRIST_RGB, conversions.image_to_msg(wrist, "rgb8", stamp, "wr"), t)
+            observe(t, wrist=step["obs"] != drop_wrist_at)
             step["obs"] += 1
+        else:
+            stamp = conversions.to_time(t)
+            q = sim.joint_positions()
+            write(topics.JOINT_STATES, conversions.joint_state_msg(robot_model.ALL_JOINTS, q, np.zeros(7), stamp), t)
         step["n"] += 1
 
-    write(topics.TASK, String(data=sim.task_text()), 100.0)
+    write(topics.MODE, String(data="idle"), 99.0)
+    observe(99.5)                                    # pre-roll: before the episode
+    write(topics.TASK, String(data=sim.task_text()), 99.9)
+    write(topics.MODE, String(data="vla"), 99.99)
     try:
         result = run_episode(sim, expert, timeout_s=40.0, on_action=on_action, stop_at_success=False)
+        end = 100.0 + sim.time + 0.01
+        write(topics.MODE, String(data="done"), end)
+        sim.reset(seed)                              # post-roll: the next layout, the arm home, fingers open
+        for k in range(3):
+            observe(end + 0.2 * (k + 1))
     finally:
         expert.close()
         sim.close()
@@ -81,7 +97,7 @@ def test_bags_become_a_dataset_of_the_schema(converted):
     out, observations = converted
     ds = DemoDataset(out)
     assert ds.fps == 5 and len(ds.episodes) == 1                      # the timed-out episode is skipped
-    assert len(ds) == observations - 1                               # the one without its wrist image dropped
+    assert len(ds) == observations - 1        # the one without its wrist image dropped, pre- and post-roll cut
     assert set(ds.tasks) == {"put the red block in the box"}
     rgb, depth = ds.workspace(0)
     assert rgb.shape == (240, 320, 3) and 0.3 < np.median(depth[depth > 0]) < 1.5

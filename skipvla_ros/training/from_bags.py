@@ -9,7 +9,10 @@ episode folder (``metadata.yaml`` and ``summary.json``, as the recorder writes t
 recorder is repaired when the recorder starts again):
 
 - a frame is an observation whose three images carry the same stamp (an incomplete one is dropped and
-  counted: the recorder downsamples each topic on its own), at most ``fps`` a second;
+  counted: the recorder downsamples each topic on its own), at most ``fps`` a second, received while the
+  episode ran: from the first ``/skipvla/mode`` of a running episode (planner, vla, fault) to the first after
+  it that is not (the bag's pre- and post-roll hold the scene before and after: the stand-in's reset, the arm
+  going home), the whole bag when it holds no mode;
 - its state is the joint state nearest that stamp (none within ``max_state_gap_s``: the frame is dropped and
   counted), its action the next frame's state (where the arm was at the next frame: the bags hold the arm's
   commands as trajectories, not as targets per frame), its task the episode's (``summary.json``);
@@ -36,12 +39,13 @@ OBSERVATION = ("workspace", "depth", "wrist")
 
 def _topics():
     from sensor_msgs.msg import CameraInfo, Image, JointState
+    from std_msgs.msg import String
 
     from skipvla_ros import topics
 
     return {topics.OBS_WORKSPACE_RGB: ("workspace", Image), topics.OBS_WORKSPACE_DEPTH: ("depth", Image),
             topics.OBS_WRIST_RGB: ("wrist", Image), topics.OBS_WORKSPACE_INFO: ("info", CameraInfo),
-            topics.JOINT_STATES: ("joints", JointState)}
+            topics.JOINT_STATES: ("joints", JointState), topics.MODE: ("mode", String)}
 
 
 def episode_folders(root: str | Path) -> list[Path]:
@@ -51,6 +55,20 @@ def episode_folders(root: str | Path) -> list[Path]:
     if (root / "metadata.yaml").is_file():
         return [root]
     return sorted(p.parent for p in root.glob("*/metadata.yaml"))
+
+
+def episode_span(modes: list[tuple[int, str]]) -> tuple[float, float]:
+    """(begin, end) in the bag's time of the episode from its ``/skipvla/mode`` messages (time, mode) in
+    order: the first running mode to the first mode after it that is not running; (-inf, inf) without modes."""
+    from skipvla_ros.core.episode import ACTIVE_MODES
+
+    if not modes:
+        return -np.inf, np.inf
+    starts = [t for t, mode in modes if mode in ACTIVE_MODES]
+    if not starts:
+        return np.inf, np.inf
+    ends = [t for t, mode in modes if t > starts[0] and mode not in ACTIVE_MODES]
+    return starts[0], ends[0] if ends else np.inf
 
 
 def read_episode(folder: Path, fps: float, max_state_gap_s: float) -> tuple[list[dict], dict]:
@@ -63,14 +81,17 @@ def read_episode(folder: Path, fps: float, max_state_gap_s: float) -> tuple[list
     from skipvla_ros.core import robot_model
 
     wanted = _topics()
-    states_t, states, info = [], [], None
+    states_t, states, info, modes = [], [], None, []
     images: dict[int, dict] = {}
+    received: dict[int, int] = {}           # stamp -> the bag's time of its first image
     with Reader(folder) as reader:
         connections = [c for c in reader.connections if c.topic in wanted]
-        for connection, _, raw in reader.messages(connections=connections):
+        for connection, t_bag, raw in reader.messages(connections=connections):
             kind, cls = wanted[connection.topic]
             msg = deserialize_message(raw, cls)
-            if kind == "joints":
+            if kind == "mode":
+                modes.append((t_bag, msg.data))
+            elif kind == "joints":
                 try:
                     q = conversions.joint_positions(msg, robot_model.ALL_JOINTS)
                 except conversions.ConversionError:
@@ -80,13 +101,19 @@ def read_episode(folder: Path, fps: float, max_state_gap_s: float) -> tuple[list
             elif kind == "info":
                 info = info or msg
             else:
-                images.setdefault(conversions.time_ns(msg.header.stamp), {})[kind] = msg
+                stamp_ns = conversions.time_ns(msg.header.stamp)
+                images.setdefault(stamp_ns, {})[kind] = msg
+                received.setdefault(stamp_ns, t_bag)
+    begin, end = episode_span(modes)
     order = np.argsort(states_t)
     states_t, states = [states_t[k] for k in order], [states[k] for k in order]
-    counts = {"observations": len(images), "incomplete": 0, "no_state": 0, "info": info}
+    counts = {"observations": len(images), "incomplete": 0, "no_state": 0, "outside": 0, "info": info}
     frames, last = [], -np.inf
     for stamp_ns in sorted(images):
         observation = images.pop(stamp_ns)      # the messages go as their arrays come
+        if not begin <= received[stamp_ns] < end:
+            counts["outside"] += 1
+            continue
         if any(k not in observation for k in OBSERVATION):
             counts["incomplete"] += 1
             continue
@@ -130,7 +157,7 @@ def convert(episodes: str | Path, out: str | Path, params_file: str = "yam.yaml"
     names = schema.Schema()
     ds, sizes = None, None
     summary = {"dataset": str(Path(out).expanduser().resolve()), "fps": int(fps), "episodes": 0, "frames": 0,
-               "skipped": {}, "incomplete": 0, "no_state": 0}
+               "skipped": {}, "incomplete": 0, "no_state": 0, "outside": 0}
     try:
         for folder in tqdm(folders, desc="convert", unit="episode", disable=not progress):
             summary_file = folder / "summary.json"
@@ -142,8 +169,8 @@ def convert(episodes: str | Path, out: str | Path, params_file: str = "yam.yaml"
                 summary["skipped"][folder.name] = "no task in summary.json"
                 continue
             frames, counts = read_episode(folder, fps, max_state_gap_s)
-            summary["incomplete"] += counts["incomplete"]
-            summary["no_state"] += counts["no_state"]
+            for key in ("incomplete", "no_state", "outside"):
+                summary[key] += counts[key]
             if len(frames) < 2:
                 summary["skipped"][folder.name] = f"{len(frames)} complete observations"
                 continue
@@ -200,5 +227,6 @@ def run_cli(args) -> int:
     for name, why in summary["skipped"].items():
         print(f"skipped {name}: {why}")
     print(f"{summary['dataset']}: {summary['episodes']} episodes, {summary['frames']} frames at {summary['fps']} fps;"
-          f" observations dropped: {summary['incomplete']} incomplete, {summary['no_state']} without a joint state")
+          f" observations dropped: {summary['incomplete']} incomplete, {summary['no_state']} without a joint state,"
+          f" {summary['outside']} before or after the episode")
     return 0
