@@ -20,6 +20,7 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "demo": ("skipvla_ros.demo", "run the graph on the PyBullet stand-in and print what happened (make demo)"),
     "params": ("skipvla_ros.params_cli", "every node's parameters with default and help (Markdown)"),
+    "report": ("skipvla_ros.report", "the paper's table and CDF plot from the recorder's episodes, per task and mode"),
     # Watching a running graph (what ros2 topic echo does on a ROS install)
     "echo": ("skipvla_ros.monitor:echo", "print a topic's messages field by field, like ros2 topic echo"),
     "status": ("skipvla_ros.monitor:status", "the operator's screen: mode, episode, queries, last switch"),

@@ -40,7 +40,7 @@ def graph_overrides(assets: dict, task: str, latency_s: float, seed: int) -> dic
 class Row:
     task: str
     mode: str
-    latency_s: float
+    latency_s: float | None      # the emulated VLA latency [s]; None: not emulated (recorded episodes)
     records: list[EpisodeRecord]
 
     @property
@@ -182,7 +182,7 @@ def cdf_plot(rows: list[Row], path: str | Path, title: str) -> Path:
             budgets = np.linspace(0, max(wall) * 1.1, 200)
             rate = [100.0 * sum(w <= b for w in wall) / len(row.records) for b in budgets]
             ax.plot(budgets, rate, label=f"{row.mode} ({len(row.successes)}/{len(row.records)})")
-        ax.set_title(f"{task}: {TASKS[task]}", fontsize=9)
+        ax.set_title(f"{task}: {TASKS[task]}" if task in TASKS else task, fontsize=9)
         ax.set_xlabel("wall-clock budget (s)")
         ax.set_ylabel("success rate (%)")
         ax.set_ylim(0, 105)
