@@ -107,6 +107,8 @@ arbiter:
 
 recorder:
   ros__parameters:
-    # Every episode on the robot: ep<number>_<time>/ with an MCAP rosbag2 and summary.json.
+    # Every episode on the robot: ep<number>_<time>/ with an MCAP rosbag2 and summary.json (`skipvla report`
+    # tabulates them). To train the scorer on them (`skipvla dataset-from-bags`), keep the whole observation:
+    # the workspace rgb, depth and camera_info and the wrist rgb at 5 Hz (README: training the scorer).
     output_dir: ~/.cache/skipvla_ros/episodes
     downsampled_topics: ["/joint_states=20", "/skipvla/obs/workspace/rgb=1", "/skipvla/obs/wrist/rgb=1"]
