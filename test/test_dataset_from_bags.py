@@ -16,11 +16,11 @@ from skipvla_ros.core import robot_model
 CAMERA_EVERY = 6          # control steps (30 Hz) per observation: 5 Hz, as a recorder downsampled to 5 Hz keeps
 
 
-def write_episode_bag(folder, seed: int, drop_wrist_at: int) -> int:
+def write_episode_bag(folder, seed: int, drop_wrist_at: int, bgr_wrist_at: int) -> int:
     """One `single` episode of the stand-in expert as a recorder bag, with a pre-roll (an observation before
     the first mode of the episode) and a post-roll (observations after "done", the stand-in reset); returns
     the observations written while the episode ran. The wrist image of the ``drop_wrist_at``-th of those is
-    left out (the recorder downsamples each topic on its own)."""
+    left out (the recorder downsamples each topic on its own), the ``bgr_wrist_at``-th's is bgr8."""
     from skipvla_ros.bench.detector import sim_camera
     from skipvla_ros.standins.expert import ScriptedExpert, run_episode
     from skipvla_ros.standins.yam_sim import YamSim
@@ -33,7 +33,7 @@ def write_episode_bag(folder, seed: int, drop_wrist_at: int) -> int:
     def write(topic, msg, t):
         bag.write(topic, recording.msgtype_name(type(msg)), serialize_message(msg), int(t * 1e9))
 
-    def observe(t, wrist=True):
+    def observe(t, wrist="rgb8"):
         stamp = conversions.to_time(t)
         q = sim.joint_positions()
         write(topics.JOINT_STATES, conversions.joint_state_msg(robot_model.ALL_JOINTS, q, np.zeros(7), stamp), t)
@@ -43,12 +43,12 @@ def write_episode_bag(folder, seed: int, drop_wrist_at: int) -> int:
         write(topics.OBS_WORKSPACE_RGB, conversions.image_to_msg(rgb, "rgb8", stamp, "ws"), t)
         write(topics.OBS_WORKSPACE_DEPTH, conversions.image_to_msg(np.nan_to_num(depth), "32FC1", stamp, "ws"), t)
         if wrist:
-            write(topics.OBS_WRIST_RGB, conversions.image_to_msg(sim.render_wrist(160, 120), "rgb8", stamp, "wr"), t)
+            write(topics.OBS_WRIST_RGB, conversions.image_to_msg(sim.render_wrist(160, 120), wrist, stamp, "wr"), t)
 
     def on_action(_action):
         t = 100.0 + sim.time
         if step["n"] % CAMERA_EVERY == 0:
-            observe(t, wrist=step["obs"] != drop_wrist_at)
+            observe(t, wrist={drop_wrist_at: None, bgr_wrist_at: "bgr8"}.get(step["obs"], "rgb8"))
             step["obs"] += 1
         else:
             stamp = conversions.to_time(t)
@@ -80,7 +80,7 @@ def write_episode_bag(folder, seed: int, drop_wrist_at: int) -> int:
 @pytest.fixture(scope="module")
 def converted(tmp_path_factory):
     episodes = tmp_path_factory.mktemp("episodes")
-    observations = write_episode_bag(episodes / "ep1_20261218T000000", seed=0, drop_wrist_at=3)
+    observations = write_episode_bag(episodes / "ep1_20261218T000000", seed=0, drop_wrist_at=3, bgr_wrist_at=5)
     failed = episodes / "ep2_20261218T000100"
     shutil.copytree(episodes / "ep1_20261218T000000", failed)
     summary = json.loads((failed / "summary.json").read_text())
@@ -97,7 +97,7 @@ def test_bags_become_a_dataset_of_the_schema(converted):
     out, observations = converted
     ds = DemoDataset(out)
     assert ds.fps == 5 and len(ds.episodes) == 1                      # the timed-out episode is skipped
-    assert len(ds) == observations - 1        # the one without its wrist image dropped, pre- and post-roll cut
+    assert len(ds) == observations - 2        # without its wrist image, with a bgr8 one; pre- and post-roll cut
     assert set(ds.tasks) == {"put the red block in the box"}
     rgb, depth = ds.workspace(0)
     assert rgb.shape == (240, 320, 3) and 0.3 < np.median(depth[depth > 0]) < 1.5

@@ -12,7 +12,8 @@ recorder is repaired when the recorder starts again):
   counted: the recorder downsamples each topic on its own), at most ``fps`` a second, received while the
   episode ran: from the first ``/skipvla/mode`` of a running episode (planner, vla, fault) to the first after
   it that is not (the bag's pre- and post-roll hold the scene before and after: the stand-in's reset, the arm
-  going home), the whole bag when it holds no mode;
+  going home), the whole bag when it holds no mode; one whose image cannot be read (another encoding than
+  rgb8 and a depth one, data not matching the size) is dropped and counted;
 - its state is the joint state nearest that stamp (none within ``max_state_gap_s``: the frame is dropped and
   counted), its action the next frame's state (where the arm was at the next frame: the bags hold the arm's
   commands as trajectories, not as targets per frame), its task the episode's (``summary.json``);
@@ -107,7 +108,8 @@ def read_episode(folder: Path, fps: float, max_state_gap_s: float) -> tuple[list
     begin, end = episode_span(modes)
     order = np.argsort(states_t)
     states_t, states = [states_t[k] for k in order], [states[k] for k in order]
-    counts = {"observations": len(images), "incomplete": 0, "no_state": 0, "outside": 0, "info": info}
+    counts = {"observations": len(images), "incomplete": 0, "no_state": 0, "outside": 0, "unreadable": 0,
+              "info": info}
     frames, last = [], -np.inf
     for stamp_ns in sorted(images):
         observation = images.pop(stamp_ns)      # the messages go as their arrays come
@@ -118,7 +120,7 @@ def read_episode(folder: Path, fps: float, max_state_gap_s: float) -> tuple[list
             counts["incomplete"] += 1
             continue
         t = stamp_ns * 1e-9
-        if t - last < 1.0 / fps - 1e-3:
+        if t - last < 0.9 / fps:             # at most fps a second, with room for the stamps' jitter
             continue
         k = bisect.bisect_left(states_t, t)
         near = [j for j in (k - 1, k) if 0 <= j < len(states_t)]
@@ -126,10 +128,14 @@ def read_episode(folder: Path, fps: float, max_state_gap_s: float) -> tuple[list
         if j is None or abs(states_t[j] - t) > max_state_gap_s:
             counts["no_state"] += 1
             continue
-        frames.append({"workspace": conversions.msg_to_image(observation["workspace"], "rgb8"),
-                       "depth": conversions.depth_metres(observation["depth"]),
-                       "wrist": conversions.msg_to_image(observation["wrist"], "rgb8"),
-                       "state": states[j].astype(np.float32), "stamp": t})
+        try:
+            frames.append({"workspace": conversions.msg_to_image(observation["workspace"], "rgb8"),
+                           "depth": conversions.depth_metres(observation["depth"]),
+                           "wrist": conversions.msg_to_image(observation["wrist"], "rgb8"),
+                           "state": states[j].astype(np.float32), "stamp": t})
+        except conversions.ConversionError:     # another encoding, data not matching the size
+            counts["unreadable"] += 1
+            continue
         last = t
     return frames, counts
 
@@ -157,7 +163,7 @@ def convert(episodes: str | Path, out: str | Path, params_file: str = "yam.yaml"
     names = schema.Schema()
     ds, sizes = None, None
     summary = {"dataset": str(Path(out).expanduser().resolve()), "fps": int(fps), "episodes": 0, "frames": 0,
-               "skipped": {}, "incomplete": 0, "no_state": 0, "outside": 0}
+               "skipped": {}, "incomplete": 0, "no_state": 0, "outside": 0, "unreadable": 0}
     try:
         for folder in tqdm(folders, desc="convert", unit="episode", disable=not progress):
             summary_file = folder / "summary.json"
@@ -169,7 +175,7 @@ def convert(episodes: str | Path, out: str | Path, params_file: str = "yam.yaml"
                 summary["skipped"][folder.name] = "no task in summary.json"
                 continue
             frames, counts = read_episode(folder, fps, max_state_gap_s)
-            for key in ("incomplete", "no_state", "outside"):
+            for key in ("incomplete", "no_state", "outside", "unreadable"):
                 summary[key] += counts[key]
             if len(frames) < 2:
                 summary["skipped"][folder.name] = f"{len(frames)} complete observations"
@@ -228,5 +234,5 @@ def run_cli(args) -> int:
         print(f"skipped {name}: {why}")
     print(f"{summary['dataset']}: {summary['episodes']} episodes, {summary['frames']} frames at {summary['fps']} fps;"
           f" observations dropped: {summary['incomplete']} incomplete, {summary['no_state']} without a joint state,"
-          f" {summary['outside']} before or after the episode")
+          f" {summary['outside']} before or after the episode, {summary['unreadable']} unreadable")
     return 0
