@@ -33,10 +33,14 @@ def write_episode_bag(folder, seed: int, drop_wrist_at: int, bgr_wrist_at: int) 
     def write(topic, msg, t):
         bag.write(topic, recording.msgtype_name(type(msg)), serialize_message(msg), int(t * 1e9))
 
+    def joint_state(t):
+        msg = conversions.joint_state_msg(robot_model.ALL_JOINTS, sim.joint_positions(), np.zeros(7),
+                                          conversions.to_time(t))
+        write(topics.JOINT_STATES, msg, t)
+
     def observe(t, wrist="rgb8"):
         stamp = conversions.to_time(t)
-        q = sim.joint_positions()
-        write(topics.JOINT_STATES, conversions.joint_state_msg(robot_model.ALL_JOINTS, q, np.zeros(7), stamp), t)
+        joint_state(t)
         rgb, depth = sim.render_workspace(320, 240)
         fx, fy, cx, cy = sim.intrinsics(320, 240)
         write(topics.OBS_WORKSPACE_INFO, conversions.camera_info_msg(320, 240, fx, fy, cx, cy, stamp, "ws"), t)
@@ -51,9 +55,7 @@ def write_episode_bag(folder, seed: int, drop_wrist_at: int, bgr_wrist_at: int) 
             observe(t, wrist={drop_wrist_at: None, bgr_wrist_at: "bgr8"}.get(step["obs"], "rgb8"))
             step["obs"] += 1
         else:
-            stamp = conversions.to_time(t)
-            q = sim.joint_positions()
-            write(topics.JOINT_STATES, conversions.joint_state_msg(robot_model.ALL_JOINTS, q, np.zeros(7), stamp), t)
+            joint_state(t)
         step["n"] += 1
 
     write(topics.MODE, String(data="idle"), 99.0)

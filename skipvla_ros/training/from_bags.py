@@ -145,20 +145,18 @@ def convert(episodes: str | Path, out: str | Path, params_file: str = "yam.yaml"
             progress: bool = True) -> dict:
     """Write the episodes under ``episodes`` to ``out``; returns a summary (episodes written and skipped, with
     the reasons, frames, dropped observations)."""
-    import yaml
     from lerobot.utils.utils import SuppressProgressBars
     from tqdm import tqdm
 
-    from skipvla_ros import rosenv
     from skipvla_ros.core import transforms
     from skipvla_ros.nodes.box_detector import BoxDetectorParams
+    from skipvla_ros.training.label import detector_params
 
     folders = episode_folders(episodes)
     if not folders:
         raise FileNotFoundError(f"{episodes}: no episode bags (folders with metadata.yaml) under it")
-    section = yaml.safe_load(rosenv.config_path(params_file).read_text()).get("box_detector", {})
     extrinsics = {**{k: getattr(BoxDetectorParams(), k) for k in ("camera_translation", "camera_quaternion")},
-                  **section.get("ros__parameters", {})}
+                  **detector_params(params_file)}
     T = transforms.pose_matrix(extrinsics["camera_translation"], extrinsics["camera_quaternion"])
     names = schema.Schema()
     ds, sizes = None, None

@@ -43,15 +43,19 @@ class LabelConfig:
     params: str = "sim.yaml"      # ROS params file whose box_detector section sets the detector
 
 
+def detector_params(params_file: str) -> dict:
+    """The ``box_detector`` node's parameters in a ROS params file (a name in config/ or a path)."""
+    from skipvla_ros import rosenv
+    from skipvla_ros.runner import read_params
+
+    return read_params(rosenv.config_path(params_file)).get("box_detector", {}).get("ros__parameters", {})
+
+
 def make_detector(params_file: str):
     """(Detector, remove_arm, arm_margin, settings dict) from a params file's ``box_detector`` section."""
-    import yaml
-
-    from skipvla_ros import rosenv
     from skipvla_ros.core import detection
 
-    section = yaml.safe_load(rosenv.config_path(params_file).read_text()).get("box_detector", {})
-    p = section.get("ros__parameters", {})
+    p = detector_params(params_file)
     names = {f.name for f in dataclasses.fields(detection.DetectorConfig)}
     kwargs = {k: (tuple(v) if isinstance(v, list) else v) for k, v in p.items() if k in names}
     config = detection.DetectorConfig(**kwargs)
