@@ -24,6 +24,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     # Watching a running graph (what ros2 topic echo does on a ROS install)
     "echo": ("skipvla_ros.monitor:echo", "print a topic's messages field by field, like ros2 topic echo"),
     "status": ("skipvla_ros.monitor:status", "the operator's screen: mode, episode, queries, last switch"),
+    "calibrate-camera": ("skipvla_ros.calibrate", "the workspace camera's extrinsics from a ChArUco board on the"
+                         " gripper (eye-to-hand; moves the arm)"),
     # VLA (issue 4)
     "make-tiny-policy": ("skipvla_ros.vla.cli", "build a tiny SmolVLA checkpoint offline (test asset, random weights)"),
     # Target scorer (issue 5)

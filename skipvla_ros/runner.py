@@ -48,6 +48,11 @@ def read_params(path: Path) -> dict:
     return data
 
 
+def node_params(params_file: str, node: str) -> dict:
+    """The ``ros__parameters`` of ``node`` in a ROS params file (a name in config/ or a path); {} if none."""
+    return read_params(rosenv.config_path(params_file)).get(node, {}).get("ros__parameters", {})
+
+
 def node_names(path: Path) -> list[str]:
     """Node names of a params file in file order, without the ``/**`` wildcard section."""
     return [name.lstrip("/") for name in read_params(path) if name not in ("/**", "**")]

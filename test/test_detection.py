@@ -7,7 +7,7 @@ import pytest
 from synthetic_scene import CAMERA_POSE, SyntheticScene, camera, colour, look_at, standard_scene
 
 from skipvla_ros.core.detection import (
-    Box, BoxTracker, CameraModel, DetectionError, Detector, DetectorConfig, FastSamSource, make_mask_source)
+    Box, BoxTracker, CameraModel, DetectionError, Detector, FastSamSource, make_mask_source)
 
 CAM = camera()
 

@@ -37,9 +37,9 @@ def main(argv: list[str] | None = None) -> int:
                         " default: the demo's, trained on single), or one per task: single=DIR,multi=DIR,stack=DIR")
     args = parser.parse_args(argv)
 
-    from skipvla_ros import experiment, rosenv
+    from skipvla_ros import experiment
     from skipvla_ros.assets import ensure_demo_assets
-    from skipvla_ros.runner import Graph, read_params
+    from skipvla_ros.runner import Graph, node_params
 
     if args.quick:
         plan = [(0.25, ("single",), ("skipvla", "vla_only"), args.episodes or 3)]
@@ -86,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
                                 f"PyBullet stand-in, scripted VLA stand-in, latency {latency:.2f} s")
     from skipvla_ros.nodes.planner import PlannerParams
 
-    section = read_params(rosenv.config_path("sim.yaml")).get("planner", {}).get("ros__parameters", {})
+    section = node_params("sim.yaml", "planner")
     defaults = PlannerParams()
     clearance = section.get("clearance", defaults.clearance)
     scales = {k: section.get(k, getattr(defaults, k)) for k in ("velocity_scale", "acceleration_scale")}

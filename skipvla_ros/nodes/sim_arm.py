@@ -69,6 +69,9 @@ class SimArmParams(robot_model.LimitParams):
                                                " scripted VLA stand-in, which matches them to its observation)",
                                                low=0.1, high=100.0)
     rtf_warn_below: float = params.param(0.9, "warn when the real-time factor falls below this", low=0.0, high=1.0)
+    calibration_board: bool = params.param(
+        False, "STAND-IN for a calibration session: the cameras see the default ChArUco board held by the"
+        " gripper (yam_sim.BOARD_MOUNT; no collision), for `skipvla calibrate-camera`")
 
 
 def _status(name: str, level: int, message: str, values: dict) -> DiagnosticStatus:
@@ -126,7 +129,8 @@ class SimArm(Node):
         self.physics_thread = rosnode.start_thread(self._physics_loop, "physics")
         self.render = None
         if self.p.camera_rate_hz > 0:
-            self.render = RenderWorker(task=self.p.task, seed=self.seed, colour=self.p.colour, camera_config=camera)
+            self.render = RenderWorker(task=self.p.task, seed=self.seed, colour=self.p.colour, camera_config=camera,
+                                       calibration_board=self.p.calibration_board)
             self.camera_thread = rosnode.start_thread(self._camera_loop, "cameras")
         self.get_logger().info(
             f"PyBullet YAM stand-in up: task {self.p.task!r} ({self.sim.task_text()}), seed {self.seed},"

@@ -17,17 +17,22 @@ Joints are driven by position control with realistic efforts (:meth:`set_arm_tar
 workspace RGB-D camera (extrinsics from ``camera_config``) and a wrist colour camera riding on the
 gripper, both with ROS optical frames (z forward, x right, y down). :meth:`snapshot` /
 :meth:`apply_snapshot` mirror the state into another instance (a render worker) without stepping it.
+With ``calibration_board``, a ChArUco board (:class:`skipvla_ros.core.handeye.Board`, the default one) is
+held by the gripper at :data:`BOARD_MOUNT`, seen by the cameras only (no collision, no mass): the stand-in
+for a calibration session of ``skipvla calibrate-camera``.
 """
 
 from __future__ import annotations
 
+import os
+import tempfile
 from dataclasses import dataclass, field
 
 import numpy as np
 import pybullet as p
 from scipy.spatial.transform import Rotation
 
-from skipvla_ros.core import robot_model
+from skipvla_ros.core import handeye, robot_model
 
 TASKS = ("single", "multi", "stack")
 COLOURS = {"red": (0.85, 0.12, 0.1, 1.0), "green": (0.1, 0.65, 0.2, 1.0), "blue": (0.1, 0.25, 0.85, 1.0)}
@@ -44,6 +49,15 @@ TABLE_CENTRE_X = 0.3
 FRICTION = 1.0
 SPINNING_FRICTION = 0.02   # [m] torsional friction of the finger pads and blocks: a grasped block does not pivot
 HOME_Q = (0.0, 1.0, 1.0, -np.pi / 2, 0.0, -np.pi / 2)  # arm ready pose: TCP top-down at (0.12, 0, 0.15)
+# T_tcp_board of the calibration board (its OpenCV frame: origin at a corner, x, y along its edges, z into
+# it): beside the fingers on the TCP's -y side, facing out, centred on the closing axis (x) and on the TCP.
+BOARD_MOUNT = np.array([[1.0, 0.0, 0.0, -0.0875],
+                        [0.0, 0.0, 1.0, -0.05],
+                        [0.0, -1.0, 0.0, 0.07],
+                        [0.0, 0.0, 0.0, 1.0]])
+# Arm joints [rad] where the default workspace camera sees the whole board, its face towards the camera,
+# the TCP at (0.33, -0.05, 0.25): a calibration session's start pose on the stand-in.
+BOARD_VIEW_Q = (0.089, 1.326, 1.342, -0.992, 0.493, 0.61)
 
 # Layout region (polar about the base z axis, in front of the arm): within top-down reach up to the
 # hover heights the expert uses (checked by test_yam_sim over many seeds).
@@ -129,7 +143,7 @@ class YamSim(robot_model.PyBulletClient):
     """STAND-IN PyBullet world of the YAM arm; see the module docstring."""
 
     def __init__(self, task: str = "single", seed: int = 0, colour: str = "red", time_step: float = 1.0 / 240.0,
-                 gui: bool = False, camera_config: dict | None = None):
+                 gui: bool = False, camera_config: dict | None = None, calibration_board: bool = False):
         if task not in TASKS:
             raise ValueError(f"unknown task {task!r}; one of {TASKS}")
         if colour not in COLOURS:
@@ -147,6 +161,7 @@ class YamSim(robot_model.PyBulletClient):
         p.setGravity(0, 0, -9.81, physicsClientId=self._client)
         p.setTimeStep(self.time_step, physicsClientId=self._client)
         self._build()
+        self._board = self._make_board() if calibration_board else None
         self.seed = int(seed)
         self.time = 0.0
         self._layout(self.seed)
@@ -188,6 +203,30 @@ class YamSim(robot_model.PyBulletClient):
             p.changeDynamics(body, -1, lateralFriction=FRICTION, spinningFriction=SPINNING_FRICTION, physicsClientId=c)
             self._blocks[name] = body
         self._box = self._make_box()
+
+    def _make_board(self) -> int:
+        """A textured quad of the default ChArUco board in its OpenCV frame, its face on the -z side."""
+        board = handeye.Board()
+        w, h = board.size_m
+        fd, path = tempfile.mkstemp(suffix=".png")
+        os.close(fd)
+        try:
+            import cv2
+
+            cv2.imwrite(path, board.image())
+            texture = p.loadTexture(path, physicsClientId=self._client)
+        finally:
+            os.unlink(path)
+        shape = p.createVisualShape(p.GEOM_MESH, vertices=[[0, 0, 0], [w, 0, 0], [w, h, 0], [0, h, 0]],
+                                    indices=[0, 2, 1, 0, 3, 2], uvs=[[0, 1], [1, 1], [1, 0], [0, 0]],
+                                    normals=[[0, 0, -1]] * 4, physicsClientId=self._client)
+        body = p.createMultiBody(0.0, -1, shape, physicsClientId=self._client)
+        p.changeVisualShape(body, -1, textureUniqueId=texture, rgbaColor=[1, 1, 1, 1], physicsClientId=self._client)
+        return body
+
+    def board_pose(self) -> np.ndarray:
+        """T_base_board [4, 4] of the calibration board now (ground truth; only with ``calibration_board``)."""
+        return _pose_matrix(*self.tcp_pose()) @ BOARD_MOUNT
 
     def _make_box(self) -> int:
         c = self._client
@@ -368,6 +407,10 @@ class YamSim(robot_model.PyBulletClient):
         return t_base_gripper @ t_gripper_cam
 
     def _render(self, t_base_optical: np.ndarray, width: int, height: int, fov_deg: float, with_depth: bool):
+        if self._board is not None:
+            t = self.board_pose()
+            p.resetBasePositionAndOrientation(self._board, t[:3, 3].tolist(), Rotation.from_matrix(t[:3, :3]).as_quat()
+                                              .tolist(), physicsClientId=self._client)
         near, far = float(self.camera["near"]), float(self.camera["far"])
         t_gl = t_base_optical.copy()
         t_gl[:3, 1:3] *= -1.0           # OpenGL camera: x right, y up, z backwards

@@ -45,10 +45,9 @@ class LabelConfig:
 
 def detector_params(params_file: str) -> dict:
     """The ``box_detector`` node's parameters in a ROS params file (a name in config/ or a path)."""
-    from skipvla_ros import rosenv
-    from skipvla_ros.runner import read_params
+    from skipvla_ros.runner import node_params
 
-    return read_params(rosenv.config_path(params_file)).get("box_detector", {}).get("ros__parameters", {})
+    return node_params(params_file, "box_detector")
 
 
 def make_detector(params_file: str):
