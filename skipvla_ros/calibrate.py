@@ -221,6 +221,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         " (default: start where the arm is)")
     parser.add_argument("--board", default=None, help="SXxSY,SQUARE_M,MARKER_M,DICTIONARY (default:"
                         " 5x4,0.035,0.026,DICT_4X4_50: 17.5 x 14 cm)")
+    parser.add_argument("--board-image", default=None, metavar="PNG",
+                        help="only write the board as a PNG of 300 dpi (print it at 100 %%) and exit")
     parser.add_argument("--method", default="park", choices=sorted(handeye.METHODS), help="cv2.calibrateHandEye's")
     parser.add_argument("--settle-s", type=float, default=0.5, help="wait after the arm is still [s]")
     parser.add_argument("--max-residual-mm", type=float, default=5.0, help="exit status 1 above this residual")
@@ -230,20 +232,34 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="seed of the pose shifts")
 
 
+def write_board_image(board: handeye.Board, path: str, dpi: int = 300) -> None:
+    """The board as a PNG that prints at its true size at ``dpi``."""
+    from PIL import Image
+
+    Image.fromarray(board.image(round(board.square_m / 0.0254 * dpi))).save(path, dpi=(dpi, dpi))
+
+
 def run_cli(args) -> int:
     import os
 
+    from skipvla_ros import conversions
     from skipvla_ros.client import RosClient
 
-    start = [float(v) for v in args.start.split(",")] if args.start else None
     board = handeye.Board.parse(args.board) if args.board else handeye.Board()
+    if args.board_image:
+        write_board_image(board, args.board_image)
+        w, h = board.size_m
+        print(f"{args.board_image}: {board.squares_x} x {board.squares_y} squares, {w * 100:.1f} x {h * 100:.1f} cm"
+              f" at 300 dpi; check the printed square is {board.square_m * 1000:.1f} mm")
+        return 0
+    start = [float(v) for v in args.start.split(",")] if args.start else None
     domain_id = args.domain_id if args.domain_id is not None else int(os.environ.get("ROS_DOMAIN_ID", "0"))
     with RosClient(domain_id, name="skipvla_calibrate") as ros:
         try:
             summary = run(ros, args.params, args.poses, args.rotation_deg, args.translation_m, args.velocity_scale,
                           args.min_height_m, args.max_joint_step, start, board, args.method, args.settle_s,
                           args.seed)
-        except (RuntimeError, TimeoutError) as exc:
+        except (RuntimeError, TimeoutError, conversions.ConversionError) as exc:
             print(f"calibrate-camera: {exc}")
             return 1
     section = detector_section(summary)

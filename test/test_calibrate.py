@@ -49,6 +49,14 @@ def test_solve_refuses_too_few_poses_and_rotations_that_do_not_differ():
     assert 25.0 < spread <= 40.0 + 1e-9      # two poses turned 20 deg about different axes
 
 
+def test_board_image_prints_at_its_true_size(tmp_path):
+    from PIL import Image
+
+    calibrate.write_board_image(handeye.Board(), str(tmp_path / "board.png"))
+    image = Image.open(tmp_path / "board.png")
+    assert np.allclose(np.array(image.size) / np.array(image.info["dpi"]) * 0.0254, handeye.Board().size_m, rtol=2e-3)
+
+
 def test_board_parse():
     assert handeye.Board.parse("6x4, 0.03, 0.022, DICT_5X5_100") == handeye.Board(6, 4, 0.03, 0.022, "DICT_5X5_100")
     for bad in ("6x4,0.03", "6x4,0.03,0.04,DICT_4X4_50", "6x4,0.03,0.02,DICT_NOPE"):
