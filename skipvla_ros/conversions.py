@@ -226,7 +226,7 @@ def depth_metres(msg: Image) -> np.ndarray:
 # Object boxes (/skipvla/boxes): a DELETEALL marker, then per box a CUBE in namespace ``box`` (id = track
 # id, pose = centroid, identity orientation: axis-aligned in the frame, scale = extents) and a
 # TEXT_VIEW_FACING label in namespace ``box_label`` with the same id.
-BOX_NS, BOX_LABEL_NS = "box", "box_label"
+BOX_NS, BOX_LABEL_NS, BOX_YAW_NS = "box", "box_label", "box_yaw"
 
 
 def box_markers(boxes, ids, stamp: Time, frame_id: str):
@@ -253,8 +253,24 @@ def box_markers(boxes, ids, stamp: Time, frame_id: str):
         label.pose.orientation.w = 1.0
         label.scale.z = 0.02
         label.color.r = label.color.g = label.color.b = label.color.a = 1.0
-        out.markers += [cube, label]
+        # The footprint's yaw (the CUBE is axis-aligned): an ARROW along its first side, over the top face.
+        arrow = Marker(type=Marker.ARROW, action=Marker.ADD, ns=BOX_YAW_NS, id=int(i))
+        arrow.header.stamp, arrow.header.frame_id = stamp, frame_id
+        arrow.pose.position.x, arrow.pose.position.y = float(box.center[0]), float(box.center[1])
+        arrow.pose.position.z = float(box.center[2] + box.extents[2] / 2 + 0.005)
+        arrow.pose.orientation.z, arrow.pose.orientation.w = float(np.sin(box.yaw / 2)), float(np.cos(box.yaw / 2))
+        arrow.scale.x, arrow.scale.y, arrow.scale.z = max(float(box.extents[0]) / 2, 0.02), 0.004, 0.004
+        arrow.color.r, arrow.color.g, arrow.color.b, arrow.color.a = 1.0, 0.6, 0.1, 1.0
+        out.markers += [cube, label, arrow]
     return out
+
+
+def box_yaws_from_markers(msg) -> dict[int, float]:
+    """Footprint yaw [rad] per box id of a /skipvla/boxes MarkerArray (its ARROW markers; none: no entry)."""
+    from visualization_msgs.msg import Marker
+
+    return {m.id: float(2 * np.arctan2(m.pose.orientation.z, m.pose.orientation.w)) for m in msg.markers
+            if m.ns == BOX_YAW_NS and m.type == Marker.ARROW and m.action == Marker.ADD}
 
 
 def boxes_from_markers(msg) -> list[tuple[int, np.ndarray, np.ndarray]]:

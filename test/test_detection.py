@@ -227,3 +227,49 @@ def test_arm_boxes_cover_the_links_at_the_joint_state():
     assert len(boxes) >= 7 and all(np.all(hi > lo) for lo, hi in boxes)
     assert any(np.all((tcp >= lo) & (tcp <= hi)) for lo, hi in boxes)
     assert not any(np.all((tcp + [0, 0, -0.1] >= lo) & (tcp + [0, 0, -0.1] <= hi)) for lo, hi in boxes)
+
+
+def _side_angle(a: float, b: float) -> float:
+    """Angle [rad] between two yaws of a rectangle's sides (they repeat every pi/2)."""
+    return abs((a - b + np.pi / 4) % (np.pi / 2) - np.pi / 4)
+
+
+def test_footprint_yaw_of_a_turned_rectangle():
+    from skipvla_ros.core.detection import footprint_yaw
+
+    rng = np.random.default_rng(0)
+    for yaw in (-0.7, -0.2, 0.0, 0.35, 0.78, 1.3):
+        xy = rng.uniform([-0.06, -0.02], [0.06, 0.02], (400, 2))         # a 12 x 4 cm footprint
+        c, s = np.cos(yaw), np.sin(yaw)
+        pts = np.column_stack([xy @ np.array([[c, s], [-s, c]]) + [0.3, 0.1], rng.uniform(0, 0.04, 400)])
+        got = footprint_yaw(pts)
+        assert -np.pi / 4 <= got < np.pi / 4
+        assert _side_angle(got, yaw) < np.radians(2.0)
+
+
+def test_stand_in_objects_yaw_from_their_depth():
+    """The blocks and the tray of stand-in layouts (yaws drawn at random): each box's footprint yaw is
+    within 4 deg of its object's (modulo the quarter turn a square's sides repeat by)."""
+    from scipy.spatial.transform import Rotation
+
+    from skipvla_ros.core.detection import DetectorConfig
+    from skipvla_ros.standins.yam_sim import YamSim
+
+    sim = YamSim("multi", seed=0)
+    try:
+        camera_model = CameraModel(640, 480, *sim.intrinsics(640, 480))
+        detector = Detector(make_mask_source("geometric"), DetectorConfig(stride=2))
+        checked = 0
+        for seed in range(3):
+            sim.reset(seed)
+            _, depth = sim.render_workspace(640, 480)
+            boxes = detector.detect(depth, camera_model, sim.workspace_extrinsics())
+            for obj in sim.objects():
+                near = [b for b in boxes if np.linalg.norm(b.center[:2] - obj.position[:2]) < 0.02]
+                assert len(near) == 1, (seed, obj.name)
+                yaw = Rotation.from_quat(obj.quat_xyzw).as_euler("xyz")[2]
+                assert _side_angle(near[0].yaw, yaw) < np.radians(4.0), (seed, obj.name, near[0].yaw, yaw)
+                checked += 1
+        assert checked == 12
+    finally:
+        sim.close()

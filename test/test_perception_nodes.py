@@ -142,6 +142,8 @@ def test_box_detector_boxes_on_rate_and_request_and_bad_input(graph):
         for _, centre, _ in found:
             assert np.min(np.linalg.norm(scene.centers() - centre, axis=1)) < 0.005
         ids = sorted(i for i, _, _ in found)
+        yaws = conversions.box_yaws_from_markers(msg)     # the scene's boxes are axis-aligned
+        assert sorted(yaws) == ids and all(abs(y) < np.radians(3) for y in yaws.values()), yaws
 
         # On request: the latest boxes at once, not at the next 2 s tick.
         time.sleep(0.3)

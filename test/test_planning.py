@@ -67,6 +67,19 @@ def test_hover_yaws_follow_the_box_axes_nearest_the_wrist_first():
     assert len(square) == 4 and square[0] == pytest.approx(np.pi / 2)
     long_in_y = pl.hover_yaws([0, 0, 0, 0.04, 0.12, 0.04], current_yaw=3.0)   # close across x
     assert [round(abs(y), 6) for y in long_in_y] == [round(np.pi, 6), 0.0]
+    turned = pl.hover_yaws([0, 0, 0, 0.04, 0.045, 0.04], current_yaw=1.4, box_yaw=0.3)  # the block's faces
+    assert np.allclose(sorted(turned), sorted(pl._wrap(np.array([0.3, 0.3 + np.pi / 2, 0.3 + np.pi, 0.3 - np.pi / 2]))))
+    assert turned[0] == pytest.approx(0.3 + np.pi / 2)
+
+
+def test_the_hover_pose_lines_up_with_the_target_footprint(planner):
+    request = pl.PlanRequest(np.append(top_down_at(planner, [0.25, -0.1, 0.15]), 0.07), np.array([BLOCK]), 0,
+                             target_yaw=0.4)
+    response = planner.plan(request)
+    assert response.result is pl.Result.SUCCESS, response.message
+    _, quat = planner.kin.fk(response.context.trajectory.positions[-1])
+    off = (pl.tcp_yaw(quat) - 0.4) % (np.pi / 2)      # a square's sides repeat every quarter turn
+    assert min(off, np.pi / 2 - off) < 1e-2
 
 
 def test_nan_boxes_are_dropped():

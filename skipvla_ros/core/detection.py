@@ -14,7 +14,9 @@ The pipeline, one function per stage, in order:
 5. A mask source (``MASK_SOURCES``, chosen by name) turns the remaining points into segments:
    ``geometric`` takes them all as one segment and keeps every DBSCAN cluster as an object;
    ``fastsam`` takes one segment per FastSAM mask and keeps its main DBSCAN cluster.
-6. ``cluster_boxes``: voxel-downsample, Open3D DBSCAN, then an axis-aligned box per cluster.
+6. ``cluster_boxes``: voxel-downsample, Open3D DBSCAN, then an axis-aligned box per cluster, with the yaw
+   of the cluster's footprint (``cv2.minAreaRect`` of its points' xy): where a top-down grasp lines up
+   with the object's faces (the planner's hover yaw).
 
 Box z: the top is the highest point; an object standing on the table (its lowest point within
 ``support_tolerance`` of the plane) has its bottom on the plane, since the camera never sees the
@@ -71,6 +73,8 @@ class Box:
     extents: np.ndarray   # (3,) full side lengths [m]
     n_points: int         # points of the cluster it was fitted to
     on_table: bool        # bottom set to the table plane (see the module docstring)
+    yaw: float = 0.0      # [rad] of the footprint's sides about base z, in [-pi/4, pi/4) (a rectangle's
+    #                       sides repeat every pi/2); the box itself stays axis-aligned
 
     def contains(self, p: np.ndarray) -> bool:
         return bool(np.all(np.abs(np.asarray(p) - self.center) <= self.extents / 2))
@@ -302,7 +306,16 @@ def _box(points: np.ndarray, plane: np.ndarray, config: DetectorConfig) -> Box |
             or min(extents[:2]) < config.min_extent
             or max(extents) > config.max_extent):
         return None
-    return Box(np.array([cx, cy, (top + bottom) / 2]), extents, len(points), bool(on_table))
+    return Box(np.array([cx, cy, (top + bottom) / 2]), extents, len(points), bool(on_table), footprint_yaw(points))
+
+
+def footprint_yaw(points: np.ndarray) -> float:
+    """Yaw [rad] in [-pi/4, pi/4) of the sides of the minimum-area rectangle around ``points``' xy: the
+    object's faces for a box-like object (its side faces project onto the footprint's edges)."""
+    import cv2
+
+    (_, _), (_, _), angle = cv2.minAreaRect(np.ascontiguousarray(points[:, :2], dtype=np.float32))
+    return float((np.radians(angle) + np.pi / 4) % (np.pi / 2) - np.pi / 4)
 
 
 def cluster_boxes(points: np.ndarray, plane: np.ndarray, config: DetectorConfig, main_only: bool) -> list[Box]:

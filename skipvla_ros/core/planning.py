@@ -180,10 +180,11 @@ def _wrap(a):
     return np.angle(np.exp(1j * np.asarray(a, float)))
 
 
-def hover_yaws(box, current_yaw: float, square_tolerance: float = 0.01) -> list[float]:
-    """Candidate closing-axis yaws of a top-down grasp of an axis-aligned box: across its narrower
-    horizontal side (both directions), or all four box axes when the footprint is square within
-    ``square_tolerance``; nearest to ``current_yaw`` first (the least wrist rotation)."""
+def hover_yaws(box, current_yaw: float, square_tolerance: float = 0.01, box_yaw: float = 0.0) -> list[float]:
+    """Candidate closing-axis yaws of a top-down grasp of an axis-aligned box whose footprint's sides are
+    at ``box_yaw`` [rad]: across its narrower horizontal side (both directions), or all four sides when
+    the footprint is square within ``square_tolerance``, each turned by ``box_yaw``; nearest to
+    ``current_yaw`` first (the least wrist rotation)."""
     ex, ey = float(box[3]), float(box[4])
     if abs(ex - ey) <= square_tolerance:
         yaws = [0.0, np.pi / 2, np.pi, -np.pi / 2]
@@ -191,7 +192,7 @@ def hover_yaws(box, current_yaw: float, square_tolerance: float = 0.01) -> list[
         yaws = [0.0, np.pi]
     else:
         yaws = [np.pi / 2, -np.pi / 2]
-    return sorted((float(_wrap(y)) for y in yaws), key=lambda y: abs(float(_wrap(y - current_yaw))))
+    return sorted((float(_wrap(y + box_yaw)) for y in yaws), key=lambda y: abs(float(_wrap(y - current_yaw))))
 
 
 # ----------------------------------------------------------------------------- collision checking
@@ -514,6 +515,7 @@ class PlanRequest:
     q_start: np.ndarray               # [7] joint1..joint6 [rad], gripper opening [m]
     boxes: np.ndarray                 # [M, 6] detected boxes: centroid xyz, extents xyz [m], base frame
     target: int | None                # index into ``boxes`` (the scorer's choice); None: no target
+    target_yaw: float = 0.0           # [rad] the target's footprint yaw (detection.Box.yaw): the hover lines up
 
 
 @dataclass
@@ -654,7 +656,7 @@ def target_pose(ctx: PlanningContext) -> None:
     """Hover poses above the target box, one per candidate yaw (nearest the current wrist yaw first)."""
     box = ctx.boxes[int(ctx.request.target)]
     _, quat = ctx.start_pose
-    for yaw in hover_yaws(box, tcp_yaw(quat), ctx.config.square_tolerance):
+    for yaw in hover_yaws(box, tcp_yaw(quat), ctx.config.square_tolerance, ctx.request.target_yaw):
         pos, q = hover_pose(box, ctx.config.clearance, yaw)
         ctx.hover_poses.append((pos, q, yaw))
 

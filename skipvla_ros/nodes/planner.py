@@ -258,8 +258,8 @@ class PlannerNode(Node):
         except conversions.ConversionError as e:
             raise InputError(planning.Result.INVALID_START, f"joint state: {e}") from None
 
-    def _boxes(self, request_id: str) -> tuple[list[int], np.ndarray, list[str]]:
-        """(track ids, boxes [M, 6], notes): fresh boxes, NaN ones dropped."""
+    def _boxes(self, request_id: str) -> tuple[list[int], np.ndarray, dict[int, float], list[str]]:
+        """(track ids, boxes [M, 6], footprint yaw per id, notes): fresh boxes, NaN ones dropped."""
         notes = []
         with self.cond:
             cached = self.boxes
@@ -288,7 +288,7 @@ class PlannerNode(Node):
             self.dropped_boxes += len(dropped)
             self.get_logger().warn(f"{request_id}: dropped boxes {dropped} (NaN or non-positive extents)")
             notes.append(f"dropped boxes {dropped}")
-        return [ids[k] for k in keep], boxes, notes
+        return [ids[k] for k in keep], boxes, conversions.box_yaws_from_markers(cached[1]), notes
 
     def _tokens(self, request_id: str, not_before) -> np.ndarray:
         """VL tokens [T, d] of an observation at most latent_max_age_s old and taken at or after ``not_before``
@@ -343,7 +343,7 @@ class PlannerNode(Node):
         values: dict = {}
         try:
             q = self._state()
-            ids, boxes, notes = self._boxes(request_id)
+            ids, boxes, yaws, notes = self._boxes(request_id)
             values["boxes_ms"] = f"{(time.perf_counter() - t0) * 1e3:.2f}"
             if len(boxes) == 0:
                 raise InputError(planning.Result.NO_TARGET, "no boxes detected" + (f" ({'; '.join(notes)})" if notes else ""))
@@ -365,7 +365,7 @@ class PlannerNode(Node):
         values.update(target_box_id=ids[index], target_box=" ".join(f"{v:.4f}" for v in box),
                       scores=" ".join(f"{s:.3f}" for s in np.asarray(scores).reshape(-1)))
         self._publish_box(box, ids[index])
-        response = self.core.plan(planning.PlanRequest(q, boxes, int(index)))
+        response = self.core.plan(planning.PlanRequest(q, boxes, int(index), yaws.get(ids[index], 0.0)))
         values.update({f"{name}_ms": f"{ms:.2f}" for name, ms in response.stage_ms.items()})
         values["pipeline_ms"] = f"{response.total_ms:.2f}"
         message = "; ".join([response.message] + notes)
