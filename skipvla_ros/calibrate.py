@@ -32,9 +32,8 @@ import json
 import time
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
-from skipvla_ros.core import handeye, robot_model
+from skipvla_ros.core import handeye, robot_model, transforms
 
 STILL_RAD = 0.005          # [rad] the arm is still: within this of the target, ...
 STILL_RAD_S = 0.02         # ... every joint slower than this [rad/s]
@@ -154,15 +153,12 @@ def run(ros, params_file: str = "yam.yaml", poses: int = 15, rotation_deg: float
     log(f"start pose: board seen, {first.corners} corners, reprojection {first.reprojection_px:.2f} px")
 
     def tcp(q) -> np.ndarray:
-        t = np.eye(4)
-        pos, quat = kin.fk(q)
-        t[:3, :3], t[:3, 3] = Rotation.from_quat(quat).as_matrix(), pos
-        return t
+        return transforms.pose_matrix(*kin.fk(q))
 
     pairs_tcp, pairs_board, skipped = [tcp(q_start)], [first.t_camera_board], []
     for k, pose in enumerate(handeye.perturbed_poses(tcp(q_start), poses, rotation_deg, translation_m, seed), 1):
         why = None
-        q = kin.ik(pose[:3, 3], Rotation.from_matrix(pose[:3, :3]).as_quat(), seeds=[q_start])
+        q = kin.ik(*transforms.matrix_pose(pose), seeds=[q_start])
         if q is None:
             why = "no IK solution within the joint limits"
         elif np.max(np.abs(q - q_start)) > max_joint_step:

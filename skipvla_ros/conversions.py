@@ -224,8 +224,9 @@ def depth_metres(msg: Image) -> np.ndarray:
 
 
 # Object boxes (/skipvla/boxes): a DELETEALL marker, then per box a CUBE in namespace ``box`` (id = track
-# id, pose = centroid, identity orientation: axis-aligned in the frame, scale = extents) and a
-# TEXT_VIEW_FACING label in namespace ``box_label`` with the same id.
+# id, pose = centroid, identity orientation: axis-aligned in the frame, scale = extents), a
+# TEXT_VIEW_FACING label in namespace ``box_label`` and an ARROW in namespace ``box_yaw`` (its orientation:
+# the footprint's yaw about z), each with the same id.
 BOX_NS, BOX_LABEL_NS, BOX_YAW_NS = "box", "box_label", "box_yaw"
 
 

@@ -32,7 +32,7 @@ import numpy as np
 import pybullet as p
 from scipy.spatial.transform import Rotation
 
-from skipvla_ros.core import handeye, robot_model
+from skipvla_ros.core import handeye, robot_model, transforms
 
 TASKS = ("single", "multi", "stack")
 COLOURS = {"red": (0.85, 0.12, 0.1, 1.0), "green": (0.1, 0.65, 0.2, 1.0), "blue": (0.1, 0.25, 0.85, 1.0)}
@@ -408,9 +408,9 @@ class YamSim(robot_model.PyBulletClient):
 
     def _render(self, t_base_optical: np.ndarray, width: int, height: int, fov_deg: float, with_depth: bool):
         if self._board is not None:
-            t = self.board_pose()
-            p.resetBasePositionAndOrientation(self._board, t[:3, 3].tolist(), Rotation.from_matrix(t[:3, :3]).as_quat()
-                                              .tolist(), physicsClientId=self._client)
+            position, quat = transforms.matrix_pose(self.board_pose())
+            p.resetBasePositionAndOrientation(self._board, position.tolist(), quat.tolist(),
+                                              physicsClientId=self._client)
         near, far = float(self.camera["near"]), float(self.camera["far"])
         t_gl = t_base_optical.copy()
         t_gl[:3, 1:3] *= -1.0           # OpenGL camera: x right, y up, z backwards

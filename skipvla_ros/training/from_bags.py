@@ -150,13 +150,13 @@ def convert(episodes: str | Path, out: str | Path, params_file: str = "yam.yaml"
 
     from skipvla_ros.core import transforms
     from skipvla_ros.nodes.box_detector import BoxDetectorParams
-    from skipvla_ros.training.label import detector_params
+    from skipvla_ros.runner import node_params
 
     folders = episode_folders(episodes)
     if not folders:
         raise FileNotFoundError(f"{episodes}: no episode bags (folders with metadata.yaml) under it")
     extrinsics = {**{k: getattr(BoxDetectorParams(), k) for k in ("camera_translation", "camera_quaternion")},
-                  **detector_params(params_file)}
+                  **node_params(params_file, "box_detector")}
     T = transforms.pose_matrix(extrinsics["camera_translation"], extrinsics["camera_quaternion"])
     names = schema.Schema()
     ds, sizes = None, None

@@ -43,18 +43,12 @@ class LabelConfig:
     params: str = "sim.yaml"      # ROS params file whose box_detector section sets the detector
 
 
-def detector_params(params_file: str) -> dict:
-    """The ``box_detector`` node's parameters in a ROS params file (a name in config/ or a path)."""
-    from skipvla_ros.runner import node_params
-
-    return node_params(params_file, "box_detector")
-
-
 def make_detector(params_file: str):
     """(Detector, remove_arm, arm_margin, settings dict) from a params file's ``box_detector`` section."""
     from skipvla_ros.core import detection
+    from skipvla_ros.runner import node_params
 
-    p = detector_params(params_file)
+    p = node_params(params_file, "box_detector")
     names = {f.name for f in dataclasses.fields(detection.DetectorConfig)}
     kwargs = {k: (tuple(v) if isinstance(v, list) else v) for k, v in p.items() if k in names}
     config = detection.DetectorConfig(**kwargs)
