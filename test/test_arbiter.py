@@ -138,12 +138,14 @@ def test_bad_chunk_is_never_forwarded(wired):
 
 
 def test_latency_hiding_asks_for_the_chunk_before_the_arrival(graph, wired):
-    """latency_hiding: once a VLA latency was measured, the first chunk of a skill is requested while the
-    planner trajectory has that long to go, and executed on the arrival without a further request."""
+    """latency_hiding with no prior (vla_latency_prior_s 0): once a VLA latency was measured, the first chunk of a
+    skill is requested while the planner trajectory has that long to go, and executed on the arrival without a
+    further request."""
     ros = wired
     graph.stop("arbiter")
     ros.modes.clear()
-    graph.start("arbiter", params={"mode": "skipvla", "timeout_s": 60.0, "latency_hiding": True})
+    graph.start("arbiter", params={"mode": "skipvla", "timeout_s": 60.0, "latency_hiding": True,
+                                   "vla_latency_prior_s": 0.0})
     ros.modes.wait(lambda m: m.data == "idle", timeout=10)
     ros.task_pub.publish(String(data="put the red block in the box"))
     request = ros.plan_requests.wait(timeout=10)

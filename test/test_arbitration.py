@@ -314,8 +314,12 @@ def test_a_task_before_the_first_joint_state_waits_for_it():
     assert rig.core.episode is not None and rig.core.mode == PLANNER
 
 
-def test_latency_hiding_asks_for_the_first_chunk_before_the_arrival_and_executes_it_there(rig):
-    rig.core.vla_latency_s = 0.5                     # as measured on an earlier chunk
+@pytest.mark.parametrize("latency", ["measured", "prior"])
+def test_latency_hiding_asks_for_the_first_chunk_before_the_arrival_and_executes_it_there(latency):
+    rig = Rig(vla_latency_prior_s=0.5 if latency == "prior" else 0.0)  # prior: the first skill after a start
+    rig.core.joint_state(rig.q.copy(), rig.t)
+    if latency == "measured":
+        rig.core.vla_latency_s = 0.5                 # as measured on an earlier chunk
     rig.core.start_episode("task")
     rig.plan(duration=1.0)
     end = rig.core.plan_end
@@ -328,6 +332,20 @@ def test_latency_hiding_asks_for_the_first_chunk_before_the_arrival_and_executes
     arm_commands = len(rig.out.arm)
     rig.step()                                       # at the hover: executed on the switch, no new request
     assert rig.core.mode == VLA and len(rig.out.arm) == arm_commands + 1 and rig.out.chunks[-1][0] == chunk_id
+
+
+def test_without_a_latency_the_first_chunk_is_not_asked_for_while_the_trajectory_runs():
+    rig = Rig(vla_latency_prior_s=0.0)
+    rig.core.joint_state(rig.q.copy(), rig.t)
+    rig.core.start_episode("task")
+    rig.plan(duration=1.0)
+    while rig.t + 1 / 30 < rig.core.plan_end:
+        rig.step()
+        assert not rig.out.chunks, f"asked for {rig.core.plan_end - rig.t:.2f} s before the trajectory's end"
+    rig.q = Q_HOVER.copy()
+    while not rig.out.chunks:
+        rig.step()
+    assert rig.core.mode == VLA, "asked for on the arrival, in VLA mode"
 
 
 def test_bad_params_are_refused():

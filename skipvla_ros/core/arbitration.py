@@ -154,7 +154,7 @@ class Arbitration:
         self.next_chunk_at = 0.0
         self.chunk_error: str | None = None  # why the outstanding request failed (the VLA's error status)
         self.early_chunk: tuple[str, Trajectory | Exception] | None = None  # latency hiding: came in planner mode
-        self.vla_latency_s = 0.0
+        self.vla_latency_s = self.p.vla_latency_prior_s  # measured on each chunk
         # safety
         self.last_tick = 0.0
         self.stale_deferred = False

@@ -94,6 +94,10 @@ class ArbiterParams(robot_model.LimitParams):
                                         " while the planner trajectory still has the measured VLA latency to go"
                                         " (stand-in, single, 0.25 s, medians: 12.58 -> 12.43 s, 10 episodes each;"
                                         " 23.2 -> 22.3 s, 20 each, on a slower day; README, Benchmarks)")
+    vla_latency_prior_s: float = params.param(
+        0.3, "latency_hiding's VLA latency (chunk request to chunk) until the first chunk measures it, so that"
+        " the first skill after a start is hidden too (0: not hidden). Too high costs nothing: the request waits"
+        " at the VLA for the observation at the arrival [s]", low=0.0, high=10.0)
     timeout_s: float = params.param(90.0, "episode timeout [s] (the paper's real-world single-object timeout)",
                                     low=1.0, high=3600.0)
     success_settle_s: float = params.param(0.0, "success must hold this long before the episode ends [s]",
