@@ -167,6 +167,14 @@ def test_scripted_call_lasts_its_emulated_latency_its_compute_included(tiny_poli
     np.testing.assert_array_equal(feats.tokens, result.tokens)
 
 
+def test_scripted_reset_starts_a_new_expert(tiny_policy):
+    backend = backends.make_backend("scripted", feature_policy_path=tiny_policy, latency_s=0.0)
+    first = backend.expert(TASK)
+    assert backend.expert(TASK) is first            # kept within an episode
+    backend.reset()                                 # a new episode
+    assert backend.expert(TASK) is not first
+
+
 def test_scripted_needs_the_sim_objects(tiny_policy, observation):
     backend = backends.make_backend("scripted", feature_policy_path=tiny_policy, latency_s=0.0)
     with pytest.raises(ObservationError, match="objects"):

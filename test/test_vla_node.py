@@ -254,3 +254,28 @@ def test_scripted_features_request_charges_the_prefix_share(scripted):
     compute = float(values["compute_ms"])
     assert compute > 0
     assert float(values["emulated_wait_ms"]) == pytest.approx(max(0.0, 300.0 - compute), abs=0.2)
+
+
+def test_each_episode_start_resets_the_scripted_expert(scripted):
+    """An episode begins where /skipvla/mode enters planner, vla or fault from idle, done or estop: the scripted
+    stand-in's expert starts afresh (it kept its plan across episodes of the same task text)."""
+    modes = scripted.ros.publisher(topics.MODE, String, qos="latched")
+    scripted.ros.wait_for_subscribers(modes, timeout=30)
+
+    def episodes():
+        def summary(array):
+            return next((s for s in array.status if s.name == "vla"), None)
+        msg = scripted.diag.wait(lambda a: summary(a) is not None, timeout=5, new=True)
+        return int({kv.key: kv.value for kv in summary(msg).values}["episodes"])
+
+    before = episodes()
+    for mode in ("idle", "planner", "vla", "fault", "vla", "done", "vla", "estop", "idle"):
+        modes.publish(String(data=mode))
+        time.sleep(0.3)
+    assert episodes() == before + 2          # idle -> planner, done -> vla
+    obs = make_observation()
+    obs.state = scripted.home
+    scripted.publish_obs(obs)
+    request_id = scripted.request()          # a fresh expert plans from the state
+    chunk = scripted.chunks.wait(lambda m: m.header.frame_id == request_id, timeout=30)
+    assert len(chunk.points) == 30

@@ -92,8 +92,9 @@ class ArbiterParams(robot_model.LimitParams):
                                          high=5.0)
     latency_hiding: bool = params.param(True, "request a skill's first chunk, for an observation at the arrival,"
                                         " while the planner trajectory still has the measured VLA latency to go"
-                                        " (stand-in, single, 0.25 s, medians: 12.58 -> 12.43 s, 10 episodes each;"
-                                        " 23.2 -> 22.3 s, 20 each, on a slower day; README, Benchmarks)")
+                                        " (stand-in, single, 0.25 s, 20 episodes each: faster on 16 of 20 seeds,"
+                                        " medians 9.48 -> 8.85 s; again with the order swapped 15 of 20,"
+                                        " 8.94 -> 8.53 s; README, Benchmarks)")
     vla_latency_prior_s: float = params.param(
         0.3, "latency_hiding's VLA latency (chunk request to chunk) until the first chunk measures it, so that"
         " the first skill after a start is hidden too (0: not hidden). Too high costs nothing: the request waits"

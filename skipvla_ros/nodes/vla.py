@@ -21,7 +21,8 @@ the queue are on ``/diagnostics`` once a second, and each error at once. Bad inp
 reason and counted per reason on ``/diagnostics`` (``rejected_<reason>``) on arrival: an image of another
 encoding or whose data does not match its size (kept: a request on it fails with the reason), and, dropped,
 an image stamped before the last of its camera, a joint state without the seven joints or with NaN, an
-empty task, a request without an id.
+empty task, a request without an id. Each episode's start (``/skipvla/mode`` entering planner, vla or fault from
+idle, done or estop) resets the backend before the next request (counted as ``episodes`` on ``/diagnostics``).
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ from visualization_msgs.msg import MarkerArray
 
 from skipvla_ros import conversions, params, rosnode, topics
 from skipvla_ros.core import robot_model
+from skipvla_ros.core.episode import ACTIVE_MODES
 from skipvla_ros.vla import backends
 
 CAMERA_TOPICS = {backends.WORKSPACE: topics.OBS_WORKSPACE_RGB, backends.WRIST: topics.OBS_WRIST_RGB}
@@ -130,8 +132,10 @@ class VlaNode(Node):
         self.images = {cam: deque(maxlen=8) for cam in self.backend.cameras}
         self.joint_states: deque[tuple[float, JointState]] = deque(maxlen=self.p.joint_state_buffer)
         self.task = self.p.task
+        self.mode = ""                    # the arbiter's, last seen
+        self.episode_began = False        # the backend is reset before the next request (worker thread)
         self.objects: deque[MarkerArray] = deque(maxlen=64)  # scripted stand-in: /sim/objects, newest last
-        self.counts = {"chunk_queries": 0, "features_queries": 0, "errors": 0, "refused": 0}
+        self.counts = {"chunk_queries": 0, "features_queries": 0, "errors": 0, "refused": 0, "episodes": 0}
         self.rejected: Counter = Counter()
         self.last_rejection = ""
         self.latency = {CHUNK: deque(maxlen=100), FEATURES: deque(maxlen=100)}
@@ -148,6 +152,7 @@ class VlaNode(Node):
                                      topics.qos("sensor"))
         self.create_subscription(JointState, topics.JOINT_STATES, self._on_joint_state, topics.qos("state"))
         self.create_subscription(String, topics.TASK, self._on_task, topics.qos("latched"))
+        self.create_subscription(String, topics.MODE, self._on_mode, topics.qos("latched"))
         if self.p.backend == "scripted":
             self.create_subscription(MarkerArray, topics.SIM_OBJECTS, self._on_objects, topics.qos("latched"))
         self.create_subscription(Header, topics.VLA_REQUEST, lambda m: self._on_request(CHUNK, m),
@@ -219,6 +224,17 @@ class VlaNode(Node):
             self.task = msg.data
         if changed:
             self.get_logger().info(f"task: {msg.data!r}")
+
+    def _on_mode(self, msg: String) -> None:
+        # An episode begins where the arbiter's mode enters an episode's modes from none of them (idle, done,
+        # estop): the backend starts it afresh (the scripted stand-in's expert kept its last plan, across
+        # episodes of the same task text, and once started a new layout from the last one's hold).
+        with self.lock:
+            began = msg.data in ACTIVE_MODES and self.mode not in ACTIVE_MODES
+            self.mode = msg.data
+            if began:
+                self.episode_began = True
+                self.counts["episodes"] += 1
 
     def _on_objects(self, msg: MarkerArray) -> None:
         if msg.markers:
@@ -341,6 +357,10 @@ class VlaNode(Node):
 
     def _serve(self, request: Request) -> None:
         queued_ms = (time.monotonic() - request.received) * 1e3
+        with self.lock:
+            began, self.episode_began = self.episode_began, False
+        if began:
+            self.backend.reset()
         try:
             obs, task, stamp_msg = self._observation_after(request.not_before)
             if request.kind == CHUNK:

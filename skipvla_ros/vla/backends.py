@@ -130,6 +130,10 @@ class Backend(ABC):
     def describe(self) -> str:
         return type(self).__name__
 
+    def reset(self) -> None:
+        """A new episode begins: drop what the backend keeps from the last one (lerobot's
+        ``predict_action_chunk`` keeps nothing between calls; the scripted stand-in keeps its expert's plan)."""
+
 
 class _PrefixDone(Exception):
     """Raised by the prefix tap to end a features-only pass once the VL tokens are known."""
@@ -361,8 +365,13 @@ class ScriptedBackend(Backend):
         return (f"scripted sim expert (stand-in, emulated latency {self.latency_s * 1e3:.0f} ms) + features from"
                 f" {self.features_backend.describe()}")
 
+    def reset(self) -> None:
+        if self._expert is not None:
+            self._expert.close()
+        self._expert = None
+
     def expert(self, task: str):
-        """The scripted expert for ``task`` (one per task text; a new text starts a new expert)."""
+        """The scripted expert for ``task`` (one per episode and task text; a new text starts a new expert)."""
         if self._expert is None or task != self._expert_task:
             from skipvla_ros.standins.expert import ScriptedExpert
 
