@@ -91,11 +91,16 @@ class Rig:
         raise AssertionError("no chunk request")
 
 
-@pytest.fixture
-def rig():
-    rig = Rig()
+def ready_rig(**overrides) -> Rig:
+    """A rig whose state machine has its first joint state."""
+    rig = Rig(**overrides)
     rig.core.joint_state(rig.q.copy(), rig.t)
     return rig
+
+
+@pytest.fixture
+def rig():
+    return ready_rig()
 
 
 def test_planner_to_vla_at_the_hover_and_back_on_a_gripper_toggle(rig):
@@ -129,8 +134,7 @@ def test_planner_to_vla_at_the_hover_and_back_on_a_gripper_toggle(rig):
 
 
 def test_vla_only_never_asks_the_planner():
-    rig = Rig(mode="vla_only")
-    rig.core.joint_state(rig.q.copy(), rig.t)
+    rig = ready_rig(mode="vla_only")
     rig.core.start_episode("task")
     assert rig.core.mode == VLA
     rig.settle_and_request()
@@ -185,8 +189,7 @@ def test_states_measured_long_ago_are_stale_though_just_received(rig):
 
 
 def test_chunks_that_fail_are_retried_then_fault_and_a_probe_answered_resumes():
-    rig = Rig(mode="vla_only", chunk_retries=1)
-    rig.core.joint_state(rig.q.copy(), rig.t)
+    rig = ready_rig(mode="vla_only", chunk_retries=1)
     rig.core.start_episode("task")
     for _ in range(2):
         rig.settle_and_request()
@@ -202,8 +205,7 @@ def test_chunks_that_fail_are_retried_then_fault_and_a_probe_answered_resumes():
 
 
 def test_a_fault_that_does_not_clear_ends_the_episode():
-    rig = Rig(mode="vla_only", chunk_retries=0, fault_timeout_s=2.0)
-    rig.core.joint_state(rig.q.copy(), rig.t)
+    rig = ready_rig(mode="vla_only", chunk_retries=0, fault_timeout_s=2.0)
     rig.core.start_episode("task")
     rig.settle_and_request()
     rig.step(rig.p.chunk_timeout_s + 0.1)
@@ -215,8 +217,7 @@ def test_a_fault_that_does_not_clear_ends_the_episode():
 
 @pytest.mark.parametrize("bad", ["unknown_joint", "nan", "too_fast", "unreadable"])
 def test_a_bad_chunk_is_never_forwarded(bad):
-    rig = Rig(mode="vla_only")
-    rig.core.joint_state(rig.q.copy(), rig.t)
+    rig = ready_rig(mode="vla_only")
     rig.core.start_episode("task")
     rig.settle_and_request()
     arm_commands = len(rig.out.arm)
@@ -234,8 +235,7 @@ def test_a_bad_chunk_is_never_forwarded(bad):
 
 
 def test_a_chunk_that_starts_where_the_arm_no_longer_is_is_asked_for_again():
-    rig = Rig(mode="vla_only")
-    rig.core.joint_state(rig.q.copy(), rig.t)
+    rig = ready_rig(mode="vla_only")
     rig.core.start_episode("task")
     rig.settle_and_request()
     stale_start = rig.q.copy()
@@ -316,8 +316,7 @@ def test_a_task_before_the_first_joint_state_waits_for_it():
 
 @pytest.mark.parametrize("latency", ["measured", "prior"])
 def test_latency_hiding_asks_for_the_first_chunk_before_the_arrival_and_executes_it_there(latency):
-    rig = Rig(vla_latency_prior_s=0.5 if latency == "prior" else 0.0)  # prior: the first skill after a start
-    rig.core.joint_state(rig.q.copy(), rig.t)
+    rig = ready_rig(vla_latency_prior_s=0.5 if latency == "prior" else 0.0)  # prior: the first skill after a start
     if latency == "measured":
         rig.core.vla_latency_s = 0.5                 # as measured on an earlier chunk
     rig.core.start_episode("task")
@@ -335,8 +334,7 @@ def test_latency_hiding_asks_for_the_first_chunk_before_the_arrival_and_executes
 
 
 def test_without_a_latency_the_first_chunk_is_not_asked_for_while_the_trajectory_runs():
-    rig = Rig(vla_latency_prior_s=0.0)
-    rig.core.joint_state(rig.q.copy(), rig.t)
+    rig = ready_rig(vla_latency_prior_s=0.0)
     rig.core.start_episode("task")
     rig.plan(duration=1.0)
     while rig.t + 1 / 30 < rig.core.plan_end:

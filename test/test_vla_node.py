@@ -67,6 +67,14 @@ class VlaClient:
     def status_of(self, request_id: str, timeout: float = 10.0) -> DiagnosticStatus:
         return self.status.wait(lambda s: s.hardware_id == request_id, timeout=timeout)
 
+    def diagnostics(self) -> dict[str, str]:
+        """The values of the node's next ``vla`` status on /diagnostics."""
+        def summary(array):
+            return next((s for s in array.status if s.name == "vla"), None)
+
+        msg = self.diag.wait(lambda a: summary(a) is not None, timeout=5, new=True)
+        return {kv.key: kv.value for kv in summary(msg).values}
+
 
 def latent_of(inbox, request_id: str, timeout: float = 10.0):
     msg = inbox.wait(lambda m: conversions.latent_arrays(m)[1] == request_id, timeout=timeout)
@@ -189,12 +197,7 @@ def test_diagnostics_count_queries_latency_and_queue(vla):
     vla.publish_obs()
     request_id = vla.request()
     vla.chunks.wait(lambda m: m.header.frame_id == request_id, timeout=20)
-
-    def summary(array):
-        return next((s for s in array.status if s.name == "vla"), None)
-
-    msg = vla.diag.wait(lambda a: summary(a) is not None, timeout=5, new=True)
-    values = {kv.key: kv.value for kv in summary(msg).values}
+    values = vla.diagnostics()
     for key in ("chunk_queries", "features_queries", "errors", "refused", "queue_depth", "busy",
                 "last_compute_ms", "chunk_latency_ms_p50", "backend"):
         assert key in values, key
@@ -261,18 +264,11 @@ def test_each_episode_start_resets_the_scripted_expert(scripted):
     stand-in's expert starts afresh (it kept its plan across episodes of the same task text)."""
     modes = scripted.ros.publisher(topics.MODE, String, qos="latched")
     scripted.ros.wait_for_subscribers(modes, timeout=30)
-
-    def episodes():
-        def summary(array):
-            return next((s for s in array.status if s.name == "vla"), None)
-        msg = scripted.diag.wait(lambda a: summary(a) is not None, timeout=5, new=True)
-        return int({kv.key: kv.value for kv in summary(msg).values}["episodes"])
-
-    before = episodes()
+    before = int(scripted.diagnostics()["episodes"])
     for mode in ("idle", "planner", "vla", "fault", "vla", "done", "vla", "estop", "idle"):
         modes.publish(String(data=mode))
         time.sleep(0.3)
-    assert episodes() == before + 2          # idle -> planner, done -> vla
+    assert int(scripted.diagnostics()["episodes"]) == before + 2          # idle -> planner, done -> vla
     obs = make_observation()
     obs.state = scripted.home
     scripted.publish_obs(obs)

@@ -366,9 +366,7 @@ class ScriptedBackend(Backend):
                 f" {self.features_backend.describe()}")
 
     def reset(self) -> None:
-        if self._expert is not None:
-            self._expert.close()
-        self._expert = None
+        self._expert_task = None        # the next call of expert() closes this one and starts a new one
 
     def expert(self, task: str):
         """The scripted expert for ``task`` (one per episode and task text; a new text starts a new expert)."""
