@@ -111,7 +111,7 @@ def test_planner_to_vla_at_the_hover_and_back_on_a_gripper_toggle(rig):
     assert names == list(ARM_JOINTS) and np.allclose(positions[-1], Q_HOVER[:6])
     rig.step()
     assert rig.core.mode == PLANNER                  # not there yet
-    rig.q = Q_HOVER.copy()
+    rig.t, rig.q = rig.core.plan_end, Q_HOVER.copy()  # its end, no tick before (latency hiding: its own tests)
     rig.step()
     assert rig.core.mode == VLA                      # within eps_d of the trajectory's end
     chunk_id, not_before = rig.settle_and_request()
@@ -344,6 +344,27 @@ def test_without_a_latency_the_first_chunk_is_not_asked_for_while_the_trajectory
     while not rig.out.chunks:
         rig.step()
     assert rig.core.mode == VLA, "asked for on the arrival, in VLA mode"
+
+
+@pytest.mark.parametrize("hiding", [True, False])
+def test_an_arrival_before_the_trajectory_moved_waits_for_its_end(hiding):
+    # The trajectory starts within eps_d of its end (the hover above where the arm is, at another wrist yaw):
+    # the arm at rest before it moves is no observation to start the chunk from (seen on `stack` in height
+    # mode: such chunks came back out of reach, one after the arbiter's start check passed it).
+    rig = ready_rig(latency_hiding=hiding, vla_latency_prior_s=0.3)
+    rig.core.start_episode("task")
+    rig.plan(q_goal=rig.q + np.array([0, 0, 0, 0, 0, 1.5, 0]), duration=1.0)
+    end = rig.core.plan_end
+    rig.step()
+    assert rig.core.mode == VLA                      # the wrist's yaw does not move the TCP
+    while rig.t + 1 / 30 < end - 0.3:
+        rig.step()
+        assert not rig.out.chunks, f"asked for {end - rig.t:.2f} s before the trajectory's end"
+    chunk_id, not_before = rig.settle_and_request()
+    if hiding:
+        assert not_before == pytest.approx(end) and rig.t < end   # asked for early, observed at the end
+    else:
+        assert rig.t >= end and not_before == pytest.approx(rig.t)
 
 
 def test_bad_params_are_refused():

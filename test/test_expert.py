@@ -132,6 +132,22 @@ def test_a_carried_block_stays_in_the_grasp_when_taking_over_from_another_contro
     taken_over.close()
 
 
+def assert_carried_on(expert, objects, opening, offset):
+    """Followed with the fingers still stopped on the block at ``opening`` (the red block at ``offset`` from the
+    TCP) every 12 samples of the carry (lift, to_place, lower), the plan is found reached: no replan, no stall."""
+    import dataclasses
+
+    replans = expert.replans
+    carry = [k for k, (job, phase) in enumerate(expert._tags) if job == 0 and phase in ("lift", "to_place", "lower")]
+    assert len(carry) > 24
+    for k in carry[12::12]:
+        q_k = np.r_[expert._plan[k, :6], opening]
+        tcp_k, _ = expert.kin.fk(q_k[:6])
+        expert.chunk(q_k, [dataclasses.replace(o, position=tcp_k + offset) if o.name == "red_block" else o
+                           for o in objects], 10)
+        assert expert.replans == replans and expert._i >= k - 1, (expert.last_replan_reason, expert._i)
+
+
 def test_a_block_turned_in_the_grasp_is_carried_on_and_a_hold_keeps_squeezing_it(make, caplog):
     """Fingers 56.6 mm apart on a 40 mm block turned 45 degrees in the grasp (seen on `stack` after a transit)
     hold it: the expert carries it on instead of going for it again, and while it holds, it squeezes."""
@@ -150,6 +166,9 @@ def test_a_block_turned_in_the_grasp_is_carried_on_and_a_hold_keeps_squeezing_it
     expert.chunk(q, in_hand, 10)
     phases = {phase for _, phase in expert._tags}
     assert "to_place" in phases and not phases & {"to_block", "descend", "close"}, phases
+    # 58 mm on its diagonal read 0.1 off the plan at every call (48 mm counted as reached): lifted, lowered and
+    # planned again over the box until the timeout (`single`, VLA-only at 1.0 s, seed 2005)
+    assert_carried_on(expert, in_hand, q[6], [0.0, 0.0, -0.004])
 
     held = ScriptedExpert("single")
     far = [dataclasses.replace(o, position=np.array([2.0, 0.0, 0.025])) if o.name == "box" else o for o in in_hand]
@@ -185,14 +204,7 @@ def test_a_block_wedged_on_its_corners_is_carried_on_and_let_go_fully_open(make)
     assert np.all(actions[:, 6] < q[6])                     # squeezing it on the way
     opening = expert._plan[[k for k, tag in enumerate(expert._tags) if tag == (0, "open")], 6]
     assert opening.max() == pytest.approx(robot_model.GRIPPER_MAX_OPENING)
-    # carried on: followed with the fingers still stopped on it, the plan is found reached (no replan, no stall)
-    replans = expert.replans
-    for k in (12, 24):
-        q_k = np.r_[expert._plan[k, :6], 0.066]
-        tcp_k, _ = expert.kin.fk(q_k[:6])
-        expert.chunk(q_k, [dataclasses.replace(o, position=tcp_k + [0.0, 0.004, -0.008]) if o.name == "red_block"
-                           else o for o in wedged], 10)
-        assert expert.replans == replans and expert._i >= k - 1, (expert.last_replan_reason, expert._i)
+    assert_carried_on(expert, wedged, 0.066, [0.0, 0.004, -0.008])
     block = next(o for o in wedged if o.name == "red_block")
     assert not expert._held(dataclasses.replace(block, position=block.position + [0.0, 0.0, -0.022]), q)  # 3 cm off
     assert not expert._held(block, np.r_[q[:6], robot_model.GRIPPER_MAX_OPENING])    # fully open

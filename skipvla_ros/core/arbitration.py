@@ -299,8 +299,8 @@ class Arbitration:
         self.out.request_plan(self.plan_id)
 
     def _enter_vla(self, reason: str, fallback: bool = False) -> None:
-        """To VLA mode; the chunk is asked for once the arm has settled (the indicator switches within eps_d
-        of the planner trajectory's end, which still runs; see _tick_vla)."""
+        """To VLA mode; the chunk is asked for once the planner trajectory, which still runs (the indicator
+        switches within eps_d of its end), has ended and the arm has settled (see _tick_vla)."""
         self.plan_id = None
         if fallback:
             self.episode.planner_fallbacks += 1
@@ -311,6 +311,13 @@ class Arbitration:
             self._execute_chunk(early[1])
         elif self.chunk_id is None:
             self.next_chunk_at = self.now()
+
+    def _hide_latency(self, now: float) -> None:
+        """Latency hiding: a skill's first chunk asked for while the planner trajectory has the measured VLA
+        latency to go, for an observation at its end: one of the arm still in transit would start the chunk
+        where the arm no longer is (the start check rejects it). The request waits at the VLA instead."""
+        if self.p.latency_hiding and self.chunk_id is None and self.plan_end - now < self.vla_latency_s:
+            self._request_chunk(not_before=self.plan_end)
 
     def _request_chunk(self, not_before: float | None = None) -> None:
         self.chunk_id = f"chunk-{self.episode.number}-{next(self.ids)}"
@@ -488,10 +495,7 @@ class Arbitration:
                 self._enter_vla(f"planner did not answer within {self.p.planner_timeout_s:.1f} s; the VLA takes"
                                 " this transit", fallback=True)
             return
-        if self.p.latency_hiding and self.chunk_id is None and self.plan_end - now < self.vla_latency_s:
-            # For an observation at the arrival: one of the arm still in transit would start the chunk where
-            # the arm no longer is (the start check rejects it). The request waits at the VLA instead.
-            self._request_chunk(not_before=self.plan_end)
+        self._hide_latency(now)
         overdue = now - (self.plan_end - self.plan_duration) > self.plan_duration * self.p.duration_scale
         if overdue:
             distance = np.linalg.norm(self.kinematics.fk(self.q[:6])[0] - self.target)
@@ -512,6 +516,12 @@ class Arbitration:
             self._enter_planner(switch.reason)
             return
         if self.chunk_id is None:
+            if self.plan_end is not None and now < self.plan_end:
+                # Arrived within eps_d before the trajectory ended (it started there: a hover above where the
+                # arm is, at another wrist yaw): the arm at rest before the trajectory moves it is no
+                # observation to start the chunk from. Asked for at its end (or latency hiding's time).
+                self._hide_latency(now)
+                return
             # Stop and go: the next chunk is asked for once the arm has settled where the last one left it,
             # from an observation taken then (one of the arm still moving starts the chunk behind it).
             if self.settle_since is None and now >= self.next_chunk_at:

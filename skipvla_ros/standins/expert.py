@@ -53,7 +53,7 @@ HELD_OPENING = BLOCK_SIZE * np.sqrt(2) + 0.004
 WEDGED_OPENING = BLOCK_SIZE * np.sqrt(3) + 0.004
 WEDGED_DISTANCE = 0.02
 SQUEEZE_CONTACT = BLOCK_SIZE + 0.008  # a squeezing reference is reached once the fingers are this close (or a
-#                                     wedged block's job: where they stopped on it, when it was planned)
+#                                     held block's job, turned or wedged: where they stopped on it, when planned)
 RELEASE_OPENING = min(BLOCK_SIZE + 0.025, robot_model.GRIPPER_MAX_OPENING)
 # `stack`: the demonstrator's order, bottom to top, fixed as `multi`'s is (the sim takes any order). The order
 # used to be the most central block first, then the nearest: a rule of the scene's geometry that the scorer
@@ -121,7 +121,7 @@ class ScriptedExpert:
         self._jobs: list[_Job] = []
         self._planned_block_pos: dict[int, np.ndarray] = {}
         self._planned_block_goal: dict[int, np.ndarray] = {}    # where each job's block is let go [m]
-        self._contact: dict[int, float] = {}                    # jobs whose block is wedged: SQUEEZE_CONTACT
+        self._contact: dict[int, float] = {}                    # jobs of a block held turned or wedged: SQUEEZE_CONTACT
         self._i = 0
         self._track = [0]                # where the arm was on the plan at each call since it was made
         self._done = False
@@ -322,7 +322,10 @@ class ScriptedExpert:
             held = index == 0 and self._held(virtual[job.block], state)
             wedged = held and state[6] >= HELD_OPENING
             release = robot_model.GRIPPER_MAX_OPENING if wedged else RELEASE_OPENING
-            if wedged:        # the squeeze stops where it is: else the plan is never found reached, and stalls
+            if held and state[6] + 0.004 > SQUEEZE_CONTACT:
+                # The squeeze stops where it is (a block turned in the grasp, or wedged): else the plan is never
+                # found reached. Seen: a block held on its diagonal (58 mm) read 0.1 off the plan on every call,
+                # and the expert lifted, lowered and replanned it over the box until the timeout.
                 self._contact[index] = float(state[6]) + 0.004
             try:
                 segments, block_goal = self._job_plan(state, job, virtual, held, release)
