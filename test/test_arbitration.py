@@ -25,6 +25,7 @@ class Recorder:
 
     def __init__(self):
         self.modes, self.arm, self.gripper, self.plans, self.chunks, self.ended, self.logs = [], [], [], [], [], 0, []
+        self.unread: list[str] = []                   # request topics without a reader
 
     def publish_mode(self, mode):
         self.modes.append(mode)
@@ -43,6 +44,9 @@ class Recorder:
 
     def episode_ended(self):
         self.ended += 1
+
+    def unheard(self):
+        return list(self.unread)
 
     def log(self, level, text, throttle_s=0.0):
         self.logs.append((level, text))
@@ -312,6 +316,27 @@ def test_a_task_before_the_first_joint_state_waits_for_it():
     assert rig.core.start_episode("task") == 1 and rig.core.episode is None
     rig.step()
     assert rig.core.episode is not None and rig.core.mode == PLANNER
+
+
+def test_a_task_before_its_requests_have_readers_waits_for_them_then_starts_all_the_same():
+    # Seen: an arbiter started beside a running graph published its first plan request before discovery had
+    # matched the planner; it was lost, and the transit fell back to the VLA after planner_timeout_s.
+    rig = ready_rig(start_wait_s=2.0)
+    rig.out.unread = ["/skipvla/planner/request"]
+    rig.core.start_episode("task")
+    rig.step()
+    assert rig.core.episode is None and not rig.out.plans
+    rig.out.unread = []
+    rig.step()
+    assert rig.core.mode == PLANNER and len(rig.out.plans) == 1
+    rig.out.unread = ["/skipvla/vla/request"]         # a VLA node that never comes: started after the wait
+    rig.core.start_episode("next task")
+    for _ in range(int(2.0 * 30)):
+        rig.step()
+    assert rig.core.episode.number == 1
+    rig.step()
+    assert rig.core.episode.number == 2 and any("started without a reader of /skipvla/vla/request" in text
+                                                 for _, text in rig.out.logs)
 
 
 @pytest.mark.parametrize("latency", ["measured", "prior"])

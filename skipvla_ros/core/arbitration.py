@@ -88,6 +88,9 @@ class Outputs(Protocol):
     def request_chunk(self, chunk_id: str, not_before: float | None) -> None:
         """``not_before``: the earliest observation time the VLA may use (None: any)."""
     def episode_ended(self) -> None: ...
+    def unheard(self) -> list[str]:
+        """The request topics this mode uses that no reader subscribes to yet (DDS discovery after a start):
+        a request published on one is lost."""
     def log(self, level: str, text: str, throttle_s: float = 0.0) -> None:
         """``level``: info | warn; ``throttle_s``: at most one such message that often (the rejections)."""
 
@@ -205,16 +208,20 @@ class Arbitration:
 
     # ---- episodes ----
     def start_episode(self, task: str, waited: bool = False) -> int | None:
-        """A new episode (its number); None if e-stopped. Before the first joint state the task waits (the
-        tick starts it once they come, or after ``joint_state_wait_s``, when its first phase faults)."""
+        """A new episode (its number); None if e-stopped. Before the first joint state, or while a request
+        topic has no reader yet, the task waits (the tick starts it once they are there, or after
+        ``start_wait_s`` all the same: a first phase without joint states faults, a lost plan request falls
+        back to the VLA after ``planner_timeout_s``, a lost chunk request is made again)."""
         if self.estopped:
             self.out.log("warn", f"task {task!r} refused: e-stopped (call /skipvla/estop/reset)")
             return None
-        if self.q is None and not waited:
+        missing = self._missing()
+        if missing and not waited:
             self.pending = (task, self.now())
-            self.out.log("info", f"task {task!r}: waiting up to {self.p.joint_state_wait_s:.1f} s for the first"
-                                 " /joint_states")
+            self.out.log("info", f"task {task!r}: waiting up to {self.p.start_wait_s:.1f} s for {'; '.join(missing)}")
             return self.episodes + 1
+        if missing:
+            self.out.log("warn", f"task {task!r}: started without {'; '.join(missing)} after {self.p.start_wait_s:.1f} s")
         self.pending = None
         if self.running:
             self._finish("aborted", "a new task arrived")
@@ -441,9 +448,13 @@ class Arbitration:
         self.chunk_error = f"chunk rejected: {exc}"
 
     # ---- the control loop: Eq. 10 at the control rate ----
+    def _missing(self) -> list[str]:
+        """What an episode start waits for."""
+        missing = ["the first /joint_states"] if self.q is None else []
+        return missing + [f"a reader of {topic}" for topic in self.out.unheard()]
+
     def tick(self) -> None:
-        if self.pending is not None and (self.q is not None
-                                         or self.now() - self.pending[1] > self.p.joint_state_wait_s):
+        if self.pending is not None and (not self._missing() or self.now() - self.pending[1] > self.p.start_wait_s):
             self.start_episode(self.pending[0], waited=True)
         if not self.running or self.estopped:
             return

@@ -78,9 +78,10 @@ class ArbiterParams(robot_model.LimitParams):
     joint_state_timeout_s: float = params.param(
         0.1, "/joint_states measured (header stamp) longer ago than this: hold, mode fault [s]; a driver on"
         " another machine needs its clock synced to this one", low=0.01, high=10.0)
-    joint_state_wait_s: float = params.param(
-        5.0, "a task that comes before the first /joint_states waits this long for them before its episode"
-        " starts (whose first phase then faults on the missing state) [s]", low=0.0, high=120.0)
+    start_wait_s: float = params.param(
+        5.0, "a task that comes before the first /joint_states, or before the planner and the VLA node"
+        " subscribe to this node's requests (DDS discovery after a start: a request published before is lost),"
+        " waits up to this long for them before its episode starts all the same [s]", low=0.0, high=120.0)
     fault_probe_period_s: float = params.param(1.0, "in a VLA fault, a probe chunk request this long after the"
                                                " last failed one [s]", low=0.05, high=60.0)
     fault_timeout_s: float = params.param(30.0, "a fault not cleared within this ends the episode (result"
@@ -188,6 +189,10 @@ class Arbiter(Node):
 
     def episode_ended(self) -> None:
         self._publish_metrics()
+
+    def unheard(self) -> list[str]:
+        used = [self.vla_req_pub] if self.p.mode == "vla_only" else [self.plan_req_pub, self.vla_req_pub]
+        return [pub.topic_name for pub in used if pub.get_subscription_count() == 0]
 
     def log(self, level: str, text: str, throttle_s: float = 0.0) -> None:
         # One call site per severity and filter: rclpy fixes both per call site, and throttles per call site.
