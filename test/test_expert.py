@@ -275,6 +275,16 @@ def test_a_tower_is_done_as_the_sims_success_has_it(make, green_dx, blue_dx):
     assert all(expert._satisfied(job, objs) for job in expert._all_jobs) == sim.tower()
 
 
+def test_a_block_below_knocked_off_where_it_was_planned_is_gone_for_where_it_is(make):
+    """`stack` seed 3: the arm going down to the blue block behind the tower pushes the green block 11 mm along
+    the red one; blue, carried to where green was planned to end, tipped over its edge, the tower was knocked
+    over and the episode timed out. Found during the carry, the place is planned again on green as it is."""
+    sim, expert = make("stack", 3)
+    result = run_episode(sim, expert, timeout_s=40.0)
+    assert result["success"], result
+    assert "mm from where blue_block was planned to go on it" in expert.last_replan_reason, expert.last_replan_reason
+
+
 def test_no_progress_along_the_plan_replans(make, caplog):
     """An arm that stays where it is (blocked by something) while its chunks lead on: the plan is made again
     from the state after STALL_CHUNKS chunks, with the reason logged."""

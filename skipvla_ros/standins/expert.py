@@ -16,7 +16,8 @@ ahead of the last one, preferring the latest of equals, so a gripper blocked by 
 it) and returns the next ``k`` samples, so it can be called chunk by chunk with the real (lagging) joint
 state, with any part of each chunk executed. It replans from the state when the arm is off the plan
 (e.g. another controller moved it), when the block moved before the grasp, slipped out of the grasp,
-or did not end up at its place, when the gripper closed on nothing, and when the arm makes no progress
+or did not end up at its place, when the block it stacks on is more than STACK_TOLERANCE from where the
+place was planned (knocked), when the gripper closed on nothing, and when the arm makes no progress
 along it for STALL_CHUNKS calls (blocked by something). A block turned onto an edge in the grasp stops the
 fingers wider than the release opening: it is held all the same, and let go fully open (also when it rises
 with the fingers after a release). A block to be moved that has another block resting on it is uncovered
@@ -63,6 +64,9 @@ STACK_ORDER = ("red_block", "green_block", "blue_block")
 # (seen: `stack`, going down through a block resting on the one to pick): the plan is made again from the state.
 STALL_CHUNKS = 3
 STALL_SAMPLES = 3
+# `stack`: a block is carried to where the block below it was planned to end; one that landed further off than
+# this is gone for where it is (seen: green 12 mm off red, blue placed over green's edge tipped off the tower)
+STACK_TOLERANCE = 0.005
 
 
 @dataclass
@@ -275,6 +279,11 @@ class ScriptedExpert:
             if not self._held(block, q):
                 return (f"{job.block} is not in the grasp ({phase}, {self._from_tcp(block, q):.3f} m"
                         f" from the TCP, opening {q[6]:.3f})")
+            if job.place == "stack" and phase != "lift":
+                below = objs[STACK_ORDER[job.level - 1]]
+                off = float(np.linalg.norm(below.position[:2] - self._planned_block_goal[job_index][:2]))
+                if off > STACK_TOLERANCE:
+                    return f"{below.name} is {off * 1000:.0f} mm from where {job.block} was planned to go on it"
         elif phase == "retreat":
             above = block.position[2] - self._planned_block_goal[job_index][2]
             if above > 0.02:                   # let go, it rises with the fingers: wedged between them
