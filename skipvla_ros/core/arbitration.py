@@ -221,7 +221,8 @@ class Arbitration:
             self.out.log("info", f"task {task!r}: waiting up to {self.p.start_wait_s:.1f} s for {'; '.join(missing)}")
             return self.episodes + 1
         if missing:
-            self.out.log("warn", f"task {task!r}: started without {'; '.join(missing)} after {self.p.start_wait_s:.1f} s")
+            self.out.log("warn", f"task {task!r}: started without {'; '.join(missing)} after"
+                                 f" {self.p.start_wait_s:.1f} s")
         self.pending = None
         if self.running:
             self._finish("aborted", "a new task arrived")

@@ -65,7 +65,7 @@ STACK_ORDER = ("red_block", "green_block", "blue_block")
 STALL_CHUNKS = 3
 STALL_SAMPLES = 3
 # `stack`: a block is carried to where the block below it was planned to end; one that landed further off than
-# this is gone for where it is (seen: green 12 mm off red, blue placed over green's edge tipped off the tower)
+# this is gone for where it is (seen: green pushed 11 mm along red, blue placed over its edge tipped off the tower)
 STACK_TOLERANCE = 0.005
 
 
