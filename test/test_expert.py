@@ -276,13 +276,33 @@ def test_a_tower_is_done_as_the_sims_success_has_it(make, green_dx, blue_dx):
 
 
 def test_a_block_below_knocked_off_where_it_was_planned_is_gone_for_where_it_is(make):
-    """`stack` seed 3: the arm going down to the blue block behind the tower pushes the green block 11 mm along
-    the red one; blue, carried to where green was planned to end, tipped over its edge, the tower was knocked
-    over and the episode timed out. Found during the carry, the place is planned again on green as it is."""
-    sim, expert = make("stack", 3)
+    """Seen on `stack` seed 3 (before the transits took the grasp yaw nearest in joint space): the arm going down
+    to the blue block behind the tower pushed the green block 11 mm along the red one; blue, carried to where
+    green was planned to end, tipped over its edge, the tower was knocked over and the episode timed out. Found
+    during the carry, the place is planned again on green as it is (seed 31 now: green 9 mm off)."""
+    sim, expert = make("stack", 31)
     result = run_episode(sim, expert, timeout_s=40.0)
     assert result["success"], result
     assert "mm from where blue_block was planned to go on it" in expert.last_replan_reason, expert.last_replan_reason
+
+
+@pytest.mark.parametrize("task,seed", [("multi", 12), ("stack", 2005)])
+def test_a_transit_takes_the_grasp_yaw_nearest_in_joint_space(make, task, seed):
+    """Of the symmetric grasp yaws a hover may take, the one the joints reach soonest: the yaw nearest the TCP's
+    had its solution a wrist turn away in these layouts (the TCP turned 199 and 230 deg; on `stack`, seed
+    2005, the block slipped in the grasp and tipped off the tower at the release). Each transit of the plan
+    turns the wrist by at most a quarter turn."""
+    sim, expert = make(task, seed)
+    expert.chunk(sim.joint_positions(), sim.objects(), 10)
+    turns = {}
+    for k, (job, phase) in enumerate(expert._tags):
+        if phase in ("to_block", "to_place"):
+            first, _ = turns.get((job, phase), (k, k))
+            turns[(job, phase)] = (first, k)
+    assert len(turns) >= 3
+    for (job, phase), (first, last) in turns.items():
+        wrist = abs(expert._plan[last, 5] - expert._plan[first - 1, 5])
+        assert wrist <= np.pi / 2, (job, phase, np.degrees(wrist))
 
 
 def test_no_progress_along_the_plan_replans(make, caplog):

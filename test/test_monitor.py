@@ -175,7 +175,8 @@ def test_echo_and_status_of_an_idle_arbiter(graph):
 
 
 def test_status_and_echo_follow_an_episode(graph):
-    graph.start("arbiter", params={"timeout_s": 120.0})
+    # No planner or VLA node runs here: the task waits start_wait_s for readers of their requests, then starts.
+    graph.start("arbiter", params={"timeout_s": 120.0, "start_wait_s": 0.5})
     env = rosenv.ros_environment(graph.domain_id)
     # The live screen, piped: a snapshot each time something new came, until Ctrl-C.
     live = start(env, "status")
