@@ -57,6 +57,7 @@ class Kinematics(robot_model.PyBulletClient):
         limits = robot_model.joint_limits()
         self.lower = limits.lower[:6].copy()
         self.upper = limits.upper[:6].copy()
+        self.velocity = limits.velocity[:6].copy()
         self._rng = np.random.default_rng(seed)
 
     def _set(self, q_arm) -> None:
@@ -105,24 +106,34 @@ class Kinematics(robot_model.PyBulletClient):
                 return q
         return None
 
-    def ik_top_down(self, pos, yaw: float, seeds=None, symmetry: int = 4, **kwargs) -> tuple[np.ndarray, float] | None:
+    def ik_top_down(self, pos, yaw: float, seeds=None, symmetry: int = 4, speed=None,
+                    **kwargs) -> tuple[np.ndarray, float] | None:
         """IK of a top-down TCP pose at ``pos`` whose closing axis may be at ``yaw`` plus any multiple of
-        2 pi / ``symmetry`` (4 for a cube, 2 for any grasp between two parallel faces). Tries the yaws
-        nearest to the TCP yaw of the first seed first (least wrist rotation). Returns (q_arm, yaw) or
+        2 pi / ``symmetry`` (4 for a cube, 2 for any grasp between two parallel faces). With ``seeds``, of
+        the yaws' solutions the one the arm reaches from the first seed soonest, its slowest joint at
+        ``speed`` [6] (default: the velocity limits): the yaw nearest the seed's TCP yaw is not enough, with
+        the wrist's +-120 deg its solution can lie a wrist turn away (seen: the stand-in expert's carry to the
+        tower turned the TCP 230 deg, the block slipped 1 cm in the grasp and tipped off at the release).
+        Without seeds, the first solution, ``yaw`` and the yaws nearest it first. Returns (q_arm, yaw) or
         None; ``kwargs`` go to :meth:`ik`."""
         step = 2 * np.pi / symmetry
-        ref = yaw
-        if seeds is not None and len(seeds):
-            _, quat = self.fk(seeds[0])
-            x_axis = Rotation.from_quat(quat).as_matrix()[:, 0]
-            ref = float(np.arctan2(x_axis[1], x_axis[0]))
         candidates = [yaw + m * step for m in range(symmetry)]
-        candidates.sort(key=lambda y: abs(np.angle(np.exp(1j * (y - ref)))))
+        seeded = seeds is not None and len(seeds) > 0
+        if not seeded:
+            candidates.sort(key=lambda y: abs(np.angle(np.exp(1j * (y - yaw)))))
+        best = None
         for candidate in candidates:
             q = self.ik(pos, top_down_quat(candidate), seeds=seeds, **kwargs)
-            if q is not None:
-                return q, float(np.angle(np.exp(1j * candidate)))
-        return None
+            if q is None:
+                continue
+            found = (q, float(np.angle(np.exp(1j * candidate))))
+            if not seeded:
+                return found
+            seconds = float(np.max(np.abs(q - np.asarray(seeds[0], float)[:6])
+                                   / (self.velocity if speed is None else np.asarray(speed, float))))
+            if best is None or seconds < best[0]:
+                best = (seconds, found)
+        return None if best is None else best[1]
 
 
 def _wrap_into(q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> np.ndarray | None:

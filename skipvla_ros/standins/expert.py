@@ -415,20 +415,10 @@ class ScriptedExpert:
         return out
 
     def _top_down(self, pos, yaw, seed, symmetry):
-        """IK of the top-down pose at ``pos``, of the ``symmetry`` grasp yaws the one the arm reaches from
-        ``seed`` the soonest (its slowest joint at the reference speed). The yaw nearest the TCP's first is
-        not enough: with the wrist's +-120 deg, its solution can lie a wrist turn away (seen: a carry to the
-        tower turned the TCP 220 deg, the block slipped 1 cm in the grasp and tipped off at the release)."""
-        best = None
-        for k in range(symmetry):
-            found = self.kin.ik_top_down(pos, yaw + k * 2 * np.pi / symmetry, seeds=[seed], symmetry=1)
-            if found is not None:
-                seconds = float(np.max(np.abs(found[0] - seed[:6]) / self.joint_speed))
-                if best is None or seconds < best[0]:
-                    best = (seconds, found)
-        if best is None:
+        found = self.kin.ik_top_down(pos, yaw, seeds=[seed], symmetry=symmetry, speed=self.joint_speed)
+        if found is None:
             raise _Unreachable(f"top-down pose at {pos}")
-        return best[1]
+        return found
 
     def _place_target(self, job: _Job, objs):
         """(TCP xy of the block's goal, block-centre z at release, hover z, yaw and symmetry of the grasp)."""
