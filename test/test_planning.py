@@ -82,6 +82,24 @@ def test_the_hover_pose_lines_up_with_the_target_footprint(planner):
     assert min(off, np.pi / 2 - off) < 1e-2
 
 
+def test_the_goal_is_the_hover_solution_the_arm_reaches_soonest(planner):
+    """Bench planner scene 4 (a random start, joint6 at 87 deg, the blue block the target): the solution of
+    the hover yaw nearest the TCP's yaw lay a wrist turn away, 204 deg and a 2.76 s transit."""
+    q_start = np.array([-1.6537, 2.2506, 1.9314, -1.0373, -0.5469, 1.5271, OPEN])
+    boxes = np.array([[0.2204, 0.152, 0.0201, 0.0545, 0.0545, 0.04], [0.2448, 0.2833, 0.0201, 0.0544, 0.0544, 0.04],
+                      [0.2725, -0.1365, 0.0201, 0.0562, 0.0562, 0.04], [0.3342, 0.0076, 0.0251, 0.2261, 0.2261, 0.05]])
+    response = planner.plan(pl.PlanRequest(q_start, boxes, 2))
+    assert response.result is pl.Result.SUCCESS, response.message
+    goal = response.context.q_goal
+    assert np.degrees(abs(goal[5] - q_start[5])) < 60
+    assert response.context.trajectory.duration < 1.5
+    seconds = planner.kin.seconds_between(q_start, goal, planner.vmax)
+    for pos, quat, _ in response.context.hover_poses:        # no other yaw's solution from the same seed is sooner
+        q = planner.kin.ik(pos, quat, seeds=[q_start[:6]], n_seeds=1, pos_tol=pl.IK_POS_TOL, rot_tol=pl.IK_ROT_TOL)
+        if q is not None and planner.world.valid(q):
+            assert planner.kin.seconds_between(q_start, q, planner.vmax) >= seconds - 1e-6
+
+
 def test_nan_boxes_are_dropped():
     boxes = np.array([BLOCK, [np.nan] * 6, TRAY, [0.3, 0, 0.02, 0.04, 0.0, 0.04]])
     kept, index = pl.finite_boxes(boxes)

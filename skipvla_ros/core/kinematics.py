@@ -106,6 +106,13 @@ class Kinematics(robot_model.PyBulletClient):
                 return q
         return None
 
+    def seconds_between(self, q_from, q_to, speed=None) -> float:
+        """Seconds the arm takes from ``q_from`` to ``q_to`` (arm joints [6]; longer arrays are cut), its
+        slowest joint at ``speed`` [6] (default: the velocity limits): how soon a goal is reached, which
+        the TCP's yaw alone does not tell."""
+        speed = self.velocity if speed is None else np.asarray(speed, float)
+        return float(np.max(np.abs(np.asarray(q_to, float)[:6] - np.asarray(q_from, float)[:6]) / speed))
+
     def ik_top_down(self, pos, yaw: float, seeds=None, symmetry: int = 4, speed=None,
                     **kwargs) -> tuple[np.ndarray, float] | None:
         """IK of a top-down TCP pose at ``pos`` whose closing axis may be at ``yaw`` plus any multiple of
@@ -129,8 +136,7 @@ class Kinematics(robot_model.PyBulletClient):
             found = (q, float(np.angle(np.exp(1j * candidate))))
             if not seeded:
                 return found
-            seconds = float(np.max(np.abs(q - np.asarray(seeds[0], float)[:6])
-                                   / (self.velocity if speed is None else np.asarray(speed, float))))
+            seconds = self.seconds_between(seeds[0], q, speed)
             if best is None or seconds < best[0]:
                 best = (seconds, found)
         return None if best is None else best[1]

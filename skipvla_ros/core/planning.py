@@ -19,10 +19,11 @@ is a plain function ``stage(ctx: PlanningContext) -> None`` that reads and fills
    and the TCP less than ``release_clearance`` above the surface under it, the retreat reaches that
    height at least (a post-place retreat): what the fingers just let go of is not among the obstacles.
 4. ``target_pose``: the hover pose (:func:`hover_pose`) above the target box, one per candidate yaw.
-5. ``goal_ik``: IK (``core.kinematics``, PyBullet DLS on the same URDF) from several seeds per yaw; the
-   first solution within the joint limits that is collision-free is the goal (IK_FAILURE otherwise,
-   naming what the solutions hit: a blocked goal). Seeds: the reference top-down posture turned towards
-   the target (:meth:`Planner.posture_seed`), the start state, then random ones.
+5. ``goal_ik``: IK (``core.kinematics``, PyBullet DLS on the same URDF) of each yaw from the reference
+   top-down posture turned towards the target (:meth:`Planner.posture_seed`); where no solution is within
+   the joint limits and collision-free, from the start state and then random seeds. Of the free solutions
+   the one the arm reaches soonest is the goal (IK_FAILURE otherwise, naming what the solutions hit: a
+   blocked goal).
 6. ``plan``: the straight joint-space line when it is free (the common case in a sparse scene, and
    the shortest path), otherwise OMPL RRTConnect in joint space with the PyBullet validity checker,
    within ``planning_time``. Before RRTConnect a retreat is lengthened, up to ``retreat_distance``, until
@@ -184,7 +185,7 @@ def hover_yaws(box, current_yaw: float, square_tolerance: float = 0.01, box_yaw:
     """Candidate closing-axis yaws of a top-down grasp of an axis-aligned box whose footprint's sides are
     at ``box_yaw`` [rad]: across its narrower horizontal side (both directions), or all four sides when
     the footprint is square within ``square_tolerance``, each turned by ``box_yaw``; nearest to
-    ``current_yaw`` first (the least wrist rotation)."""
+    ``current_yaw`` first (the least TCP rotation; ``goal_ik`` then takes the solution reached soonest)."""
     ex, ey = float(box[3]), float(box[4])
     if abs(ex - ey) <= square_tolerance:
         yaws = [0.0, np.pi / 2, np.pi, -np.pi / 2]
@@ -662,24 +663,35 @@ def target_pose(ctx: PlanningContext) -> None:
 
 
 def goal_ik(ctx: PlanningContext) -> None:
-    """The first collision-free IK solution over the candidate yaws and seeds."""
+    """Each candidate yaw's IK solution from its posture seed; where none of those is collision-free, each
+    yaw's first from the start state (or the retreat's end) and then random seeds. Of the collision-free
+    solutions the goal is the one the arm reaches soonest at the planner's velocity limits: the yaw nearest
+    the TCP's alone is not enough, with the wrist's +-120 deg its solution can lie a wrist turn away (the
+    first free solution of the nearest yaw, as until 6dd1934, turned joint6 up to 207 deg on 100 bench
+    scenes from random starts, 156 deg now; trajectories 1.74 -> 1.62 s mean)."""
     planner, cfg = ctx.planner, ctx.config
     from_q = ctx.q_retreat if ctx.q_retreat is not None else ctx.q_start
-    blocked = []
-    # yaws whose posture seed needs joint6 beyond its limits go last (their IK mostly fails)
-    candidates = sorted(((pose, planner.posture_seed(pose[0], pose[2])) for pose in ctx.hover_poses),
-                        key=lambda c: not c[1][1])
-    for (pos, quat, yaw), (posture, _) in candidates:
-        seeds = [posture, from_q]
-        seeds += [planner.rng.uniform(planner.kin.lower, planner.kin.upper) for _ in range(cfg.ik_seeds - 2)]
-        for seed in seeds[: cfg.ik_seeds]:
+    blocked, found = [], []
+
+    def solve(pos, quat, yaw, seeds) -> None:
+        for seed in seeds:
             q = planner.kin.ik(pos, quat, seeds=[seed], n_seeds=1, pos_tol=IK_POS_TOL, rot_tol=IK_ROT_TOL)
             if q is None:
                 continue
             if planner.world.valid(q):
-                ctx.q_goal, ctx.hover = q, (pos, quat, yaw)
+                found.append((planner.kin.seconds_between(from_q, q, planner.vmax), q, (pos, quat, yaw)))
                 return
             blocked.append(planner.world.describe(q))
+
+    for pos, quat, yaw in ctx.hover_poses:
+        solve(pos, quat, yaw, [planner.posture_seed(pos, yaw)[0]])
+    if not found:
+        for pos, quat, yaw in ctx.hover_poses:
+            seeds = [from_q] + [planner.rng.uniform(planner.kin.lower, planner.kin.upper) for _ in range(cfg.ik_seeds - 2)]
+            solve(pos, quat, yaw, seeds[: cfg.ik_seeds - 1])
+    if found:
+        _, ctx.q_goal, ctx.hover = min(found, key=lambda f: f[0])
+        return
     pos = ctx.hover_poses[0][0] if ctx.hover_poses else None
     if blocked:
         raise PlanningError(Result.IK_FAILURE, f"hover pose {np.round(pos, 3).tolist()} blocked: every IK solution"
