@@ -144,6 +144,20 @@ def test_load_scene_attaches_a_held_block_and_keeps_the_target_free_above(planne
     assert not planner.world.valid(beside)
 
 
+def test_a_block_grasped_at_the_tray_rim_is_held_and_the_tray_stays_the_target(planner):
+    """The TCP of a block grasped 2.5 cm from the tray lies inside the tray's box grown by held_tolerance too.
+    The largest such box was attached and every one left the obstacles, so the carry to the tray was a
+    NO_TARGET (the target held) and a carry elsewhere had a 22 cm tray riding on the gripper (`bench planner
+    --starts toggles`, stack seed 2008: no hover free of it)."""
+    rim_block = [0.30, 0.003, 0.02, 0.04, 0.04, 0.04]           # the tray spans y 0.02 .. 0.18
+    q = np.append(top_down_at(planner, [0.30, 0.003, 0.024]), 0.04)
+    ctx = context(planner, q, [rim_block, TRAY], 1, ("check_request", "load_scene"))
+    assert ctx.held == [0] and ctx.attached.source == "box 0"
+    response = planner.plan(pl.PlanRequest(q, np.array([rim_block, TRAY]), 1))
+    assert response.success, response.message
+    assert "box 1" in response.message            # the tray stays an obstacle: the retreat clears it
+
+
 def test_check_start_retreats_out_of_the_tray_after_a_release(planner):
     q = top_down_at(planner, [0.30, 0.10, 0.038])           # open fingers inside the tray
     ctx = context(planner, np.append(q, 0.07), [TRAY, BLOCK], 1, ("check_request", "load_scene"))
@@ -322,6 +336,42 @@ def test_plan_success_is_collision_free_and_within_limits(planner, case):
     dense_check(planner, response)
 
 
+def test_a_straight_line_is_checked_at_the_states_validation_checks(planner):
+    """A carry to the tower (`bench planner --starts toggles`, stack seed 2015, the full limits of the sim
+    profile): the line from the first retreat grazes the tower's top block between the planner's checks.
+    Checked at half the resolution, whose states were not validation's midpoints, it passed there and failed
+    validation (a planning failure: the transit went to the VLA); now the retreat is lengthened instead."""
+    full = pl.Planner(pl.PlannerConfig(velocity_scale=1.0, acceleration_scale=1.0))
+    q = np.array([0.06544942743363304, 1.8889171262135238, 1.2474741513294694, -0.929423142336275,
+                  -1.4183504494287062e-05, -0.9618502394837232, 0.0456126423850888])     # a graze: exact values
+    boxes = np.array([
+        [0.21455590652626436, 0.06237117832968484, 0.019989753864559548, 0.05529883745964634, 0.05529882780901634,
+         0.040000745773681096],
+        [0.21547681996965182, 0.06141117984221429, 0.05997942624351386, 0.05544755359817372, 0.055448520132586034,
+         0.04000168668972587],
+        [0.33404991225562625, 0.0218980273958498, 0.019989999999999956, 0.05492325175025295, 0.05492325175025289,
+         0.04000000000000011],
+        [0.24678514001311, -0.1530798264844809, 0.024989999999999984, 0.21184570700240127, 0.2118457070024013,
+         0.050000000000000024]])
+    try:
+        response = full.plan(pl.PlanRequest(q, boxes, 1, 0.5859691156499731))
+        assert response.success, response.message
+        assert response.context.planner_used == "direct" and "lengthened" in response.message
+    finally:
+        full.close()
+
+
+def test_a_line_check_with_midpoints_covers_every_state_validation_checks(planner, monkeypatch):
+    a, b = home()[:6], top_down_at(planner, [0.3, 0.1, 0.15])
+    res = planner.config.check_resolution
+    n = planner.world.steps(a, b, res)
+    checked = []
+    monkeypatch.setattr(planner.world, "valid", lambda q, allowed=frozenset(): checked.append(np.asarray(q)) or True)
+    assert planner.world.segment_valid(a, b, res, midpoints=True)
+    for frac in (np.arange(1, n + 1) - 0.5) / n:       # validate's states
+        assert min(np.abs(c - (a + frac * (b - a))).max() for c in checked) < 1e-12
+
+
 def test_plan_lengthens_the_retreat_after_a_grasp_rather_than_go_round(planner):
     """After a grasp the shortest retreat leaves the held block just above the table's margin, and the line
     from there to the hover dips into it: the retreat is lengthened straight up until the line is free, not
@@ -331,7 +381,7 @@ def test_plan_lengthens_the_retreat_after_a_grasp_rather_than_go_round(planner):
                       [0.259, -0.146, 0.02, 0.04, 0.04, 0.04], [0.283, 0.092, 0.025, 0.16, 0.16, 0.05]])
     first = context(planner, q, boxes, 3, ("check_request", "load_scene", "check_start", "target_pose", "goal_ik"))
     assert first.retreat_length == pytest.approx(0.02)
-    assert not planner.world.segment_valid(first.q_retreat, first.q_goal, planner.config.check_resolution / 2)
+    assert not planner.world.segment_valid(first.q_retreat, first.q_goal, planner.config.check_resolution, midpoints=True)
     response = planner.plan(pl.PlanRequest(q, boxes, 3))
     assert response.success, response.message
     ctx = response.context

@@ -12,6 +12,13 @@ report it), the target the open box. Start states: uniform random joint position
 kept when the TCP is in the workspace in front of the arm (radius 0.12..0.5 m, |azimuth| <= 1.6 rad,
 0.05..0.45 m above the table) and the state is collision-free in the planner's own scene.
 
+Starts (``--starts``): ``random`` (the scenes above, default), or ``toggles``: the plan requests of SkipVLA
+episodes. For each task (``--tasks``) and layout seed 2001.. (those of ``bench e2e``) the scripted expert
+(STAND-IN) runs its episode in-process; the requests are its start, and each gripper toggle read with the
+arbiter's hysteresis (``core.indicator``), with the ground-truth boxes then and, as target, the next skill's
+object: the block nearest the TCP at the next close, or the top of what lies under it at the next release (or
+at the episode's end). The expert comparison is for random starts only.
+
 The scene generator is checked too: a target whose hover pose has no collision-free IK solution over
 every yaw and 32 seeds is the generator's failure, reported and left out of the success rate.
 
@@ -96,6 +103,53 @@ def reachable(kin, world_planner, box, clearance: float, rng) -> bool:
     return False
 
 
+def toggle_requests(task: str, seed: int, sim) -> list[tuple]:
+    """The plan requests of a SkipVLA episode of ``task`` on layout ``seed`` (see the module's doc): (label,
+    the target's name, whether a block is held, ``PlanRequest``) each."""
+    from scipy.spatial.transform import Rotation
+
+    from skipvla_ros.core.indicator import Indicator
+    from skipvla_ros.core.planning import PlanRequest
+    from skipvla_ros.standins.expert import ScriptedExpert, run_episode
+
+    sim.reset(seed)
+    gripper = Indicator().gripper
+    gripper.update(sim.joint_positions()[6])
+    states = [("start", sim.joint_positions(), sim.objects(), sim.tcp_pose()[0])]
+
+    def on_action(_action) -> None:
+        q = sim.joint_positions()
+        was = gripper.closed
+        if gripper.update(q[6]) != was:
+            states.append(("close" if gripper.closed else "release", q, sim.objects(), sim.tcp_pose()[0]))
+
+    expert = ScriptedExpert(task, control_rate_hz=30.0)
+    try:
+        run_episode(sim, expert, on_action=on_action, stop_at_success=False)
+    finally:
+        expert.close()
+    tcp_next = [state[3] for state in states[1:]] + [sim.tcp_pose()[0]]
+    requests = []
+    for k, (event, q, objects, tcp) in enumerate(states):
+        nxt = tcp_next[k]
+        names = [o.name for o in objects]
+        held = int(np.argmin([np.linalg.norm(o.position - tcp) for o in objects])) if event == "close" else None
+        others = [i for i in range(len(objects)) if i != held]
+        if event == "close":      # the place: the top of what lies under the TCP at the release
+            under = [i for i in others if np.linalg.norm(objects[i].position[:2] - nxt[:2]) < 0.03]
+            target = (max(under, key=lambda i: objects[i].position[2]) if under else
+                      min(others, key=lambda i: np.linalg.norm(objects[i].position[:2] - nxt[:2])))
+        elif k + 1 < len(states):  # the next grasp: the block nearest the TCP at the close
+            target = min(others, key=lambda i: np.linalg.norm(objects[i].position - nxt))
+        else:                      # the last release: the episode is done
+            continue
+        yaw = float(Rotation.from_quat(objects[target].quat_xyzw).as_euler("xyz")[2])
+        boxes = np.array([aabb(o) for o in objects])
+        requests.append((f"{task} {seed} {event} {k}", names[target], held is not None,
+                         PlanRequest(q, boxes, target, (yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4)))
+    return requests
+
+
 def expert_duration(expert_cls, kin, q_start, objects, colour: str, hover_pos, rate: float = 100.0) -> float | None:
     """Seconds the scripted expert takes from ``q_start`` until its TCP is within 3 mm of ``hover_pos``
     (None if it never gets there within 20 s)."""
@@ -112,15 +166,20 @@ def expert_duration(expert_cls, kin, q_start, objects, colour: str, hover_pos, r
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="skipvla bench planner", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--quick", action="store_true", help="20 scenes instead of 200")
-    parser.add_argument("--scenes", type=int, default=None)
+    parser.add_argument("--quick", action="store_true", help="20 scenes instead of 200 (toggles: 2 seeds per task, not 20)")
+    parser.add_argument("--scenes", type=int, default=None, help="scenes (toggles: layout seeds per task)")
+    parser.add_argument("--starts", choices=("random", "toggles"), default="random",
+                        help="random collision-free starts, or the requests of the expert's episodes (see above)")
+    parser.add_argument("--tasks", default="single,multi,stack", help="toggles: the tasks (comma-separated)")
     parser.add_argument("--no-expert", action="store_true", help="skip the expert duration comparison")
     parser.add_argument("--boxes", choices=("truth", "detector"), default="truth",
                         help="ground-truth boxes, or the geometric detector core on a rendered frame")
     parser.add_argument("--velocity-scale", type=float, default=None, help="planner velocity_scale (default: core's)")
     parser.add_argument("--acceleration-scale", type=float, default=None, help="planner acceleration_scale")
     args = parser.parse_args(argv)
-    n_scenes = args.scenes or (20 if args.quick else 200)
+    if args.starts == "toggles" and args.boxes != "truth":
+        parser.error("--starts toggles plans on the ground-truth boxes")
+    n_scenes = args.scenes or {"random": (200, 20), "toggles": (20, 2)}[args.starts][args.quick]
 
     from skipvla_ros.core import planning as pl
     from skipvla_ros.core.kinematics import Kinematics
@@ -145,54 +204,65 @@ def main(argv: list[str] | None = None) -> int:
     rng = np.random.default_rng(2024)
     colours = list(COLOURS)
     rows, generator_failures, detector_misses = [], [], []
-    for scene in range(n_scenes):
-        sim.reset(scene)
-        objects = sim.objects()
-        names = [o.name for o in objects]
-        if scene % 2 == 0:
-            colour = colours[scene // 2 % len(colours)]
-            target, held, opening = f"{colour}_block", None, 0.094
-        else:
-            colour = "red"
-            target, held, opening = "box", "red_block", BLOCK_SIZE
-        position = {o.name: o.position for o in objects}
-        if args.boxes == "truth":
-            boxes = np.array([aabb(o) for o in objects])
-            target, held = names.index(target), None if held is None else names.index(held)
-        else:
-            boxes = detected_boxes(sim, detector, camera, arm_boxes)
-            nearest = {n: int(np.argmin(np.linalg.norm(boxes[:, :2] - position[n][:2], axis=1))) if len(boxes) else -1
-                       for n in (target, held) if n is not None}
-            missed = [n for n, k in nearest.items() if k < 0 or np.linalg.norm(boxes[k, :2] - position[n][:2]) > 0.03]
-            if missed:
-                detector_misses.append({"scene": scene, "missed": missed, "boxes": len(boxes)})
-                continue
-            target, held = nearest[target], None if held is None else nearest[held]
-        target_name = (lambda k: names[k]) if args.boxes == "truth" else (lambda k: f"detected box {k}")
-        q_start, scene_boxes = random_start(rng, planner, boxes, target, held, opening)
-        request = pl.PlanRequest(q_start, scene_boxes, target)
-        response = planner.plan(request)
-        if response.result is not pl.Result.SUCCESS and response.result is not pl.Result.INVALID_START:
-            if not reachable(checker, planner, scene_boxes[target], planner.config.clearance, rng):
-                generator_failures.append({"scene": scene, "target": target_name(target), "reason": response.message})
-                continue
-        row = {"scene": scene, "target": target_name(target), "held": held is not None, "result": response.result.value,
+    def add_row(scene, target: str, held: bool, response) -> dict:
+        row = {"scene": scene, "target": target, "held": held, "result": response.result.value,
                "message": response.message, "stage_ms": response.stage_ms, "stage_cpu_ms": response.stage_cpu_ms,
                "total_ms": response.total_ms, "planner": response.context.planner_used}
         if response.success:
             row["duration_s"] = response.trajectory.duration
-            if not args.no_expert:
+        rows.append(row)
+        print(f"[planner] scene {scene}: {row['result']} {row['total_ms']:.1f} ms ({row['planner']})"
+              f" {row['message'] if not response.success else ''}", file=sys.stderr, flush=True)
+        return row
+
+    if args.starts == "toggles":
+        for task in args.tasks.split(","):
+            task_sim = YamSim(task, seed=2001)
+            for seed in range(2001, 2001 + n_scenes):
+                for label, target, held, request in toggle_requests(task, seed, task_sim):
+                    add_row(label, target, held, planner.plan(request))
+            task_sim.close()
+    else:
+        for scene in range(n_scenes):
+            sim.reset(scene)
+            objects = sim.objects()
+            names = [o.name for o in objects]
+            if scene % 2 == 0:
+                colour = colours[scene // 2 % len(colours)]
+                target, held, opening = f"{colour}_block", None, 0.094
+            else:
+                colour = "red"
+                target, held, opening = "box", "red_block", BLOCK_SIZE
+            position = {o.name: o.position for o in objects}
+            if args.boxes == "truth":
+                boxes = np.array([aabb(o) for o in objects])
+                target, held = names.index(target), None if held is None else names.index(held)
+            else:
+                boxes = detected_boxes(sim, detector, camera, arm_boxes)
+                nearest = {n: int(np.argmin(np.linalg.norm(boxes[:, :2] - position[n][:2], axis=1))) if len(boxes) else -1
+                           for n in (target, held) if n is not None}
+                missed = [n for n, k in nearest.items() if k < 0 or np.linalg.norm(boxes[k, :2] - position[n][:2]) > 0.03]
+                if missed:
+                    detector_misses.append({"scene": scene, "missed": missed, "boxes": len(boxes)})
+                    continue
+                target, held = nearest[target], None if held is None else nearest[held]
+            target_name = (lambda k: names[k]) if args.boxes == "truth" else (lambda k: f"detected box {k}")
+            q_start, scene_boxes = random_start(rng, planner, boxes, target, held, opening)
+            request = pl.PlanRequest(q_start, scene_boxes, target)
+            response = planner.plan(request)
+            if response.result is not pl.Result.SUCCESS and response.result is not pl.Result.INVALID_START:
+                if not reachable(checker, planner, scene_boxes[target], planner.config.clearance, rng):
+                    generator_failures.append({"scene": scene, "target": target_name(target), "reason": response.message})
+                    continue
+            row = add_row(scene, target_name(target), held is not None, response)
+            if response.success and not args.no_expert:
                 objs = objects
                 if held is not None:
                     tcp, _ = planner.kin.fk(q_start[:6])
                     o = objects[names.index("red_block")]
                     objs = [SimObject(x.name, x.kind, x.colour, tcp - np.array([0, 0, 0.004]), x.quat_xyzw, x.size)
                             if x is o else x for x in objects]
-                row["expert_s"] = expert_duration(ScriptedExpert, planner.kin, q_start, objs, colour,
-                                                  response.hover[0])
-        rows.append(row)
-        print(f"[planner] scene {scene}: {row['result']} {row['total_ms']:.1f} ms ({row['planner']})"
-              f" {row['message'] if not response.success else ''}", file=sys.stderr, flush=True)
+                row["expert_s"] = expert_duration(ScriptedExpert, planner.kin, q_start, objs, colour, response.hover[0])
 
     ok = [r for r in rows if r["result"] == "success"]
     totals = np.array([r["total_ms"] for r in rows])
@@ -215,16 +285,19 @@ def main(argv: list[str] | None = None) -> int:
         "cpu_ms_p95": round(float(np.percentile(cpu_totals, 95)), 2),
         "scenes": len(rows),
         "boxes": args.boxes,
+        "starts": args.starts,
         "generator_failures": generator_failures,
         "detector_misses": detector_misses,
         "failures": [{k: r[k] for k in ("scene", "target", "result", "message")} for r in rows if r not in ok],
         "direct_share": round(sum(r["planner"] == "direct" for r in ok) / max(1, len(ok)), 3),
         "duration_s_p50": round(float(np.median([r["duration_s"] for r in ok])), 3) if ok else None,
+        "duration_s_mean": round(float(np.mean([r["duration_s"] for r in ok])), 3) if ok else None,
         "expert_s_p50": round(float(np.median([r["expert_s"] for r in ok if r.get("expert_s")])), 3) if ratios else None,
         "expert_compared": len(ratios),
         "velocity_scale": planner.config.velocity_scale, "acceleration_scale": planner.config.acceleration_scale,
         "load_average": round(os.getloadavg()[0], 2),
-        "note": f"PyBullet YAM and scripted expert are stand-ins; boxes from {'the ground truth' if args.boxes == 'truth' else 'the geometric detector core'}",
+        "note": f"PyBullet YAM and scripted expert are stand-ins; boxes from {'the ground truth' if args.boxes == 'truth' else 'the geometric detector core'}"
+                f"; starts {'random' if args.starts == 'random' else 'from the expert episodes of ' + args.tasks}",
     }
     planner.close()
     checker.close()

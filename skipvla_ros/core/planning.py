@@ -28,7 +28,7 @@ is a plain function ``stage(ctx: PlanningContext) -> None`` that reads and fills
    the shortest path), otherwise OMPL RRTConnect in joint space with the PyBullet validity checker,
    within ``planning_time``. Before RRTConnect a retreat is lengthened, up to ``retreat_distance``, until
    the line from its end to the goal is free (a pick's post-grasp retreat). Straight lines are checked at
-   half ``check_resolution``, the states ``validate`` checks.
+   the planner's states and the midpoints between them, the states ``validate`` checks.
 7. ``simplify``: OMPL's ``reduceVertices`` and ``collapseCloseVertices`` (cheap shortcutting; the full
    ``simplify`` with B-spline smoothing takes tens of ms and adds waypoints).
 8. ``time_parameterize``: Ruckig, one segment per waypoint pair with zero velocity and acceleration at
@@ -55,7 +55,9 @@ Collision model, held objects and the target (documented choices):
   state's (a transit does not move the gripper).
 - Held object: the gripper is closed on something when its opening is between ``empty_grip_opening``
   and ``held_max_opening``. A detected box containing the TCP (grown by ``held_tolerance``) is then the
-  held object; it leaves the obstacles and rides on the TCP as a cuboid of its extents. With none
+  held object, of several the one whose centre is nearest the TCP (a block grasped at the tray's rim is
+  inside the tray's grown box too); it leaves the obstacles and rides on the TCP as a cuboid of its
+  extents, and the others stay obstacles. With none
   detected (the detector cuts the points around the gripper out) a cube as wide as the opening is
   attached. The attached cuboid collides with the table, the boxes and the arm, not the gripper and
   fingers holding it. The held box cannot be the target (NO_TARGET).
@@ -443,11 +445,13 @@ class CollisionWorld(robot_model.PyBulletClient):
         between consecutive ones."""
         return max(1, int(np.ceil(self.sweep(q0, q1) / resolution)))
 
-    def segment_valid(self, q0, q1, resolution: float, allowed: frozenset = frozenset()) -> bool:
+    def segment_valid(self, q0, q1, resolution: float, allowed: frozenset = frozenset(),
+                      midpoints: bool = False) -> bool:
         """States on the joint-space line q0 -> q1 (q1 included, q0 not), :meth:`steps` of them
-        (``resolution`` [m] of motion apart), collision-free but for ``allowed``."""
+        (``resolution`` [m] of motion apart), with ``midpoints`` also the midpoints between them (the states
+        :func:`validate` checks), collision-free but for ``allowed``."""
         q0, q1 = np.asarray(q0, float), np.asarray(q1, float)
-        n = self.steps(q0, q1, resolution)
+        n = self.steps(q0, q1, resolution) * (2 if midpoints else 1)
         for u in np.arange(1, n + 1) / n:
             if not self.valid(q0 + u * (q1 - q0), allowed):
                 return False
@@ -530,7 +534,7 @@ class PlanningContext:
     opening: float = 0.0
     boxes: np.ndarray | None = None           # [M, 6] as requested
     attached: Attached | None = None
-    held: list[int] = field(default_factory=list)      # indices of held boxes (not obstacles)
+    held: list[int] = field(default_factory=list)      # index of the held box, if any (not an obstacle)
     q_retreat: np.ndarray | None = None       # [6] end of the retreat out of a start in contact
     retreat_length: float = 0.0               # [m] its length along the approach axis
     retreat_allowed: frozenset = frozenset()  # obstacle bodies the retreat may touch
@@ -577,11 +581,13 @@ def load_scene(ctx: PlanningContext) -> None:
     if closed:
         inside = [k for k, b in enumerate(ctx.boxes)
                   if np.all(np.abs(tcp - b[:3]) <= b[3:] / 2 + cfg.held_tolerance)]
-        ctx.held = inside
         t_base_tcp = np.eye(4)
         t_base_tcp[:3, :3], t_base_tcp[:3, 3] = Rotation.from_quat(quat).as_matrix(), tcp
         if inside:
-            k = max(inside, key=lambda i: float(np.prod(ctx.boxes[i, 3:])))
+            # until 2026-12-22 the largest, and all of them left the obstacles: a block grasped at the tray's
+            # rim attached the tray (bench planner --starts toggles, stack seed 2008: no hover free of it)
+            k = min(inside, key=lambda i: float(np.linalg.norm(ctx.boxes[i, :3] - tcp)))
+            ctx.held = [k]
             t_base_obj = np.eye(4)
             t_base_obj[:3, 3] = ctx.boxes[k, :3]
             ctx.attached = Attached(ctx.boxes[k, 3:].copy(), np.linalg.inv(t_base_tcp) @ t_base_obj, f"box {k}")
@@ -641,7 +647,7 @@ def check_start(ctx: PlanningContext) -> None:
         if q is None or not world.valid(q, allowed):
             break
         if d >= least - 1e-9 and world.valid(q):
-            if world.segment_valid(ctx.q_start, q, cfg.check_resolution / 2, allowed):
+            if world.segment_valid(ctx.q_start, q, cfg.check_resolution, allowed, midpoints=True):
                 ctx.q_retreat, ctx.retreat_allowed, ctx.retreat_length = q, allowed, float(d)
                 ctx.notes.append(f"retreat {d:.2f} m ({'; '.join(why)})")
                 return
@@ -703,12 +709,15 @@ def goal_ik(ctx: PlanningContext) -> None:
 def plan(ctx: PlanningContext) -> None:
     """The straight joint-space line if it is free, else OMPL RRTConnect from the start (or the retreat's
     end) to the goal. A retreat whose end has no free line to the goal is first lengthened
-    (:func:`_lengthen_retreat`). A straight line is checked at half ``check_resolution``, as ``validate``
-    checks it: one that grazes an obstacle between the planner's checks fails here, not in validation."""
+    (:func:`_lengthen_retreat`). A straight line is checked at the planner's states and the midpoints between
+    them, the states ``validate`` checks: one that grazes an obstacle between the planner's checks fails here,
+    not in validation. (Until 2026-12-22 it was checked at half ``check_resolution``, whose states are those
+    midpoints only when the line's length in checks rounds up alike: `bench planner --starts toggles` found
+    3 carries to the tower of 200 requests failing validation so.)"""
     planner, cfg = ctx.planner, ctx.config
 
     def free_to_goal(q):
-        return planner.world.segment_valid(q, ctx.q_goal, cfg.check_resolution / 2)
+        return planner.world.segment_valid(q, ctx.q_goal, cfg.check_resolution, midpoints=True)
 
     q0 = ctx.q_retreat if ctx.q_retreat is not None else ctx.q_start
     free = free_to_goal(q0)
@@ -738,7 +747,8 @@ def _lengthen_retreat(ctx: PlanningContext, free_to_goal: Callable[[np.ndarray],
         q = _retreat_pose(ctx, d, q)
         if q is None or not world.valid(q):
             return False
-        if free_to_goal(q) and world.segment_valid(ctx.q_start, q, cfg.check_resolution / 2, ctx.retreat_allowed):
+        if free_to_goal(q) and world.segment_valid(ctx.q_start, q, cfg.check_resolution, ctx.retreat_allowed,
+                                                   midpoints=True):
             ctx.q_retreat, ctx.retreat_length = q, float(d)
             ctx.notes.append(f"retreat lengthened to {d:.2f} m for a free line to the goal")
             return True
