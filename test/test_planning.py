@@ -148,7 +148,7 @@ def test_a_block_grasped_at_the_tray_rim_is_held_and_the_tray_stays_the_target(p
     """The TCP of a block grasped 2.5 cm from the tray lies inside the tray's box grown by held_tolerance too.
     The largest such box was attached and every one left the obstacles, so the carry to the tray was a
     NO_TARGET (the target held) and a carry elsewhere had a 22 cm tray riding on the gripper (`bench planner
-    --starts toggles`, stack seed 2008: no hover free of it)."""
+    --starts toggles`, stack seed 2008: no hover free of it), also where the detector had cut the block out."""
     rim_block = [0.30, 0.003, 0.02, 0.04, 0.04, 0.04]           # the tray spans y 0.02 .. 0.18
     q = np.append(top_down_at(planner, [0.30, 0.003, 0.024]), 0.04)
     ctx = context(planner, q, [rim_block, TRAY], 1, ("check_request", "load_scene"))
@@ -156,6 +156,10 @@ def test_a_block_grasped_at_the_tray_rim_is_held_and_the_tray_stays_the_target(p
     response = planner.plan(pl.PlanRequest(q, np.array([rim_block, TRAY]), 1))
     assert response.success, response.message
     assert "box 1" in response.message            # the tray stays an obstacle: the retreat clears it
+    # the detector cut the block out with the gripper: the tray alone contains the TCP, and is too wide to hold
+    ctx = context(planner, q, [TRAY], 0, ("check_request", "load_scene"))
+    assert not ctx.held and ctx.attached.source == "opening"
+    assert planner.plan(pl.PlanRequest(q, np.array([TRAY]), 0)).success
 
 
 def test_check_start_retreats_out_of_the_tray_after_a_release(planner):

@@ -15,9 +15,11 @@ kept when the TCP is in the workspace in front of the arm (radius 0.12..0.5 m, |
 Starts (``--starts``): ``random`` (the scenes above, default), or ``toggles``: the plan requests of SkipVLA
 episodes. For each task (``--tasks``) and layout seed 2001.. (those of ``bench e2e``) the scripted expert
 (STAND-IN) runs its episode in-process; the requests are its start, and each gripper toggle read with the
-arbiter's hysteresis (``core.indicator``), with the ground-truth boxes then and, as target, the next skill's
-object: the block nearest the TCP at the next close, or the top of what lies under it at the next release (or
-at the episode's end). The expert comparison is for random starts only.
+arbiter's hysteresis (``core.indicator``), with the boxes then (``--boxes``: with ``detector`` the frame is
+rendered with the arm where it is, and the detector drops the points of the arm, the gripper and what it holds,
+as in the graph) and, as target, the top box at the next skill's object: the block nearest the TCP at the next
+close, or the top of what lies under it at the next release (or at the episode's end). The expert comparison is
+for random starts only.
 
 The scene generator is checked too: a target whose hover pose has no collision-free IK solution over
 every yaw and 32 seeds is the generator's failure, reported and left out of the success rate.
@@ -52,14 +54,15 @@ def aabb(obj) -> np.ndarray:
     return np.concatenate([obj.position, extents])
 
 
-def detected_boxes(sim, detector, camera, arm_boxes) -> np.ndarray:
-    """Boxes [K, 6] of the geometric detector core on the stand-in's workspace frame."""
+def detected_boxes(sim, detector, camera, arm_boxes) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes [K, 6] and their footprint yaws [K] of the geometric detector core on the stand-in's
+    workspace frame."""
     from skipvla_ros.core import robot_model
 
     rgb, depth = sim.render_workspace(camera.width, camera.height)
     exclude = arm_boxes.at(dict(zip(robot_model.ALL_JOINTS, sim.joint_positions())))
     found = detector.detect(depth, camera, sim.workspace_extrinsics(), rgb=rgb, exclude_boxes=exclude)
-    return np.array([[*b.center, *b.extents] for b in found]).reshape(-1, 6)
+    return np.array([[*b.center, *b.extents] for b in found]).reshape(-1, 6), np.array([b.yaw for b in found])
 
 
 def random_start(rng, planner, boxes, target: int, held: int | None, opening: float, tries: int = 5000):
@@ -103,11 +106,20 @@ def reachable(kin, world_planner, box, clearance: float, rng) -> bool:
     return False
 
 
-def toggle_requests(task: str, seed: int, sim) -> list[tuple]:
-    """The plan requests of a SkipVLA episode of ``task`` on layout ``seed`` (see the module's doc): (label,
-    the target's name, whether a block is held, ``PlanRequest``) each."""
+def truth_boxes(sim) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes [K, 6] of the stand-in's ground truth (:func:`aabb`) and their footprint yaws [K] (the
+    detector's convention: the sides' yaw in [-pi/4, pi/4))."""
     from scipy.spatial.transform import Rotation
 
+    objects = sim.objects()
+    yaws = [Rotation.from_quat(o.quat_xyzw).as_euler("xyz")[2] for o in objects]
+    return np.array([aabb(o) for o in objects]), (np.array(yaws) + np.pi / 4) % (np.pi / 2) - np.pi / 4
+
+
+def toggle_requests(task: str, seed: int, sim, boxes_of=truth_boxes) -> list[tuple]:
+    """The plan requests of a SkipVLA episode of ``task`` on layout ``seed`` (see the module's doc), the
+    boxes from ``boxes_of(sim)`` (boxes [K, 6], yaws [K]) at each: (label, the target's name, whether a block
+    is held, ``PlanRequest``, or None where no box lies at the target) each."""
     from skipvla_ros.core.indicator import Indicator
     from skipvla_ros.core.planning import PlanRequest
     from skipvla_ros.standins.expert import ScriptedExpert, run_episode
@@ -115,13 +127,13 @@ def toggle_requests(task: str, seed: int, sim) -> list[tuple]:
     sim.reset(seed)
     gripper = Indicator().gripper
     gripper.update(sim.joint_positions()[6])
-    states = [("start", sim.joint_positions(), sim.objects(), sim.tcp_pose()[0])]
+    states = [("start", sim.joint_positions(), sim.objects(), sim.tcp_pose()[0], boxes_of(sim))]
 
     def on_action(_action) -> None:
         q = sim.joint_positions()
         was = gripper.closed
         if gripper.update(q[6]) != was:
-            states.append(("close" if gripper.closed else "release", q, sim.objects(), sim.tcp_pose()[0]))
+            states.append(("close" if gripper.closed else "release", q, sim.objects(), sim.tcp_pose()[0], boxes_of(sim)))
 
     expert = ScriptedExpert(task, control_rate_hz=30.0)
     try:
@@ -130,7 +142,7 @@ def toggle_requests(task: str, seed: int, sim) -> list[tuple]:
         expert.close()
     tcp_next = [state[3] for state in states[1:]] + [sim.tcp_pose()[0]]
     requests = []
-    for k, (event, q, objects, tcp) in enumerate(states):
+    for k, (event, q, objects, tcp, (boxes, yaws)) in enumerate(states):
         nxt = tcp_next[k]
         names = [o.name for o in objects]
         held = int(np.argmin([np.linalg.norm(o.position - tcp) for o in objects])) if event == "close" else None
@@ -143,10 +155,10 @@ def toggle_requests(task: str, seed: int, sim) -> list[tuple]:
             target = min(others, key=lambda i: np.linalg.norm(objects[i].position - nxt))
         else:                      # the last release: the episode is done
             continue
-        yaw = float(Rotation.from_quat(objects[target].quat_xyzw).as_euler("xyz")[2])
-        boxes = np.array([aabb(o) for o in objects])
+        at = [i for i in range(len(boxes)) if np.linalg.norm(boxes[i, :2] - objects[target].position[:2]) < 0.03]
+        box = max(at, key=lambda i: boxes[i, 2] + boxes[i, 5] / 2) if at else None    # the top one there
         requests.append((f"{task} {seed} {event} {k}", names[target], held is not None,
-                         PlanRequest(q, boxes, target, (yaw + np.pi / 4) % (np.pi / 2) - np.pi / 4)))
+                         None if box is None else PlanRequest(q, boxes, box, float(yaws[box]))))
     return requests
 
 
@@ -177,8 +189,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--velocity-scale", type=float, default=None, help="planner velocity_scale (default: core's)")
     parser.add_argument("--acceleration-scale", type=float, default=None, help="planner acceleration_scale")
     args = parser.parse_args(argv)
-    if args.starts == "toggles" and args.boxes != "truth":
-        parser.error("--starts toggles plans on the ground-truth boxes")
     n_scenes = args.scenes or {"random": (200, 20), "toggles": (20, 2)}[args.starts][args.quick]
 
     from skipvla_ros.core import planning as pl
@@ -195,15 +205,21 @@ def main(argv: list[str] | None = None) -> int:
         from skipvla_ros.core.arm_boxes import ArmBoxes
         from skipvla_ros.core.detection import CameraModel, Detector, DetectorConfig, make_mask_source
 
-        sim = YamSim("single", seed=0, camera_config=sim_camera())
+        camera_config = sim_camera()
+        sim = YamSim("single", seed=0, camera_config=camera_config)
         camera = CameraModel(320, 240, *sim.intrinsics(320, 240))
         detector = Detector(make_mask_source("geometric"), DetectorConfig(stride=1))
         arm_boxes = ArmBoxes()
+
+        def boxes_of(s):
+            return detected_boxes(s, detector, camera, arm_boxes)
     else:
+        camera_config, boxes_of = None, truth_boxes
         sim = YamSim("single", seed=0)
     rng = np.random.default_rng(2024)
     colours = list(COLOURS)
     rows, generator_failures, detector_misses = [], [], []
+
     def add_row(scene, target: str, held: bool, response) -> dict:
         row = {"scene": scene, "target": target, "held": held, "result": response.result.value,
                "message": response.message, "stage_ms": response.stage_ms, "stage_cpu_ms": response.stage_cpu_ms,
@@ -217,10 +233,13 @@ def main(argv: list[str] | None = None) -> int:
 
     if args.starts == "toggles":
         for task in args.tasks.split(","):
-            task_sim = YamSim(task, seed=2001)
+            task_sim = YamSim(task, seed=2001, camera_config=camera_config)
             for seed in range(2001, 2001 + n_scenes):
-                for label, target, held, request in toggle_requests(task, seed, task_sim):
-                    add_row(label, target, held, planner.plan(request))
+                for label, target, held, request in toggle_requests(task, seed, task_sim, boxes_of):
+                    if request is None:
+                        detector_misses.append({"scene": label, "missed": [target]})
+                    else:
+                        add_row(label, target, held, planner.plan(request))
             task_sim.close()
     else:
         for scene in range(n_scenes):
@@ -238,7 +257,7 @@ def main(argv: list[str] | None = None) -> int:
                 boxes = np.array([aabb(o) for o in objects])
                 target, held = names.index(target), None if held is None else names.index(held)
             else:
-                boxes = detected_boxes(sim, detector, camera, arm_boxes)
+                boxes, _ = detected_boxes(sim, detector, camera, arm_boxes)
                 nearest = {n: int(np.argmin(np.linalg.norm(boxes[:, :2] - position[n][:2], axis=1))) if len(boxes) else -1
                            for n in (target, held) if n is not None}
                 missed = [n for n, k in nearest.items() if k < 0 or np.linalg.norm(boxes[k, :2] - position[n][:2]) > 0.03]

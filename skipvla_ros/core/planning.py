@@ -54,10 +54,11 @@ Collision model, held objects and the target (documented choices):
   exclusion plus the pairs in contact at the zero pose (the two fingers); the finger opening is the start
   state's (a transit does not move the gripper).
 - Held object: the gripper is closed on something when its opening is between ``empty_grip_opening``
-  and ``held_max_opening``. A detected box containing the TCP (grown by ``held_tolerance``) is then the
-  held object, of several the one whose centre is nearest the TCP (a block grasped at the tray's rim is
-  inside the tray's grown box too); it leaves the obstacles and rides on the TCP as a cuboid of its
-  extents, and the others stay obstacles. With none
+  and ``held_max_opening``. A detected box containing the TCP (grown by ``held_tolerance``) and no wider
+  than the open gripper on its narrower horizontal side is then the held object, of several the one whose
+  centre is nearest the TCP (a block grasped at the tray's rim is inside the tray's grown box too); it
+  leaves the obstacles and rides on the TCP as a cuboid of its extents, and the others stay obstacles.
+  With none
   detected (the detector cuts the points around the gripper out) a cube as wide as the opening is
   attached. The attached cuboid collides with the table, the boxes and the arm, not the gripper and
   fingers holding it. The held box cannot be the target (NO_TARGET).
@@ -579,13 +580,15 @@ def load_scene(ctx: PlanningContext) -> None:
     tcp, quat = ctx.start_pose
     closed = cfg.empty_grip_opening < ctx.opening < cfg.held_max_opening
     if closed:
-        inside = [k for k, b in enumerate(ctx.boxes)
-                  if np.all(np.abs(tcp - b[:3]) <= b[3:] / 2 + cfg.held_tolerance)]
+        inside = [k for k, b in enumerate(ctx.boxes)      # and narrow enough to be between the fingers
+                  if np.all(np.abs(tcp - b[:3]) <= b[3:] / 2 + cfg.held_tolerance)
+                  and min(b[3], b[4]) <= robot_model.GRIPPER_MAX_OPENING]
         t_base_tcp = np.eye(4)
         t_base_tcp[:3, :3], t_base_tcp[:3, 3] = Rotation.from_quat(quat).as_matrix(), tcp
         if inside:
-            # until 2026-12-22 the largest, and all of them left the obstacles: a block grasped at the tray's
-            # rim attached the tray (bench planner --starts toggles, stack seed 2008: no hover free of it)
+            # until 2026-12-22 any box, the largest, and all of them left the obstacles: a block grasped at the
+            # tray's rim attached the tray (bench planner --starts toggles, stack seed 2008: no hover free of
+            # it), with the block cut out by the detector too
             k = min(inside, key=lambda i: float(np.linalg.norm(ctx.boxes[i, :3] - tcp)))
             ctx.held = [k]
             t_base_obj = np.eye(4)
