@@ -98,7 +98,7 @@ def reachable(kin, world_planner, box, clearance: float, rng) -> bool:
 
     for yaw in (0.0, np.pi / 2, np.pi, -np.pi / 2):
         pos, quat = pl.hover_pose(box, clearance, yaw)
-        for seed in [world_planner.posture_seed(pos, yaw)[0]] + [None] * 31:
+        for seed in [world_planner.posture_seed(pos, yaw)] + [None] * 31:
             seeds = [seed] if seed is not None else [rng.uniform(kin.lower, kin.upper)]
             q = kin.ik(pos, quat, seeds=seeds, n_seeds=1, pos_tol=pl.IK_POS_TOL, rot_tol=pl.IK_ROT_TOL)
             if q is not None and world_planner.world.valid(q):

@@ -693,7 +693,7 @@ def goal_ik(ctx: PlanningContext) -> None:
             blocked.append(planner.world.describe(q))
 
     for pos, quat, yaw in ctx.hover_poses:
-        solve(pos, quat, yaw, [planner.posture_seed(pos, yaw)[0]])
+        solve(pos, quat, yaw, [planner.posture_seed(pos, yaw)])
     if not found:
         for pos, quat, yaw in ctx.hover_poses:
             seeds = [from_q] + [planner.rng.uniform(planner.kin.lower, planner.kin.upper) for _ in range(cfg.ik_seeds - 2)]
@@ -916,18 +916,17 @@ class Planner:
             raise RuntimeError("no top-down IK solution in front of the arm: wrong robot model?")
         return q, 0.0
 
-    def posture_seed(self, pos, yaw: float) -> tuple[np.ndarray, bool]:
+    def posture_seed(self, pos, yaw: float) -> np.ndarray:
         """An IK seed for a top-down TCP at ``pos`` with closing-axis ``yaw`` (the reference posture turned
         by joint1 to the target's azimuth and by joint6 through the rest of the yaw), clipped into the
-        limits, and whether it was within them."""
+        limits."""
         q_ref, yaw_ref = self._posture
         az = float(np.arctan2(pos[1], pos[0]))
         q = q_ref.copy()
         q[0] = q_ref[0] + az
         # the TCP yaw turns with joint1 and against joint6 (top-down, z axes antiparallel)
         q[5] = q_ref[5] + float(_wrap(az - (yaw - yaw_ref)))
-        inside = bool(np.all((q >= self.kin.lower) & (q <= self.kin.upper)))
-        return np.clip(q, self.kin.lower, self.kin.upper), inside
+        return np.clip(q, self.kin.lower, self.kin.upper)
 
     def rrtconnect(self, q0, q1, seconds: float) -> list[np.ndarray] | None:
         from ompl import base as ob
