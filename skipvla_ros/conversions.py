@@ -230,8 +230,9 @@ def depth_metres(msg: Image) -> np.ndarray:
 BOX_NS, BOX_LABEL_NS, BOX_YAW_NS = "box", "box_label", "box_yaw"
 
 
-def box_markers(boxes, ids, stamp: Time, frame_id: str):
-    """MarkerArray of ``boxes`` (skipvla_ros.core.detection.Box) with their track ``ids``."""
+def box_markers(boxes, ids, stamp: Time, frame_id: str, remembered=()):
+    """MarkerArray of ``boxes`` (skipvla_ros.core.detection.Box) with their track ``ids``; those whose id is in
+    ``remembered`` (not seen in this frame: hidden, see ``detection.BoxTracker``) fainter, labelled so."""
     from visualization_msgs.msg import Marker, MarkerArray
 
     out = MarkerArray()
@@ -244,10 +245,10 @@ def box_markers(boxes, ids, stamp: Time, frame_id: str):
         cube.pose.position.x, cube.pose.position.y, cube.pose.position.z = (float(v) for v in box.center)
         cube.pose.orientation.w = 1.0
         cube.scale.x, cube.scale.y, cube.scale.z = (float(v) for v in box.extents)
-        cube.color.r, cube.color.g, cube.color.b, cube.color.a = 0.1, 0.8, 0.9, 0.5
+        cube.color.r, cube.color.g, cube.color.b, cube.color.a = (0.6, 0.6, 0.6, 0.3) if i in remembered else (0.1, 0.8, 0.9, 0.5)
         ex, ey, ez = (100 * float(v) for v in box.extents)
         label = Marker(type=Marker.TEXT_VIEW_FACING, action=Marker.ADD, ns=BOX_LABEL_NS, id=int(i),
-                       text=f"box {i} ({ex:.0f}x{ey:.0f}x{ez:.0f} cm)")
+                       text=f"box {i} ({ex:.0f}x{ey:.0f}x{ez:.0f} cm{', hidden: remembered' if i in remembered else ''})")
         label.header.stamp, label.header.frame_id = stamp, frame_id
         label.pose.position.x, label.pose.position.y = float(box.center[0]), float(box.center[1])
         label.pose.position.z = float(box.center[2] + box.extents[2] / 2 + 0.03)

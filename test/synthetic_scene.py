@@ -117,3 +117,13 @@ def standard_scene() -> SyntheticScene:
             .add_block((0.22, 0.20, 0.015), (0.03, 0.03, 0.03))
             .add_block((0.56, -0.14, 0.02), (0.04, 0.06, 0.04))
             .add_open_box((0.36, 0.0)))
+
+
+def occluded(scene: SyntheticScene) -> SyntheticScene:
+    """``scene`` with a block above the workspace crop (z > 0.35 m) on the rays from CAMERA_POSE to the first
+    block of standard_scene: not an object, but nothing behind it is seen (as the arm at a release hides the
+    next block from the workspace camera)."""
+    occluder = (np.array([0.71, -0.09, 0.43]), np.array([0.77, -0.04, 0.48]))
+    scene.parts.append(occluder)
+    scene.objects.append(occluder)
+    return scene

@@ -4,10 +4,10 @@ import socket
 
 import numpy as np
 import pytest
-from synthetic_scene import CAMERA_POSE, SyntheticScene, camera, colour, look_at, standard_scene
+from synthetic_scene import CAMERA_POSE, SyntheticScene, camera, colour, look_at, occluded, standard_scene
 
 from skipvla_ros.core.detection import (
-    Box, BoxTracker, CameraModel, DetectionError, Detector, FastSamSource, make_mask_source)
+    Box, BoxTracker, CameraModel, DetectionError, Detector, FastSamSource, hidden, make_mask_source)
 
 CAM = camera()
 
@@ -153,6 +153,62 @@ def test_tracker_keeps_ids():
     assert tracker.update([box(0.5, 0.1), box(0.3, 0.0), box(0.2, -0.2)]) == [1, 0, 2]
     tracker.reset()
     assert tracker.update([box(0.5, 0.1)]) == [0]
+
+
+def test_a_block_hidden_behind_the_arm_is_remembered_until_its_place_is_seen():
+    detector, tracker = Detector(), BoxTracker()
+
+    def frame(scene, exclude=()):
+        depth, _ = scene.render(CAM)
+        boxes = detector.detect(depth, CAM, CAMERA_POSE, exclude_boxes=exclude)
+        return boxes, tracker.update(boxes, lambda b: hidden(b, depth, CAM, CAMERA_POSE, exclude))
+
+    block = standard_scene().centers()[0]
+    boxes, ids = frame(standard_scene())
+    block_id = ids[int(np.argmin([np.linalg.norm(b.center - block) for b in boxes]))]
+    sc = occluded(standard_scene())
+    boxes, ids = frame(sc)
+    assert len(boxes) == 4 and min(np.linalg.norm(b.center - block) for b in boxes) > 0.05   # not seen
+    assert list(tracker.remembered) == [block_id]
+    assert np.linalg.norm(tracker.remembered[block_id].center - block) < 0.004
+
+    # Seen again: a box of this frame, the same id, no longer a memory.
+    boxes, ids = frame(standard_scene())
+    assert block_id in ids and tracker.remembered == {}
+
+    # Taken away while hidden, then its place seen: forgotten.
+    frame(sc)
+    assert list(tracker.remembered) == [block_id]
+    gone = standard_scene()
+    del gone.parts[0], gone.objects[0]
+    frame(gone)
+    assert tracker.remembered == {}
+
+    # Inside the arm's link boxes (the gripper closed on it): not remembered, though hidden.
+    frame(standard_scene())
+    grasp = (block - 0.03, block + 0.03)
+    depth, _ = sc.render(CAM)
+    remembered = hidden(Box(block, np.full(3, 0.04), 100, True), depth, CAM, CAMERA_POSE)
+    assert remembered and not hidden(Box(block, np.full(3, 0.04), 100, True), depth, CAM, CAMERA_POSE, [grasp])
+    frame(sc, [grasp])
+    assert tracker.remembered == {}
+
+    # Without the depth check (the tracker alone), nothing is remembered.
+    plain = BoxTracker()
+    plain.update(detector.detect(standard_scene().render(CAM)[0], CAM, CAMERA_POSE))
+    plain.update(detector.detect(sc.render(CAM)[0], CAM, CAMERA_POSE))
+    assert plain.remembered == {}
+
+
+def test_a_remembered_box_overlapped_by_a_box_seen_is_dropped():
+    def box(x, y):
+        return Box(np.array([x, y, 0.02]), np.full(3, 0.04), 100, True)
+
+    tracker = BoxTracker(max_distance=0.01)
+    tracker.update([box(0.3, 0.0), box(0.5, 0.1)], lambda b: True)
+    assert tracker.update([box(0.5, 0.1)], lambda b: True) == [1] and list(tracker.remembered) == [0]
+    tracker.update([box(0.5, 0.1), box(0.315, 0.0)], lambda b: True)    # moved 1.5 cm: a new id over it
+    assert tracker.remembered == {}
 
 
 def test_registry():

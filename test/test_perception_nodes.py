@@ -9,7 +9,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from scipy.spatial.transform import Rotation
 from sensor_msgs.msg import CameraInfo, Image, JointState
 from std_msgs.msg import Header, String
-from synthetic_scene import CAMERA_POSE, camera, standard_scene
+from synthetic_scene import CAMERA_POSE, camera, occluded, standard_scene
 from visualization_msgs.msg import MarkerArray
 
 from skipvla_ros import conversions, topics
@@ -107,7 +107,7 @@ def extrinsics_params(T):
             "camera_quaternion": [float(v) for v in Rotation.from_matrix(T[:3, :3]).as_quat()]}
 
 
-def test_box_detector_boxes_on_rate_and_request_and_bad_input(graph):
+def test_box_detector_boxes_on_rate_and_request_hidden_and_bad_input(graph):
     cam = camera(320, 240)
     scene = standard_scene()
     depth, _ = scene.render(cam)
@@ -159,6 +159,22 @@ def test_box_detector_boxes_on_rate_and_request_and_bad_input(graph):
         send(depth, 12.0)
         msg = boxes.wait(lambda m: conversions.from_time(m.markers[0].header.stamp) == 12.0, timeout=8)
         assert sorted(i for i, _, _ in conversions.boxes_from_markers(msg)) == ids
+
+        # A block hidden behind something outside the workspace crop (as the arm hides the next block at a
+        # release): still published with its last pose, labelled as remembered; once its place is seen, gone.
+        block = int(np.argmin([np.linalg.norm(c - scene.centers()[0]) for _, c, _ in found]))
+        block_id = found[block][0]
+        send(occluded(standard_scene()).render(cam)[0], 13.0)
+        msg = boxes.wait(lambda m: conversions.from_time(m.markers[0].header.stamp) == 13.0, timeout=8)
+        assert sorted(i for i, _, _ in conversions.boxes_from_markers(msg)) == ids
+        labels = {m.id: m.text for m in msg.markers if m.ns == conversions.BOX_LABEL_NS}
+        assert [i for i, text in labels.items() if "remembered" in text] == [block_id], labels
+        diag_values(diag, "box_detector", "boxes_remembered", lambda v: v == "1", timeout=8)
+        empty = standard_scene()
+        del empty.parts[0], empty.objects[0]
+        send(empty.render(cam)[0], 14.0)
+        msg = boxes.wait(lambda m: conversions.from_time(m.markers[0].header.stamp) == 14.0, timeout=8)
+        assert sorted(i for i, _, _ in conversions.boxes_from_markers(msg)) == [i for i in ids if i != block_id]
 
         # The arm is cut out at the joint state of the frame's stamp: none within joint_state_timeout_s of
         # it (here only a much newer one) and the frame is not used.

@@ -16,8 +16,9 @@ Starts (``--starts``): ``random`` (the scenes above, default), or ``toggles``: t
 episodes. For each task (``--tasks``) and layout seed 2001.. (those of ``bench e2e``) the scripted expert
 (STAND-IN) runs its episode in-process; the requests are its start, and each gripper toggle read with the
 arbiter's hysteresis (``core.indicator``), with the boxes then (``--boxes``: with ``detector`` the frame is
-rendered with the arm where it is, and the detector drops the points of the arm, the gripper and what it holds,
-as in the graph) and, as target, the top box at the next skill's object: the block nearest the TCP at the next
+rendered with the arm where it is, the detector drops the points of the arm, the gripper and what it holds, and
+its boxes are tracked over frames at 2 Hz of sim time, a box hidden behind the arm remembered, as in the graph:
+:class:`DetectedBoxes`) and, as target, the top box at the next skill's object: the block nearest the TCP at the next
 close, or the top of what lies under it at the next release (or at the episode's end). The expert comparison is
 for random starts only.
 
@@ -54,15 +55,49 @@ def aabb(obj) -> np.ndarray:
     return np.concatenate([obj.position, extents])
 
 
-def detected_boxes(sim, detector, camera, arm_boxes) -> tuple[np.ndarray, np.ndarray]:
-    """Boxes [K, 6] and their footprint yaws [K] of the geometric detector core on the stand-in's
-    workspace frame."""
-    from skipvla_ros.core import robot_model
+class DetectedBoxes:
+    """The graph's boxes on the stand-in (``--boxes detector``): the geometric detector core on the workspace
+    frame rendered with the arm where it is (the points of the arm, the gripper and what it holds dropped), its
+    boxes tracked as box_detector tracks them: a box hidden behind the arm is remembered
+    (``core.detection.hidden``). :meth:`watch`, called as the episode runs, detects a frame every
+    ``1 / rate_hz`` s of sim time, as box_detector does; calling the object detects one at once."""
 
-    rgb, depth = sim.render_workspace(camera.width, camera.height)
-    exclude = arm_boxes.at(dict(zip(robot_model.ALL_JOINTS, sim.joint_positions())))
-    found = detector.detect(depth, camera, sim.workspace_extrinsics(), rgb=rgb, exclude_boxes=exclude)
-    return np.array([[*b.center, *b.extents] for b in found]).reshape(-1, 6), np.array([b.yaw for b in found])
+    def __init__(self, rate_hz: float = 2.0):
+        from skipvla_ros.core.arm_boxes import ArmBoxes
+        from skipvla_ros.core.detection import BoxTracker, Detector, DetectorConfig, make_mask_source
+
+        self.period = 1.0 / rate_hz
+        self.detector = Detector(make_mask_source("geometric"), DetectorConfig(stride=1))
+        self.arm = ArmBoxes()
+        self.tracker = BoxTracker()
+        self.camera, self.next = None, 0.0
+
+    def reset(self) -> None:
+        self.tracker.reset()
+        self.next = 0.0
+
+    def watch(self, sim) -> None:
+        if sim.time >= self.next:
+            self(sim)
+
+    def __call__(self, sim) -> tuple[np.ndarray, np.ndarray]:
+        """Boxes [K, 6] (those seen, then those remembered) and their footprint yaws [K]."""
+        from skipvla_ros.core import robot_model
+        from skipvla_ros.core.detection import CameraModel, hidden
+
+        if self.camera is None:
+            self.camera = CameraModel(320, 240, *sim.intrinsics(320, 240))
+        self.next = sim.time + self.period
+        rgb, depth = sim.render_workspace(self.camera.width, self.camera.height)
+        T = sim.workspace_extrinsics()
+        exclude = self.arm.at(dict(zip(robot_model.ALL_JOINTS, sim.joint_positions())))
+        found = self.detector.detect(depth, self.camera, T, rgb=rgb, exclude_boxes=exclude)
+        self.tracker.update(found, lambda b: hidden(b, depth, self.camera, T, exclude))
+        found = found + list(self.tracker.remembered.values())
+        return np.array([[*b.center, *b.extents] for b in found]).reshape(-1, 6), np.array([b.yaw for b in found])
+
+    def close(self) -> None:
+        self.arm.close()
 
 
 def random_start(rng, planner, boxes, target: int, held: int | None, opening: float, tries: int = 5000):
@@ -116,10 +151,11 @@ def truth_boxes(sim) -> tuple[np.ndarray, np.ndarray]:
     return np.array([aabb(o) for o in objects]), (np.array(yaws) + np.pi / 4) % (np.pi / 2) - np.pi / 4
 
 
-def toggle_requests(task: str, seed: int, sim, boxes_of=truth_boxes) -> list[tuple]:
+def toggle_requests(task: str, seed: int, sim, boxes_of=truth_boxes, watch=None) -> list[tuple]:
     """The plan requests of a SkipVLA episode of ``task`` on layout ``seed`` (see the module's doc), the
-    boxes from ``boxes_of(sim)`` (boxes [K, 6], yaws [K]) at each: (label, the target's name, whether a block
-    is held, ``PlanRequest``, or None where no box lies at the target) each."""
+    boxes from ``boxes_of(sim)`` (boxes [K, 6], yaws [K]) at each, ``watch(sim)`` called after every action:
+    (label, the target's name, whether a block is held, ``PlanRequest``, or None where no box lies at the
+    target) each."""
     from skipvla_ros.core.indicator import Indicator
     from skipvla_ros.core.planning import PlanRequest
     from skipvla_ros.standins.expert import ScriptedExpert, run_episode
@@ -130,6 +166,8 @@ def toggle_requests(task: str, seed: int, sim, boxes_of=truth_boxes) -> list[tup
     states = [("start", sim.joint_positions(), sim.objects(), sim.tcp_pose()[0], boxes_of(sim))]
 
     def on_action(_action) -> None:
+        if watch is not None:
+            watch(sim)
         q = sim.joint_positions()
         was = gripper.closed
         if gripper.update(q[6]) != was:
@@ -202,20 +240,11 @@ def main(argv: list[str] | None = None) -> int:
     checker = Kinematics(seed=123)
     if args.boxes == "detector":
         from skipvla_ros.bench.detector import sim_camera
-        from skipvla_ros.core.arm_boxes import ArmBoxes
-        from skipvla_ros.core.detection import CameraModel, Detector, DetectorConfig, make_mask_source
 
-        camera_config = sim_camera()
-        sim = YamSim("single", seed=0, camera_config=camera_config)
-        camera = CameraModel(320, 240, *sim.intrinsics(320, 240))
-        detector = Detector(make_mask_source("geometric"), DetectorConfig(stride=1))
-        arm_boxes = ArmBoxes()
-
-        def boxes_of(s):
-            return detected_boxes(s, detector, camera, arm_boxes)
+        camera_config, boxes_of = sim_camera(), DetectedBoxes()
     else:
         camera_config, boxes_of = None, truth_boxes
-        sim = YamSim("single", seed=0)
+    sim = YamSim("single", seed=0, camera_config=camera_config)
     rng = np.random.default_rng(2024)
     colours = list(COLOURS)
     rows, generator_failures, detector_misses = [], [], []
@@ -235,7 +264,11 @@ def main(argv: list[str] | None = None) -> int:
         for task in args.tasks.split(","):
             task_sim = YamSim(task, seed=2001, camera_config=camera_config)
             for seed in range(2001, 2001 + n_scenes):
-                for label, target, held, request in toggle_requests(task, seed, task_sim, boxes_of):
+                tracked = isinstance(boxes_of, DetectedBoxes)
+                if tracked:
+                    boxes_of.reset()
+                for label, target, held, request in toggle_requests(task, seed, task_sim, boxes_of,
+                                                                    boxes_of.watch if tracked else None):
                     if request is None:
                         detector_misses.append({"scene": label, "missed": [target]})
                     else:
@@ -257,7 +290,8 @@ def main(argv: list[str] | None = None) -> int:
                 boxes = np.array([aabb(o) for o in objects])
                 target, held = names.index(target), None if held is None else names.index(held)
             else:
-                boxes, _ = detected_boxes(sim, detector, camera, arm_boxes)
+                boxes_of.reset()
+                boxes, _ = boxes_of(sim)
                 nearest = {n: int(np.argmin(np.linalg.norm(boxes[:, :2] - position[n][:2], axis=1))) if len(boxes) else -1
                            for n in (target, held) if n is not None}
                 missed = [n for n, k in nearest.items() if k < 0 or np.linalg.norm(boxes[k, :2] - position[n][:2]) > 0.03]
@@ -321,6 +355,8 @@ def main(argv: list[str] | None = None) -> int:
     planner.close()
     checker.close()
     sim.close()
+    if isinstance(boxes_of, DetectedBoxes):
+        boxes_of.close()
     print(json.dumps(out), flush=True)
     return 0
 

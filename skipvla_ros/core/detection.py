@@ -425,10 +425,52 @@ class Detector:
         return sorted(boxes, key=lambda b: (float(b.center[0]), float(b.center[1])))
 
 
+def hidden(box: Box, depth: np.ndarray, camera: CameraModel, T_base_cam: np.ndarray,
+           exclude_boxes: Sequence[tuple[Sequence[float], Sequence[float]]] = (), tolerance: float = 0.01,
+           grid: int = 3, inset: float = 0.6) -> bool:
+    """Whether a box that a depth frame did not detect may still be where it was: its centre lies outside
+    ``exclude_boxes`` (the arm's links: a box inside them is being grasped, held or pushed), and the frame does
+    not see past most of its top face. The face is sampled at ``grid`` x ``grid`` points over the middle
+    ``inset`` of its sides; a sample is seen past where the depth at its pixel lies more than ``tolerance``
+    beyond it along the optical axis (the table where a block stood). Nearer (the arm in front of it) or at it
+    (too few of its points seen to make a box) is not seen past, nor is a sample outside the image or without
+    depth. A hollow object whose inside is seen (the open box) counts as seen past: it is forgotten as before.
+    """
+    center, extents = np.asarray(box.center, dtype=float), np.asarray(box.extents, dtype=float)
+    if not _outside_boxes(center[None], exclude_boxes)[0]:
+        return False
+    offsets = (np.arange(grid) + 0.5) / grid - 0.5
+    dx, dy = np.meshgrid(offsets * inset * extents[0], offsets * inset * extents[1])
+    top = np.stack([center[0] + dx.ravel(), center[1] + dy.ravel(), np.full(dx.size, center[2] + extents[2] / 2)], 1)
+    T = _check_transform(T_base_cam)
+    cam = (top - T[:3, 3]) @ T[:3, :3]              # into the optical frame
+    z = cam[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = np.round(camera.fx * cam[:, 0] / z + camera.cx)
+        v = np.round(camera.fy * cam[:, 1] / z + camera.cy)
+    inside = (z > 0) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
+    measured = np.full(len(top), np.nan)
+    measured[inside] = np.asarray(depth, dtype=float)[v[inside].astype(int), u[inside].astype(int)]
+    with np.errstate(invalid="ignore"):
+        known = np.isfinite(measured) & (measured > 0)
+        past = known & (measured > z + tolerance)
+    return not (known.any() and past.sum() > known.sum() / 2)
+
+
+def _overlap(a: Box, b: Box, margin: float = 0.01) -> bool:
+    """Whether two boxes intersect by more than ``margin`` along every axis."""
+    return bool(np.all(np.abs(np.asarray(a.center) - b.center) < (np.asarray(a.extents) + b.extents) / 2 - margin))
+
+
 class BoxTracker:
     """Stable ids within an episode: each frame's boxes take the id of the nearest known box (greedy,
     closest pairs first, within ``max_distance``); the others get new ids. Ids of boxes not seen (under
-    the arm) are kept, with their last position, until ``reset``."""
+    the arm) are kept, with their last position, until ``reset``.
+
+    Memory of hidden boxes: a box not detected in a frame stays in :attr:`remembered` (id -> its last box)
+    while ``still_there(box)``, given to :meth:`update` (:func:`hidden` on that frame), holds and no box seen
+    overlaps it; without ``still_there`` nothing is remembered. The workspace camera does not see a block
+    behind the arm at a release, where the planner picks the next target."""
 
     def __init__(self, max_distance: float = 0.05):
         self.max_distance = max_distance
@@ -436,10 +478,12 @@ class BoxTracker:
 
     def reset(self) -> None:
         self.tracks: dict[int, np.ndarray] = {}
+        self.remembered: dict[int, Box] = {}
+        self._last: dict[int, Box] = {}
         self._next = 0
 
-    def update(self, boxes: Sequence[Box]) -> list[int]:
-        """The id of each box, in order."""
+    def update(self, boxes: Sequence[Box], still_there=None) -> list[int]:
+        """The id of each box, in order; :attr:`remembered` is updated (see the class)."""
         ids = [-1] * len(boxes)
         known = list(self.tracks)
         if known and boxes:
@@ -455,4 +499,8 @@ class BoxTracker:
             if ids[i] < 0:
                 ids[i], self._next = self._next, self._next + 1
             self.tracks[ids[i]] = np.asarray(box.center, dtype=float)
+        unseen = {k: b for k, b in self._last.items() if k not in set(ids)}
+        self.remembered = {k: b for k, b in unseen.items() if still_there is not None and still_there(b)
+                           and not any(_overlap(b, seen) for seen in boxes)}
+        self._last = {**self.remembered, **dict(zip(ids, boxes))}
         return ids

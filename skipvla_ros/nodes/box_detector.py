@@ -10,6 +10,12 @@ every ``1 / rate_hz`` s from the newest frame, and at once on a ``/skipvla/boxes
 (std_msgs/Header; the reply is the latest boxes, stamped with their frame's time), so a planner never
 waits for the next frame.
 
+A box that a frame does not detect is still published, with its last pose and labelled "hidden: remembered",
+while that frame does not see past its top face (``remember_hidden``, ``core.detection.hidden``): at a release
+the arm hides the next block from the workspace camera just when the planner picks the next target. It is
+forgotten once a frame sees the table (or whatever lies beyond) where its top face was, when a box seen overlaps
+it, or at once when it lies inside the arm's link boxes (grasped).
+
 Bad input (a frame the detector cannot use, a missing or unusable camera_info, a joint state without the
 arm's joints or with NaN) is logged with the reason and counted on ``/diagnostics``; the last good boxes stay.
 """
@@ -76,6 +82,11 @@ class BoxDetectorParams:
         low=0.0, high=10.0)
     track_distance: float = params.param(0.05, "a box keeps its id if it moved less than this [m]",
                                          low=0.001, high=1.0)
+    remember_hidden: bool = params.param(True, "keep publishing a box that a frame does not detect while that frame"
+                                         " does not see past its top face (hidden behind the arm), with its last"
+                                         " pose; a box inside the arm's link boxes (grasped) is not kept")
+    hidden_tolerance: float = params.param(0.01, "a frame sees past a remembered box where its depth lies more than"
+                                           " this beyond the box's top face [m]", low=0.001, high=0.2)
     diagnostics_period_s: float = params.param(1.0, "/diagnostics publish period [s]", low=0.1, high=60.0)
 
 
@@ -108,7 +119,7 @@ class BoxDetector(Node):
         self.last_error = ""
         self.frames = 0
         self.detect_ms: deque[float] = deque(maxlen=20)  # the last frames' times [ms] (median reported)
-        self.n_boxes = 0
+        self.n_boxes = self.n_remembered = 0
         self._reported = 0
 
         sensor = topics.qos("sensor")
@@ -233,6 +244,15 @@ class BoxDetector(Node):
         try:
             depth, camera, rgb, exclude = self._frame(depth_msg)
             boxes = self.detector.detect(depth, camera, self.T, rgb=rgb, exclude_boxes=exclude)
+            still_there = None
+            if self.p.remember_hidden:
+                def still_there(box):
+                    return detection.hidden(box, depth, camera, self.T, exclude, self.p.hidden_tolerance)
+            with self.lock:
+                ids = self.tracker.update(boxes, still_there)
+                kept = dict(self.tracker.remembered)
+                self.markers = conversions.box_markers(boxes + list(kept.values()), ids + list(kept),
+                                                       depth_msg.header.stamp, self.p.base_frame, remembered=set(kept))
         except detection.DetectionError as exc:
             reason = str(exc)
             self._error(reason if ":" in reason.split(" ", 1)[0] else f"detection: {reason}")
@@ -241,11 +261,8 @@ class BoxDetector(Node):
             self._error(f"internal: {type(exc).__name__}: {exc}")
             self.get_logger().error(f"detection failed: {exc!r}")
             return
-        with self.lock:
-            ids = self.tracker.update(boxes)
-            self.markers = conversions.box_markers(boxes, ids, depth_msg.header.stamp, self.p.base_frame)
         self.frames += 1
-        self.n_boxes = len(boxes)
+        self.n_boxes, self.n_remembered = len(boxes), len(kept)
         self.detect_ms.append((time.perf_counter() - tic) * 1e3)
 
     def _publish_diagnostics(self) -> None:
@@ -253,11 +270,13 @@ class BoxDetector(Node):
         level = DiagnosticStatus.WARN if total > self._reported else DiagnosticStatus.OK
         self._reported = total
         ms = float(np.median(self.detect_ms)) if self.detect_ms else float("nan")
-        values = {"frames": self.frames, "boxes": self.n_boxes, "detect_ms_p50": f"{ms:.1f}",
+        values = {"frames": self.frames, "boxes": self.n_boxes, "boxes_remembered": self.n_remembered,
+                  "detect_ms_p50": f"{ms:.1f}",
                   "mask_source": self.detector.source.name, "rejected_total": total,
                   **{f"rejected_{k}": v for k, v in sorted(self.errors.items())}, "last_rejection": self.last_error}
         status = DiagnosticStatus(level=level, name="box_detector", hardware_id="perception",
-                                  message=f"{self.n_boxes} boxes, {ms:.0f} ms per frame, {total} frames not used",
+                                  message=f"{self.n_boxes} boxes (+{self.n_remembered} hidden, remembered),"
+                                          f" {ms:.0f} ms per frame, {total} frames not used",
                                   values=conversions.key_values(values))
         array = conversions.diagnostic_array(self.get_clock().now().to_msg(), status)
         self.diag_pub.publish(array)
