@@ -145,6 +145,11 @@ def check_the_fault_and_the_record(ros, victim, number, mid, t_kill):
     if victim in ("vla", "camera_bridge", "sim_arm"):
         t_fault, _, after_fault = wait_mode(ros, ("fault",), mid, 30)
         reason = episode_values(ros, number)["last_fault"]
+        if victim != "sim_arm" and "/joint_states stale" in reason:
+            # /joint_states stalled past its timeout after the SIGKILL (seen once under load, 520 ms; see the
+            # sim_arm bounds below): the arbiter resumes when the states come back, then the victim's fault.
+            t_fault, _, after_fault = wait_mode(ros, ("fault",), after_fault, 30)
+            reason = episode_values(ros, number)["last_fault"]
         expected = {"vla": "no chunk within", "camera_bridge": "stale observation", "sim_arm": "/joint_states"}
         assert expected[victim] in reason, reason
         if victim == "sim_arm":
