@@ -244,6 +244,7 @@ def main(argv: list[str] | None = None) -> int:
         camera_config, boxes_of = sim_camera(), DetectedBoxes()
     else:
         camera_config, boxes_of = None, truth_boxes
+    tracked = boxes_of if isinstance(boxes_of, DetectedBoxes) else None
     sim = YamSim("single", seed=0, camera_config=camera_config)
     rng = np.random.default_rng(2024)
     colours = list(COLOURS)
@@ -264,11 +265,10 @@ def main(argv: list[str] | None = None) -> int:
         for task in args.tasks.split(","):
             task_sim = YamSim(task, seed=2001, camera_config=camera_config)
             for seed in range(2001, 2001 + n_scenes):
-                tracked = isinstance(boxes_of, DetectedBoxes)
                 if tracked:
-                    boxes_of.reset()
+                    tracked.reset()
                 for label, target, held, request in toggle_requests(task, seed, task_sim, boxes_of,
-                                                                    boxes_of.watch if tracked else None):
+                                                                    tracked.watch if tracked else None):
                     if request is None:
                         detector_misses.append({"scene": label, "missed": [target]})
                     else:
@@ -286,12 +286,12 @@ def main(argv: list[str] | None = None) -> int:
                 colour = "red"
                 target, held, opening = "box", "red_block", BLOCK_SIZE
             position = {o.name: o.position for o in objects}
+            if tracked:
+                tracked.reset()
+            boxes, _ = boxes_of(sim)
             if args.boxes == "truth":
-                boxes = np.array([aabb(o) for o in objects])
                 target, held = names.index(target), None if held is None else names.index(held)
             else:
-                boxes_of.reset()
-                boxes, _ = boxes_of(sim)
                 nearest = {n: int(np.argmin(np.linalg.norm(boxes[:, :2] - position[n][:2], axis=1))) if len(boxes) else -1
                            for n in (target, held) if n is not None}
                 missed = [n for n, k in nearest.items() if k < 0 or np.linalg.norm(boxes[k, :2] - position[n][:2]) > 0.03]
@@ -355,8 +355,8 @@ def main(argv: list[str] | None = None) -> int:
     planner.close()
     checker.close()
     sim.close()
-    if isinstance(boxes_of, DetectedBoxes):
-        boxes_of.close()
+    if tracked:
+        tracked.close()
     print(json.dumps(out), flush=True)
     return 0
 

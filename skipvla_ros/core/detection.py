@@ -206,17 +206,23 @@ def _check_transform(T) -> np.ndarray:
     return T
 
 
+def project(points: np.ndarray, camera: CameraModel, T_base_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixel coordinates u, v and depth z along the optical axis of points [N, 3] in the base frame (u, v
+    meaningless where z <= 0)."""
+    pc = (np.asarray(points, dtype=float) - T_base_cam[:3, 3]) @ T_base_cam[:3, :3]
+    z = pc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return camera.fx * pc[:, 0] / z + camera.cx, camera.fy * pc[:, 1] / z + camera.cy, z
+
+
 def sample_pixels(camera: CameraModel, T_base_cam: np.ndarray, config: DetectorConfig) -> tuple[slice, slice]:
     """Row and column slices (crop + stride) covering the image rectangle the workspace box projects to."""
     lo, hi = np.asarray(config.workspace_min), np.asarray(config.workspace_max)
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
-    T_cam_base = np.linalg.inv(T_base_cam)
-    pc = corners @ T_cam_base[:3, :3].T + T_cam_base[:3, 3]
+    u, v, z = project(corners, camera, T_base_cam)
     s = config.stride
-    if np.any(pc[:, 2] <= config.min_depth):  # the workspace reaches behind the camera: no crop
+    if np.any(z <= config.min_depth):  # the workspace reaches behind the camera: no crop
         return slice(0, camera.height, s), slice(0, camera.width, s)
-    u = camera.fx * pc[:, 0] / pc[:, 2] + camera.cx
-    v = camera.fy * pc[:, 1] / pc[:, 2] + camera.cy
     u0, u1 = int(np.clip(np.floor(u.min()), 0, camera.width)), int(np.clip(np.ceil(u.max()) + 1, 0, camera.width))
     v0, v1 = int(np.clip(np.floor(v.min()), 0, camera.height)), int(np.clip(np.ceil(v.max()) + 1, 0, camera.height))
     return slice(v0, v1, s), slice(u0, u1, s)
@@ -442,12 +448,9 @@ def hidden(box: Box, depth: np.ndarray, camera: CameraModel, T_base_cam: np.ndar
     offsets = (np.arange(grid) + 0.5) / grid - 0.5
     dx, dy = np.meshgrid(offsets * inset * extents[0], offsets * inset * extents[1])
     top = np.stack([center[0] + dx.ravel(), center[1] + dy.ravel(), np.full(dx.size, center[2] + extents[2] / 2)], 1)
-    T = _check_transform(T_base_cam)
-    cam = (top - T[:3, 3]) @ T[:3, :3]              # into the optical frame
-    z = cam[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = np.round(camera.fx * cam[:, 0] / z + camera.cx)
-        v = np.round(camera.fy * cam[:, 1] / z + camera.cy)
+    u, v, z = project(top, camera, _check_transform(T_base_cam))
+    with np.errstate(invalid="ignore"):
+        u, v = np.round(u), np.round(v)
     inside = (z > 0) & (u >= 0) & (u < camera.width) & (v >= 0) & (v < camera.height)
     measured = np.full(len(top), np.nan)
     measured[inside] = np.asarray(depth, dtype=float)[v[inside].astype(int), u[inside].astype(int)]
@@ -499,7 +502,8 @@ class BoxTracker:
             if ids[i] < 0:
                 ids[i], self._next = self._next, self._next + 1
             self.tracks[ids[i]] = np.asarray(box.center, dtype=float)
-        unseen = {k: b for k, b in self._last.items() if k not in set(ids)}
+        seen_ids = set(ids)
+        unseen = {k: b for k, b in self._last.items() if k not in seen_ids}
         self.remembered = {k: b for k, b in unseen.items() if still_there is not None and still_there(b)
                            and not any(_overlap(b, seen) for seen in boxes)}
         self._last = {**self.remembered, **dict(zip(ids, boxes))}
