@@ -289,6 +289,29 @@ def test_a_grasp_a_chunk_left_short_of_the_block_is_closed_at_the_hand_over(rig)
     assert rig.out.gripper[-1][1][-1, 0] == pytest.approx(rig.core.grip_limits.lower[0])
 
 
+def test_height_mode_a_place_ended_while_the_fingers_open_leaves_them_open():
+    """The height rule ends a place once the end-effector is above the block put down, while the fingers
+    open: under gripper_open_above they still read closed, and closing them at the hand-over took the block
+    along on the transit (seen on `stack`, off the tower)."""
+    rig = ready_rig(mode="height")
+    rig.core.start_episode("stack")
+    rig.plan()
+    rig.q = Q_HOVER.copy()
+    rig.q[6] = 0.03                                  # a block held at the hover, 1 cm under the end-effector
+    block = rig.core.kinematics.fk(rig.q[:6])[0] - [0.0, 0.0, 0.01]
+    rig.core.objects = {"red_block/0": tuple(block)}
+    rig.step()
+    assert rig.core.mode == VLA
+    rig.settle_and_request()                         # the skill: a place
+    rig.chunk(grip_to=0.065)
+    sent = len(rig.out.gripper)
+    rig.q[6] = 0.05                                  # opening, "closed" by the hysteresis
+    rig.core.objects = {"red_block/0": tuple(block - [0.0, 0.0, 0.04])}
+    rig.step()
+    assert rig.core.mode == PLANNER
+    assert all(openings[-1, 0] >= 0.05 for _, openings in rig.out.gripper[sent:]), rig.out.gripper[sent:]
+
+
 def test_a_hold_in_the_next_episode_does_not_close_the_gripper_to_the_last_ones_squeeze(rig):
     squeeze_a_block(rig)                             # when the episode ends
     rig.core.end_by_operator(True)

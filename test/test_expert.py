@@ -206,20 +206,22 @@ def test_a_block_wedged_on_its_corners_is_carried_on_and_let_go_fully_open(make)
     assert opening.max() == pytest.approx(robot_model.GRIPPER_MAX_OPENING)
     assert_carried_on(expert, wedged, 0.066, [0.0, 0.004, -0.008])
     block = next(o for o in wedged if o.name == "red_block")
-    assert not expert._held(dataclasses.replace(block, position=block.position + [0.0, 0.0, -0.022]), q)  # 3 cm off
+    assert expert._held(dataclasses.replace(block, position=block.position + [0.0, 0.0, -0.019]), q)  # 27 mm off
+    assert not expert._held(dataclasses.replace(block, position=block.position + [0.0, 0.0, -0.032]), q)  # 4 cm off
     assert not expert._held(block, np.r_[q[:6], robot_model.GRIPPER_MAX_OPENING])    # fully open
 
 
-def test_a_block_that_rises_with_the_fingers_after_the_release_is_placed_again(make):
+@pytest.mark.parametrize("below_tcp", [0.006, 0.026])
+def test_a_block_that_rises_with_the_fingers_after_the_release_is_placed_again(make, below_tcp):
     """The 65 mm release is narrower than a block turned onto a corner (69 mm): one was carried up by the
-    retreat (seen on `stack`, then held until the timeout). Seen rising above its place, it is held, and
-    placed again with the fingers let go fully open."""
+    retreat (seen on `stack`, and on `multi` 25-27 mm below the TCP, then held until the timeout). Seen
+    rising above its place, it is held, and placed again with the fingers let go fully open."""
     import dataclasses
 
     sim, expert = make("single", 0)
     for _ in range(400):
         job, phase = expert._tags[expert._i] if expert._tags else (None, "")
-        if phase == "retreat" and sim.tcp_pose()[0][2] > expert._planned_block_goal[0][2] + 0.03:
+        if phase == "retreat" and sim.tcp_pose()[0][2] > expert._planned_block_goal[0][2] + 0.025 + below_tcp:
             break
         for a in expert.chunk(sim.joint_positions(), sim.objects(), 50)[:3]:
             sim.set_arm_target(a[:6])
@@ -228,7 +230,7 @@ def test_a_block_that_rises_with_the_fingers_after_the_release_is_placed_again(m
     assert phase == "retreat", phase
     q = sim.joint_positions()
     tcp, _ = sim.tcp_pose()
-    risen = [dataclasses.replace(o, position=tcp + [0.0, 0.0, -0.006]) if o.name == "red_block" else o
+    risen = [dataclasses.replace(o, position=tcp + [0.0, 0.0, -below_tcp]) if o.name == "red_block" else o
              for o in sim.objects()]
     expert.chunk(q, risen, 10)
     assert "still between the fingers after the release" in expert.last_replan_reason

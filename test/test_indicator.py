@@ -25,7 +25,7 @@ def test_eq10_planner_until_arrival_then_vla_until_a_toggle():
     assert s.source == Source.VLA and "mm from the target" in s.reason
     assert i.update([0.3, 0, 0.05], [0.3, 0, 0.15], OPEN) is None         # VLA mode ignores the target
     s = i.update([0.3, 0, 0.05], None, HELD)                              # grasp: g_s != g_{s-1}
-    assert s.source == Source.PLANNER and "closed" in s.reason
+    assert s.source == Source.PLANNER and "closed" in s.reason and s.grasped
     assert i.update([0.3, 0, 0.05], None, HELD) is None
 
 
@@ -57,7 +57,7 @@ def test_height_ablation_ends_a_grasp_once_the_object_is_lifted():
     assert i.update([0.3, 0, 0.02], None, HELD, {"red": (0.3, 0, 0.02), "blue": other}) is None  # no toggle rule
     assert i.update([0.3, 0, 0.04], None, HELD, {"red": (0.3, 0, 0.04), "blue": other}) is None
     s = i.update([0.3, 0, 0.06], None, HELD, {"red": (0.3, 0, 0.06), "blue": other})
-    assert s.source == Source.PLANNER and s.reason == "red lifted by 40 mm"
+    assert s.source == Source.PLANNER and s.reason == "red lifted by 40 mm" and s.grasped
 
 
 def test_height_ablation_ends_a_grasp_of_another_object_than_the_one_under_the_hover():
@@ -77,6 +77,7 @@ def test_height_ablation_ends_a_place_once_the_object_is_left_not_while_it_is_lo
     assert i.update([0.3, 0, box_floor], None, OPEN, {}) is None                     # not seen: no decision
     s = i.update([0.3, 0, box_floor + 0.04], None, OPEN, {"red": (0.3, 0, box_floor)})
     assert s.source == Source.PLANNER and s.reason.startswith("red put down and left: the end-effector 36 mm")
+    assert not s.grasped                    # the fingers let go: the arbiter must not close them
 
 
 def test_force_is_the_fallback():

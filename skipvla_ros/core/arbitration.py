@@ -518,12 +518,15 @@ class Arbitration:
 
     def _tick_vla(self, now: float, switch: ind.Switch | None) -> None:
         if switch is not None and switch.source == ind.Source.PLANNER:
-            if self.indicator.gripper.closed:
-                # g_s = closed, so close it: the fingers read closed once below gripper_close_below, which a
-                # chunk that ends mid-close can leave them at short of the block (a set-point of 45-48 mm
-                # above a 40 mm block, which the planner's transit then leaves behind: seen in the graph,
-                # the same grasp over and over). The gripper is driven to its lower limit; one squeezing
-                # an object stops on it (hold keeps that set-point).
+            if switch.grasped:
+                # A grasp ended (g_s = closed, or in height mode an object lifted), so close it: the fingers
+                # read closed once below gripper_close_below, which a chunk that ends mid-close can leave them
+                # at short of the block (a set-point of 45-48 mm above a 40 mm block, which the planner's
+                # transit then leaves behind: seen in the graph, the same grasp over and over). The gripper
+                # is driven to its lower limit; one squeezing an object stops on it (hold keeps that
+                # set-point). Not after a place: the height rule ends one while the fingers open, still
+                # "closed" by the hysteresis below gripper_open_above, and closing them there took the block
+                # just put down on the tower along on the transit (seen on `stack`, seeds 2002, 2003).
                 self._grip_to(now, float(self.grip_limits.lower[0]), float(self.q[6]))
             self._enter_planner(switch.reason)
             return

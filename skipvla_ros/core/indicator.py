@@ -42,6 +42,7 @@ class Source(Enum):
 class Switch:
     source: Source
     reason: str
+    grasped: bool = False  # the skill that ended was a grasp: the gripper now holds an object
 
 
 @dataclass
@@ -103,7 +104,7 @@ class Indicator:
         if self.source == Source.VLA:
             if self.kind == "skipvla" and toggled:
                 return self._switch(Source.PLANNER, f"gripper {'closed' if closed else 'opened'}"
-                                                    f" (opening {gripper_opening * 1000:.0f} mm)")
+                                                    f" (opening {gripper_opening * 1000:.0f} mm)", grasped=closed)
             if self.kind == "height" and objects:
                 return self._height_rule(np.asarray(ee_position, float), objects)
             return None
@@ -126,7 +127,7 @@ class Indicator:
             lifted = {n: float(objects[n][2]) - z0 for n, z0 in skill.z0.items() if n in objects}
             name = max(lifted, key=lifted.get, default=None)
             if name is not None and lifted[name] > self.height_threshold:
-                return self._switch(Source.PLANNER, f"{name} lifted by {lifted[name] * 1000:.0f} mm")
+                return self._switch(Source.PLANNER, f"{name} lifted by {lifted[name] * 1000:.0f} mm", grasped=True)
         elif skill.held in objects:            # not seen this step (e.g. a detector track lost): no decision
             rise = float(ee[2]) - float(objects[skill.held][2]) - skill.gap0
             if rise > self.height_threshold:
@@ -134,7 +135,7 @@ class Indicator:
                                                     f" {rise * 1000:.0f} mm further above it than at the skill's start")
         return None
 
-    def _switch(self, source: Source, reason: str) -> Switch:
+    def _switch(self, source: Source, reason: str, grasped: bool = False) -> Switch:
         self.source = source
         self._skill = None
-        return Switch(source, reason)
+        return Switch(source, reason, grasped)

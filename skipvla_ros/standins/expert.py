@@ -49,10 +49,12 @@ log = logging.getLogger(__name__)
 HELD_OPENING = BLOCK_SIZE * np.sqrt(2) + 0.004
 # Turned onto an edge or a corner in the grasp, a block stops the fingers at up to its body diagonal (69.3 mm),
 # wider than the release opening: with its centre within WEDGED_DISTANCE of the TCP it is held as well, and let
-# go fully open (seen on `multi` and `stack`, 10 mm from the TCP at 66 mm: taken for "not held", the expert
-# planned to go for it from above, out of reach, and held until the timeout).
+# go fully open (seen on `multi` and `stack`, 10 mm from the TCP at 66 mm, and on `multi`, VLA-only at 1.0 s,
+# seed 2005, 25-27 mm from it at 67 mm, carried up by the retreat: taken for "not held", the expert planned to
+# go for it from above, out of reach, and held until the timeout). A block let go at its place is 4 mm from the
+# TCP, and any other block at least a block's width from it.
 WEDGED_OPENING = BLOCK_SIZE * np.sqrt(3) + 0.004
-WEDGED_DISTANCE = 0.02
+WEDGED_DISTANCE = 0.035
 SQUEEZE_CONTACT = BLOCK_SIZE + 0.008  # a squeezing reference is reached once the fingers are this close (or a
 #                                     held block's job, turned or wedged: where they stopped on it, when planned)
 RELEASE_OPENING = min(BLOCK_SIZE + 0.025, robot_model.GRIPPER_MAX_OPENING)
