@@ -129,7 +129,7 @@ def test_box_colours_are_the_objects_own_pixels():
     rgb = colour(ids)
     boxes = np.array([np.r_[(lo + hi) / 2, hi - lo] for lo, hi in scene.objects])
     boxes = np.vstack([boxes, [5.0, 5.0, 0.02, 0.04, 0.04, 0.04]])         # off the image
-    got = labels.box_colours(rgb, depth, boxes, cam.fx, cam.fy, cam.cx, cam.cy, CAMERA_POSE, margin=0.002)
+    got = labels.box_colours(rgb, depth, boxes, cam, CAMERA_POSE, margin=0.002)
     for k in range(len(scene.objects)):
         want = rgb[ids == k].mean(axis=0) / 255.0
         assert np.allclose(got[k], want, atol=0.03), (k, got[k], want)

@@ -175,6 +175,10 @@ def test_box_detector_boxes_on_rate_and_request_hidden_and_bad_input(graph):
         send(empty.render(cam)[0], 14.0)
         msg = boxes.wait(lambda m: conversions.from_time(m.markers[0].header.stamp) == 14.0, timeout=8)
         assert sorted(i for i, _, _ in conversions.boxes_from_markers(msg)) == [i for i in ids if i != block_id]
+        deadline = time.monotonic() + 5                 # the log has both changes of the memory
+        while f"box {block_id} forgotten" not in graph.logs() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert f"box {block_id} not detected, hidden" in graph.logs() and f"box {block_id} forgotten" in graph.logs()
 
         # The arm is cut out at the joint state of the frame's stamp: none within joint_state_timeout_s of
         # it (here only a much newer one) and the frame is not used.

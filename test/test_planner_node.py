@@ -84,8 +84,10 @@ def test_a_request_gives_a_trajectory_with_its_id_and_a_success_status(planner_g
         assert float(values[key]) >= 0.0
     # the scorer chose the target (NaN box dropped before it scored)
     kept = np.array([[*b.center, *b.extents] for b in (boxes[0], boxes[2])])
-    index, _ = scorer.select(kept, TOKENS, STATE)
+    index, scores = scorer.select(kept, TOKENS, STATE)
     assert values["target_box_id"] == str([4, 6][index])
+    assert np.allclose([float(s) for s in values["scores"].split()], scores, atol=1e-3)
+    assert float(values["target_score"]) == pytest.approx(scores[index], abs=1e-3)
     marker = inbox["box"].wait(timeout=5)
     assert np.allclose([marker.pose.position.x, marker.pose.position.y], kept[index, :2])
     traj = inbox["trajectory"].wait(lambda m: m.header.frame_id == "plan-1", timeout=5)

@@ -25,6 +25,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from skipvla_ros.core.detection import CameraModel, project
 from skipvla_ros.core.indicator import GripperState
 
 GRASP, RELEASE = "grasp", "release"
@@ -98,8 +99,8 @@ def label_episode(opening: Sequence[float], ee_at: Callable[[int], np.ndarray],
     return segments
 
 
-def box_colours(rgb: np.ndarray, depth: np.ndarray, boxes: np.ndarray, fx: float, fy: float, cx: float,
-                cy: float, T_base_camera: np.ndarray, margin: float = 0.01, floor: float = 0.005) -> np.ndarray:
+def box_colours(rgb: np.ndarray, depth: np.ndarray, boxes: np.ndarray, camera: CameraModel, T_base_camera: np.ndarray,
+                margin: float = 0.01, floor: float = 0.005) -> np.ndarray:
     """Mean colour in [0, 1] [M, 3] of each box (rows (centre, extents) [M, 6]) in the workspace image:
     over the pixels inside the box's projected corners whose depth back-projects inside the box grown
     by ``margin`` sideways and on top, and more than ``floor`` above its bottom (not the surface it
@@ -108,21 +109,18 @@ def box_colours(rgb: np.ndarray, depth: np.ndarray, boxes: np.ndarray, fx: float
     rgb = np.asarray(rgb)
     h, w = depth.shape
     out = np.full((len(boxes), 3), np.nan)
-    T_cam_base = np.linalg.inv(T_base_camera)
     corners = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)])
     for i, box in enumerate(boxes):
-        pts = box[:3] + corners * box[3:]
-        pc = pts @ T_cam_base[:3, :3].T + T_cam_base[:3, 3]
-        if np.any(pc[:, 2] <= 1e-3):
+        u, v, zc = project(box[:3] + corners * box[3:], camera, T_base_camera)
+        if np.any(zc <= 1e-3):
             continue
-        u, v = fx * pc[:, 0] / pc[:, 2] + cx, fy * pc[:, 1] / pc[:, 2] + cy
         u0, u1 = max(0, int(np.floor(u.min()))), min(w, int(np.ceil(u.max())) + 1)
         v0, v1 = max(0, int(np.floor(v.min()))), min(h, int(np.ceil(v.max())) + 1)
         if u0 >= u1 or v0 >= v1:
             continue
         z = depth[v0:v1, u0:u1].astype(float)
         vv, uu = np.mgrid[v0:v1, u0:u1]
-        cam = np.stack([(uu - cx) / fx * z, (vv - cy) / fy * z, z], axis=-1)
+        cam = np.stack([(uu - camera.cx) / camera.fx * z, (vv - camera.cy) / camera.fy * z, z], axis=-1)
         base = cam @ T_base_camera[:3, :3].T + T_base_camera[:3, 3]
         rel = base - box[:3]
         half = box[3:] / 2

@@ -14,7 +14,8 @@ A box that a frame does not detect is still published, with its last pose and la
 while that frame does not see past its top face (``remember_hidden``, ``core.detection.hidden``): at a release
 the arm hides the next block from the workspace camera just when the planner picks the next target. It is
 forgotten once a frame sees the table (or whatever lies beyond) where its top face was, when a box seen overlaps
-it, or at once when it lies inside the arm's link boxes (grasped).
+it, or at once when it lies inside the arm's link boxes (grasped). Each box remembered and each forgotten is
+logged.
 
 Bad input (a frame the detector cannot use, a missing or unusable camera_info, a joint state without the
 arm's joints or with NaN) is logged with the reason and counted on ``/diagnostics``; the last good boxes stay.
@@ -249,6 +250,7 @@ class BoxDetector(Node):
                 def still_there(box):
                     return detection.hidden(box, depth, camera, self.T, exclude, self.p.hidden_tolerance)
             with self.lock:
+                before = set(self.tracker.remembered)
                 ids = self.tracker.update(boxes, still_there)
                 kept = dict(self.tracker.remembered)
                 self.markers = conversions.box_markers(boxes + list(kept.values()), ids + list(kept),
@@ -261,6 +263,12 @@ class BoxDetector(Node):
             self._error(f"internal: {type(exc).__name__}: {exc}")
             self.get_logger().error(f"detection failed: {exc!r}")
             return
+        for i in sorted(set(kept) - before):
+            self.get_logger().info(f"box {i} not detected, hidden (its top face not seen past): remembered at"
+                                   f" [{', '.join(f'{v:.3f}' for v in kept[i].center)}]")
+        for i in sorted(before - set(kept)):
+            self.get_logger().info(f"box {i} " + ("seen again" if i in ids else "forgotten: its place seen, a box seen"
+                                                  " over it, or inside the arm (grasped)"))
         self.frames += 1
         self.n_boxes, self.n_remembered = len(boxes), len(kept)
         self.detect_ms.append((time.perf_counter() - tic) * 1e3)

@@ -25,7 +25,9 @@ it starts on receipt) and, for EVERY request, ``/skipvla/planner/status`` (diagn
 error), ``message`` = the reason, ``values``: ``result`` = success | no_target | ik_failure |
 planning_failure | invalid_start, the time of each stage ``<stage>_ms``, ``boxes_ms`` and ``latent_ms`` (the
 waits for the inputs), ``inputs_ms`` (both), ``scorer_ms``, ``pipeline_ms`` (the planning stages together),
-``total_ms`` (from the request to the status), and the target box; the log line of each request has them).
+``total_ms`` (from the request to the status), and the target: ``target_box_id``, ``target_box`` (centre and
+extents [m]), ``target_score`` and ``scores`` (the scorer's logits, one per box in /skipvla/boxes order); the
+log line of each request has the result, the target box, the message and the stage times).
 Counts and timings on ``/diagnostics`` once a second.
 
 Bad input is dropped on arrival (the last good input stays), logged with the reason and counted per reason on
@@ -362,8 +364,9 @@ class PlannerNode(Node):
             self._status(request_id, DiagnosticStatus.WARN, e.result, str(e), values)
             return
         box = boxes[index]
+        scores = np.asarray(scores).reshape(-1)
         values.update(target_box_id=ids[index], target_box=" ".join(f"{v:.4f}" for v in box),
-                      scores=" ".join(f"{s:.3f}" for s in np.asarray(scores).reshape(-1)))
+                      target_score=f"{scores[index]:.3f}", scores=" ".join(f"{s:.3f}" for s in scores))
         self._publish_box(box, ids[index])
         response = self.core.plan(planning.PlanRequest(q, boxes, int(index), yaws.get(ids[index], 0.0)))
         values.update({f"{name}_ms": f"{ms:.2f}" for name, ms in response.stage_ms.items()})
@@ -399,7 +402,12 @@ class PlannerNode(Node):
             self.total_ms.append(float(values["total_ms"]))
         stages = ", ".join(f"{name} {values[f'{name}_ms']}" for name in ("boxes", "latent", "scorer", "pipeline")
                            if f"{name}_ms" in values)
-        line = f"{request_id}: {result.value}: {message} ({values.get('total_ms', '?')} ms" \
+        target = ""
+        if "target_box_id" in values:
+            centre = values["target_box"].split()[:3]
+            target = f" box {values['target_box_id']} of {len(values['scores'].split())} at [{', '.join(centre)}]" \
+                     f" (scorer logit {values['target_score']});"
+        line = f"{request_id}: {result.value}:{target} {message} ({values.get('total_ms', '?')} ms" \
                + (f": {stages})" if stages else ")")
         if result is planning.Result.SUCCESS:
             self.get_logger().info(line)

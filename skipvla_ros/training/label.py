@@ -96,7 +96,7 @@ def label_dataset(root: str | Path, config: LabelConfig = LabelConfig(), progres
                     bar.write(f"[label] episode {episode} frame {frame}: {e}")
                     boxes = []
                 boxes = np.array([np.r_[b.center, b.extents] for b in boxes], dtype=np.float32).reshape(-1, 6)
-                rgb_mean = core.box_colours(rgb, depth, boxes, cam.fx, cam.fy, cam.cx, cam.cy, ds.T_base_camera)
+                rgb_mean = core.box_colours(rgb, depth, boxes, cam, ds.T_base_camera)
                 found[frame] = (boxes, rgb_mean.astype(np.float32))
                 bar.update(1)
                 return boxes
