@@ -210,6 +210,37 @@ def test_a_transit_after_a_release_first_rises_clear_of_what_the_fingers_let_go(
     assert planner.plan(pl.PlanRequest(home(), np.array([BLOCK, TRAY]), 0)).context.q_retreat is None
 
 
+def test_a_transit_after_a_release_on_a_tower_hidden_from_the_detector_rises_release_rise(planner):
+    """On `stack` the arm hides the tower's base as well as the block let go of on it: the surface read is the
+    table, the open fingers only 2 mm below release_clearance, and a 1 cm retreat left them around the block,
+    which the transit took off the tower. The retreat is release_rise long at least."""
+    cfg = planner.config
+    far_tray = [0.20, 0.25, 0.025, 0.16, 0.16, 0.05]
+    tower = [[0.30, 0.10, 0.02, 0.04, 0.04, 0.04], [0.30, 0.10, 0.06, 0.04, 0.04, 0.04]]   # neither detected
+    request = pl.PlanRequest(np.append(top_down_at(planner, [0.30, 0.10, 0.068]), 0.065),
+                             np.array([BLOCK, far_tray]), 0)
+
+    def sweeps(p: pl.Planner, response) -> bool:
+        """In contact with the tower (its margins) once the TCP moves sideways: the straight rise is allowed."""
+        p.world.set_scene(np.array([BLOCK, far_tray, *tower]), cfg.table_height, 0.065, None,
+                          names=["block", "tray", "base", "top"])
+        traj = response.trajectory
+        qs = [traj.at(t)[0] for t in np.arange(0.0, traj.duration, 0.005)]
+        return any(not p.world.valid(q) for q in qs if np.linalg.norm(p.kin.fk(q[:6])[0][:2] - [0.30, 0.10]) > 3e-3)
+
+    short = pl.Planner(pl.PlannerConfig(release_rise=0.0))
+    try:
+        without = short.plan(request)
+        assert without.success and without.context.retreat_length < 0.02 and sweeps(short, without)
+    finally:
+        short.close()
+    response = planner.plan(request)
+    assert response.success, response.message
+    assert response.context.retreat_length >= cfg.release_rise - 1e-9, response.message
+    dense_check(planner, response)
+    assert not sweeps(planner, response)
+
+
 def test_check_start_refuses_self_collision_and_an_inescapable_start(planner):
     folded = home()
     folded[:6] = [-1.7, 1.61, 0.42, -1.69, 0.17, -1.15]     # the gripper folded back onto link2

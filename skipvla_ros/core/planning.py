@@ -17,7 +17,8 @@ is a plain function ``stage(ctx: PlanningContext) -> None`` that reads and fills
    along the TCP's approach axis (up, for a top-down gripper) with those contacts allowed, up to
    ``retreat_distance``; otherwise INVALID_START with the colliding pairs named. With the gripper open
    and the TCP less than ``release_clearance`` above the surface under it, the retreat reaches that
-   height at least (a post-place retreat): what the fingers just let go of is not among the obstacles.
+   height, and is ``release_rise`` long, at least (a post-place retreat): what the fingers just let go of is
+   not among the obstacles.
 4. ``target_pose``: the hover pose (:func:`hover_pose`) above the target box, one per candidate yaw.
 5. ``goal_ik``: IK (``core.kinematics``, PyBullet DLS on the same URDF) of each yaw from the reference
    top-down posture turned towards the target (:meth:`Planner.posture_seed`); where no solution is within
@@ -66,7 +67,10 @@ Collision model, held objects and the target (documented choices):
   out, so it is no obstacle, and a transit from there can sweep it away (the height ablation ends a place
   that low). Hence the post-place retreat of ``check_start``: the TCP first rises to ``release_clearance``
   above the surface under it; the fingertips, 1.5 cm below the TCP, then clear an object of up to about
-  5 cm at the default 0.07 m.
+  5 cm at the default 0.07 m. It rises by ``release_rise`` at least: the surface read can be too low, where
+  the object under the one let go of is hidden as well (a tower's base under the arm, its top between the
+  fingers: seen on `stack` once the indicator switched at the release, the table read as the surface, a 1 cm
+  retreat, and the transit took the block off the tower).
 - Target: it stays an obstacle (a transit never passes through it), inflated by ``box_margin`` on its
   sides and below but not above its top face, so the hover pose ``clearance`` above the true top face
   is never invalidated by the target's margin.
@@ -130,6 +134,7 @@ class PlannerConfig:
     bounds_tolerance: float = 0.01    # [rad] start excursion beyond a joint limit that is clipped
     retreat_distance: float = 0.12    # [m] longest retreat out of a start in contact (also lengthened)
     release_clearance: float = 0.07   # [m] an open gripper's TCP below this above the surface under it rises to it
+    release_rise: float = 0.05        # [m] and by at least this much (the surface read may be too low: see below)
     empty_grip_opening: float = 0.004  # [m] at or below: closed on nothing
     held_max_opening: float = 0.06    # [m] below (and above empty_grip_opening): closed on an object
     held_tolerance: float = 0.02      # [m] a box containing the TCP grown by this is the held one
@@ -139,7 +144,7 @@ class PlannerConfig:
         if self.clearance < 0.08:
             raise ValueError("clearance must be >= 0.08 m above the target's top face (a realistic hover)")
         for name in ("box_margin", "table_margin", "bounds_tolerance", "retreat_distance", "held_tolerance",
-                     "empty_grip_opening", "release_clearance"):
+                     "empty_grip_opening", "release_clearance", "release_rise"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0")
         for name in ("check_resolution", "planning_time", "sample_period"):
@@ -619,7 +624,7 @@ def _retreat_pose(ctx: PlanningContext, d: float, seed: np.ndarray) -> np.ndarra
 def _post_place_retreat(ctx: PlanningContext) -> float:
     """How far [m] an open gripper's TCP is below ``release_clearance`` above the surface under it (the
     highest top of the detected boxes whose footprint holds it and whose bottom is below it, else the
-    table); 0 with the gripper closed."""
+    table), and at least ``release_rise`` where it is below at all; 0 with the gripper closed."""
     cfg = ctx.config
     if ctx.opening < cfg.held_max_opening:
         return 0.0
@@ -627,7 +632,8 @@ def _post_place_retreat(ctx: PlanningContext) -> float:
     tops = [b[2] + b[5] / 2 for b in ctx.boxes
             if np.all(np.abs(tcp[:2] - b[:2]) <= b[3:5] / 2) and b[2] - b[5] / 2 < tcp[2]]
     surface = max(tops, default=cfg.table_height)
-    return max(0.0, surface + cfg.release_clearance - float(tcp[2]))
+    below = surface + cfg.release_clearance - float(tcp[2])
+    return max(below, cfg.release_rise) if below > 0.0 else 0.0
 
 
 def check_start(ctx: PlanningContext) -> None:
@@ -643,7 +649,7 @@ def check_start(ctx: PlanningContext) -> None:
     allowed = frozenset(obstacle for _, _, obstacle in contacts)
     why = [f"out of {world.describe(ctx.q_start)}"] if contacts else []
     if least > 0.0:
-        why.append(f"the open fingers {least:.3f} m below release_clearance")
+        why.append(f"the open fingers below release_clearance: up {least:.3f} m")
     q = ctx.q_start
     for d in np.arange(0.01, cfg.retreat_distance + 1e-9, 0.01):
         q = _retreat_pose(ctx, d, q)

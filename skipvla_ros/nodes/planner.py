@@ -89,6 +89,9 @@ class PlannerParams(robot_model.LimitParams):
                                             " held_max_opening), a TCP lower than this above the surface under it"
                                             " first retreats straight up to it: what the fingers let go of is not"
                                             " seen [m]", low=0.0, high=0.5)
+    release_rise: float = params.param(_C.release_rise, "and by at least this much: the object under the one let"
+                                       " go of may be hidden too (a tower's base under the arm), and the surface"
+                                       " read the table [m]", low=0.0, high=0.5)
     held_max_opening: float = params.param(_C.held_max_opening, "a gripper opening below this (above"
                                            " empty_grip_opening) holds an object [m]", low=0.0, high=0.2)
     empty_grip_opening: float = params.param(_C.empty_grip_opening, "a gripper opening at or below this is"
