@@ -11,6 +11,7 @@ from skipvla_ros.standins.yam_sim import HOME_Q
 OPEN = robot_model.GRIPPER_MAX_OPENING
 BLOCK = [0.30, -0.15, 0.02, 0.04, 0.04, 0.04]
 TRAY = [0.30, 0.10, 0.025, 0.16, 0.16, 0.05]
+FAR_TRAY = [0.20, 0.25, 0.025, 0.16, 0.16, 0.05]
 
 
 @pytest.fixture(scope="module")
@@ -171,27 +172,32 @@ def test_check_start_retreats_out_of_the_tray_after_a_release(planner):
     assert planner.world.valid(ctx.q_retreat)
 
 
+def sweeps(p: pl.Planner, response, unseen, rising_at=None) -> bool:
+    """The trajectory touches (the margins of) ``unseen``, boxes the planner was not given, beside BLOCK and
+    FAR_TRAY; with ``rising_at`` (xy), not counted while the TCP is still straight above it (the retreat, allowed
+    to rise through them)."""
+    p.world.set_scene(np.array([BLOCK, FAR_TRAY, *unseen]), p.config.table_height, 0.065, None,
+                      names=["block", "tray"] + [f"unseen_{k}" for k in range(len(unseen))])
+    traj = response.trajectory
+    qs = [traj.at(t)[0] for t in np.arange(0.0, traj.duration, 0.005)]
+    if rising_at is not None:
+        qs = [q for q in qs if np.linalg.norm(p.kin.fk(q[:6])[0][:2] - np.asarray(rising_at)) > 3e-3]
+    return any(not p.world.valid(q) for q in qs)
+
+
 def test_a_transit_after_a_release_first_rises_clear_of_what_the_fingers_let_go(planner):
     """The height ablation ends a place once the TCP rose a little above the block let go; the block is cut out
     of the detection between the fingers, and the transit straight from there sweeps it away (one of two causes
     a `multi` failure's logs leave open). An open gripper that low first retreats straight up to
     release_clearance above the surface under it."""
     cfg = planner.config
-    far_tray = [0.20, 0.25, 0.025, 0.16, 0.16, 0.05]
-    unseen = [0.30, 0.10, 0.02, 0.04, 0.04, 0.04]           # the block just put down, not among the boxes
+    unseen = [[0.30, 0.10, 0.02, 0.04, 0.04, 0.04]]         # the block just put down, not among the boxes
     request = pl.PlanRequest(np.append(top_down_at(planner, [0.30, 0.10, 0.04]), 0.065),
-                             np.array([BLOCK, far_tray]), 0)
-
-    def sweeps(p: pl.Planner, response) -> bool:
-        p.world.set_scene(np.array([BLOCK, far_tray, unseen]), cfg.table_height, 0.065, None,
-                          names=["block", "tray", "unseen"])
-        traj = response.trajectory
-        return any(not p.world.valid(traj.at(t)[0]) for t in np.arange(0.0, traj.duration, 0.005))
-
+                             np.array([BLOCK, FAR_TRAY]), 0)
     blind = pl.Planner(pl.PlannerConfig(release_clearance=0.0))
     try:
         without = blind.plan(request)
-        assert without.success and without.context.q_retreat is None and sweeps(blind, without)
+        assert without.success and without.context.q_retreat is None and sweeps(blind, without, unseen)
     finally:
         blind.close()
     response = planner.plan(request)
@@ -202,10 +208,10 @@ def test_a_transit_after_a_release_first_rises_clear_of_what_the_fingers_let_go(
     assert np.linalg.norm(end[:2] - start[:2]) < 3e-3                      # straight up
     assert end[2] >= cfg.table_height + cfg.release_clearance - 1e-3
     dense_check(planner, response)
-    assert not sweeps(planner, response)
+    assert not sweeps(planner, response, unseen)
     # closed on a block, or open high above the surface: no retreat for it
     grasped = planner.plan(pl.PlanRequest(np.append(top_down_at(planner, [0.30, 0.10, 0.04]), 0.04),
-                                          np.array([BLOCK, far_tray]), 0))
+                                          np.array([BLOCK, FAR_TRAY]), 0))
     assert grasped.success and "release_clearance" not in grasped.message, grasped.message
     assert planner.plan(pl.PlanRequest(home(), np.array([BLOCK, TRAY]), 0)).context.q_retreat is None
 
@@ -215,30 +221,21 @@ def test_a_transit_after_a_release_on_a_tower_hidden_from_the_detector_rises_rel
     table, the open fingers only 2 mm below release_clearance, and a 1 cm retreat left them around the block,
     which the transit took off the tower. The retreat is release_rise long at least."""
     cfg = planner.config
-    far_tray = [0.20, 0.25, 0.025, 0.16, 0.16, 0.05]
     tower = [[0.30, 0.10, 0.02, 0.04, 0.04, 0.04], [0.30, 0.10, 0.06, 0.04, 0.04, 0.04]]   # neither detected
     request = pl.PlanRequest(np.append(top_down_at(planner, [0.30, 0.10, 0.068]), 0.065),
-                             np.array([BLOCK, far_tray]), 0)
-
-    def sweeps(p: pl.Planner, response) -> bool:
-        """In contact with the tower (its margins) once the TCP moves sideways: the straight rise is allowed."""
-        p.world.set_scene(np.array([BLOCK, far_tray, *tower]), cfg.table_height, 0.065, None,
-                          names=["block", "tray", "base", "top"])
-        traj = response.trajectory
-        qs = [traj.at(t)[0] for t in np.arange(0.0, traj.duration, 0.005)]
-        return any(not p.world.valid(q) for q in qs if np.linalg.norm(p.kin.fk(q[:6])[0][:2] - [0.30, 0.10]) > 3e-3)
-
+                             np.array([BLOCK, FAR_TRAY]), 0)
     short = pl.Planner(pl.PlannerConfig(release_rise=0.0))
     try:
         without = short.plan(request)
-        assert without.success and without.context.retreat_length < 0.02 and sweeps(short, without)
+        assert without.success and without.context.retreat_length < 0.02
+        assert sweeps(short, without, tower, rising_at=[0.30, 0.10])
     finally:
         short.close()
     response = planner.plan(request)
     assert response.success, response.message
     assert response.context.retreat_length >= cfg.release_rise - 1e-9, response.message
     dense_check(planner, response)
-    assert not sweeps(planner, response)
+    assert not sweeps(planner, response, tower, rising_at=[0.30, 0.10])
 
 
 def test_check_start_refuses_self_collision_and_an_inescapable_start(planner):

@@ -370,6 +370,8 @@ class PlannerNode(Node):
         scores = np.asarray(scores).reshape(-1)
         values.update(target_box_id=ids[index], target_box=" ".join(f"{v:.4f}" for v in box),
                       target_score=f"{scores[index]:.3f}", scores=" ".join(f"{s:.3f}" for s in scores))
+        target = (f"box {ids[index]} (of the {len(boxes)} scored) at [{', '.join(f'{v:.4f}' for v in box[:3])}]"
+                  f" (scorer logit {scores[index]:.3f})")
         self._publish_box(box, ids[index])
         response = self.core.plan(planning.PlanRequest(q, boxes, int(index), yaws.get(ids[index], 0.0)))
         values.update({f"{name}_ms": f"{ms:.2f}" for name, ms in response.stage_ms.items()})
@@ -385,7 +387,7 @@ class PlannerNode(Node):
                           hover_yaw=f"{yaw:.4f}")
         values["total_ms"] = f"{(time.perf_counter() - t0) * 1e3:.2f}"
         level = DiagnosticStatus.OK if response.success else DiagnosticStatus.WARN
-        self._status(request_id, level, response.result, message, values)
+        self._status(request_id, level, response.result, message, values, target)
 
     def _trajectory_msg(self, traj: planning.TimedTrajectory, request_id: str) -> JointTrajectory:
         """Points after the start (the arm is there), or one at the goal if the arm is already there."""
@@ -395,7 +397,9 @@ class PlannerNode(Node):
         return conversions.trajectory_msg(robot_model.ARM_JOINTS, times, positions, velocities, frame_id=request_id)
 
     # ---- outputs ----
-    def _status(self, request_id: str, level: int, result: planning.Result, message: str, values: dict) -> None:
+    def _status(self, request_id: str, level: int, result: planning.Result, message: str, values: dict,
+                target: str = "") -> None:
+        """The status of a request, and its log line (``target``: the box the scorer picked, for the log)."""
         status = DiagnosticStatus(level=level, name=request_id, message=message, hardware_id="planner",
                                   values=conversions.key_values({"result": result.value, "request_id": request_id, "task": self.task,
                                               **values}))
@@ -405,12 +409,8 @@ class PlannerNode(Node):
             self.total_ms.append(float(values["total_ms"]))
         stages = ", ".join(f"{name} {values[f'{name}_ms']}" for name in ("boxes", "latent", "scorer", "pipeline")
                            if f"{name}_ms" in values)
-        target = ""
-        if "target_box_id" in values:
-            centre = values["target_box"].split()[:3]
-            target = f" box {values['target_box_id']} of {len(values['scores'].split())} at [{', '.join(centre)}]" \
-                     f" (scorer logit {values['target_score']});"
-        line = f"{request_id}: {result.value}:{target} {message} ({values.get('total_ms', '?')} ms" \
+        about = f"{target}; {message}" if target else message
+        line = f"{request_id}: {result.value}: {about} ({values.get('total_ms', '?')} ms" \
                + (f": {stages})" if stages else ")")
         if result is planning.Result.SUCCESS:
             self.get_logger().info(line)
