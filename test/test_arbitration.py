@@ -307,9 +307,81 @@ def test_height_mode_a_place_ended_while_the_fingers_open_leaves_them_open():
     sent = len(rig.out.gripper)
     rig.q[6] = 0.05                                  # opening, "closed" by the hysteresis
     rig.core.objects = {"red_block/0": tuple(block - [0.0, 0.0, 0.04])}
-    rig.step()
+    for _ in range(5):                               # the place ended; the fingers rest (release_still_s)
+        rig.step()
     assert rig.core.mode == PLANNER
     assert all(openings[-1, 0] >= 0.05 for _, openings in rig.out.gripper[sent:]), rig.out.gripper[sent:]
+
+
+def place_opening(rig):
+    """A grasp, the transit, and a place whose chunk opens the gripper: VLA mode, the fingers on the block."""
+    chunk_at_the_hover(rig, 0.0)
+    rig.q[6] = 0.04
+    rig.step()
+    assert rig.core.mode == PLANNER                  # the grasp ended
+    rig.plan()
+    rig.t = rig.core.plan_end
+    rig.step()
+    assert rig.core.mode == VLA
+    rig.settle_and_request()
+    rig.chunk(grip_to=0.065)
+
+
+def test_the_hand_over_after_a_place_waits_for_the_fingers_to_rest(rig):
+    """Read open at 60 mm, the fingers still opening: the plan waits until they rest (its transit starts from
+    their final opening; a last place's success comes with the release), the VLA's chunk running on."""
+    place_opening(rig)
+    plans, chunks, arm = len(rig.out.plans), len(rig.out.chunks), len(rig.out.arm)
+    for opening in (0.05, 0.055, 0.061, 0.063, 0.065):   # toggled open at 61 mm
+        rig.q[6] = opening
+        rig.step()
+    ticks = 0
+    while rig.core.mode == VLA and ticks < 30:
+        rig.step()
+        ticks += 1
+    assert rig.core.mode == PLANNER and len(rig.out.plans) == plans + 1
+    assert 2 <= ticks <= 4                           # release_still_s (0.1 s) at rest at 65 mm
+    assert len(rig.out.chunks) == chunks and len(rig.out.arm) == arm + 1   # the chunk ran on; then a hold
+    assert "gripper opened (opening 61 mm); fingers at rest at 65 mm" in rig.out.logs[-1][1]
+
+
+def test_fingers_that_do_not_come_to_rest_hand_over_after_release_wait_s():
+    rig = ready_rig(release_wait_s=0.5)
+    place_opening(rig)
+    rig.q[6] = 0.061
+    rig.step()
+    for _ in range(14):                              # 1.5 mm a tick: never at rest
+        rig.q[6] += 0.0015
+        rig.step()
+        assert rig.core.mode == VLA
+    for _ in range(2):
+        rig.q[6] += 0.0015
+        rig.step()
+    assert rig.core.mode == PLANNER
+    assert any("release_wait_s" in text for _, text in rig.out.logs)
+
+
+def test_a_last_place_succeeds_while_the_fingers_come_to_rest(rig):
+    place_opening(rig)
+    rig.q[6] = 0.061
+    rig.step()
+    rig.core.set_success(True)
+    rig.step()
+    assert rig.core.mode == DONE and rig.out.modes[-2:] == [VLA, DONE]
+
+
+def test_a_fault_while_the_fingers_come_to_rest_resumes_with_the_transit(rig):
+    place_opening(rig)
+    rig.q[6] = 0.061
+    rig.step()
+    rig.t += 2 * rig.p.joint_state_timeout_s        # no joint states meanwhile
+    rig.core.tick()
+    rig.t += 1 / 30
+    rig.core.tick()
+    assert rig.core.mode == FAULT
+    plans = len(rig.out.plans)
+    rig.step()
+    assert rig.core.mode == PLANNER and len(rig.out.plans) == plans + 1
 
 
 def test_a_hold_in_the_next_episode_does_not_close_the_gripper_to_the_last_ones_squeeze(rig):

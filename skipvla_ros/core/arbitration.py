@@ -11,7 +11,9 @@ asking for the next chunk after them, once the arm has settled (``settle_speed``
 then (an observation of the arm in motion would start the chunk behind it, and the start check would reject
 it); a gripper toggle (with hysteresis) switches back to planner mode. A hand-over to the planner with the
 gripper closed (a toggle to closed; in ``height`` mode, a lift) drives it to its lower limit first (the VLA's
-close finished: a chunk may end it short of the object).
+close finished: a chunk may end it short of the object). One after a place (a toggle to open; in ``height``
+mode, put down and left) waits, the chunk running on, until the fingers rest (``release_still_s``, at most
+``release_wait_s``): the plan then starts from their final opening, and a last place's success is read first.
 Fallback (beyond the paper): a planner that reports no target, an IK or planning failure, or does not answer
 in time hands that transit to the VLA, which is counted; the arbiter never stalls.
 
@@ -66,6 +68,7 @@ GRIPPER_RATE_MARGIN = 0.95  # gripper commands move at most this fraction of its
 # joint-state period and a transport ago, and the drivers check the step from where the fingers are on
 # receipt (fingers reversing their motion made it 0.204 m/s against 0.200 m/s, +2 % allowed, in sim_arm).
 GRIPPER_FIRST_STEP = 0.5
+GRIPPER_STILL_M = 0.001  # the fingers rest (release_still_s) while the opening stays within this of one value [m]
 
 
 @dataclass
@@ -140,6 +143,8 @@ class Arbitration:
         self.grip_command: tuple[float, np.ndarray, np.ndarray] | None = None  # last sent: (start, times, openings)
         self.speed = 0.0            # fastest arm joint [rad/s], from the last joint state
         self.settle_since: float | None = None   # VLA mode: waiting for the arm to settle before a request
+        self.grip_still = (0.0, 0.0)  # (opening [m], since when the readings stayed within GRIPPER_STILL_M of it)
+        self.release: tuple[float, str] | None = None  # VLA mode: a place ended (when, why), the fingers to rest
         self.success = False
         self.success_since: float | None = None
         self.objects: dict[str, tuple[float, float, float]] | None = None   # height mode
@@ -199,6 +204,8 @@ class Arbitration:
         # states worked off late on a loaded machine (seen: the last states of a killed driver, 0.5 s after)
         # is no evidence of a live driver. A stamp ahead of this clock, or none, counts as the receipt.
         now = self.now()
+        if abs(float(q[6]) - self.grip_still[0]) > GRIPPER_STILL_M:
+            self.grip_still = (float(q[6]), now)
         self.q, self.q_received, self.js_stamp = q, now, stamp
         self.q_stamp = min(stamp, now) if stamp > 0.0 else now
 
@@ -228,7 +235,7 @@ class Arbitration:
             self._finish("aborted", "a new task arrived")
         self.episodes += 1
         self.episode = Episode(self.episodes, task, self.now(), mode=self.mode)
-        self.success, self.success_since = False, None
+        self.success, self.success_since, self.release = False, None, None
         # The last gripper command belongs to the episode before, whose end (a success while the block was
         # still held) may have left it squeezing; the scene has been reset since (the sim's /sim/reset opens
         # the fingers). A hold must not close an open gripper to it: that reads as a grasp (seen in the graph).
@@ -297,7 +304,7 @@ class Arbitration:
         self.out.publish_mode(mode)
 
     def _enter_planner(self, reason: str) -> None:
-        self.chunk_id, self.settle_since = None, None
+        self.chunk_id, self.settle_since, self.release = None, None, None
         self._hold_arm()
         self._set_mode(PLANNER, reason)
         self.target, self.plan_end = None, None
@@ -528,7 +535,11 @@ class Arbitration:
                 # "closed" by the hysteresis below gripper_open_above, and closing them there took the block
                 # just put down on the tower along on the transit (seen on `stack`, seeds 2002, 2003).
                 self._grip_to(now, float(self.grip_limits.lower[0]), float(self.q[6]))
-            self._enter_planner(switch.reason)
+                self._enter_planner(switch.reason)
+                return
+            self.release = (now, switch.reason)
+        if self.release is not None:
+            self._tick_release(now)
             return
         if self.chunk_id is None:
             if self.plan_end is not None and now < self.plan_end:
@@ -560,6 +571,19 @@ class Arbitration:
                              f" {self.p.chunk_retry_delay_s:.2f} s")
         self.next_chunk_at = now + self.p.chunk_retry_delay_s
 
+    def _tick_release(self, now: float) -> None:
+        """A place ended: the hand-over waits for the fingers to rest, the VLA's chunk running on (no new one is
+        asked for). The release is finished then: a plan from fingers still opening would start its transit
+        narrower than they end, and the task's success comes with the release (the stand-in's last release of
+        a `single` episode crossed 60 mm 36 ms before /sim/task_success, and the episode went on in planner
+        mode)."""
+        since, reason = self.release
+        opening, rest_since = self.grip_still
+        if now - rest_since >= self.p.release_still_s:
+            self._enter_planner(f"{reason}; fingers at rest at {opening * 1000:.0f} mm {now - since:.2f} s later")
+        elif now - since >= self.p.release_wait_s:
+            self._enter_planner(f"{reason}; fingers still moving after release_wait_s {self.p.release_wait_s:.1f} s")
+
     def _chunk_failure(self, now: float) -> str | None:
         """Why the outstanding chunk request failed (an error status, a rejected chunk, the timeout), or None."""
         if self.chunk_error:
@@ -571,9 +595,10 @@ class Arbitration:
     # ---- faults: hold, then resume once the cause has cleared ----
     def _fault(self, cause: str, reason: str) -> None:
         if self.mode != FAULT:
-            self.fault_from, self.fault_since = self.mode, self.now()
+            # A place that had ended (its fingers still to rest) resumes with its transit.
+            self.fault_from, self.fault_since = PLANNER if self.release else self.mode, self.now()
             self.episode.faults += 1
-        self.fault_cause = cause
+        self.fault_cause, self.release = cause, None
         self.episode.last_fault = reason
         self.plan_id, self.target, self.plan_end = None, None, None
         if cause != "vla":

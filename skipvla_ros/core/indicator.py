@@ -74,7 +74,7 @@ class GripperState:
 
 class Indicator:
     def __init__(self, kind: str = "skipvla", eps_d: float = 0.02, close_below: float = 0.05,
-                 open_above: float = 0.07, height_threshold: float = 0.03):
+                 open_above: float = 0.06, height_threshold: float = 0.03):
         if kind not in KINDS:
             raise ValueError(f"indicator kind {kind!r}: one of {KINDS}")
         self.kind, self.eps_d, self.height_threshold = kind, eps_d, height_threshold

@@ -54,11 +54,14 @@ class ArbiterParams(robot_model.LimitParams):
     eps_d: float = params.param(0.02, "arrival tolerance eps_d of Eq. 10 [m]", low=0.001, high=0.2)
     gripper_close_below: float = params.param(0.05, "gripper state: closed when the opening falls below this [m]",
                                               low=0.0, high=0.2)
-    gripper_open_above: float = params.param(0.07, "gripper state: open when the opening rises above this [m];"
-                                             " 0.06 (skipvla label's --open-above, the stand-in releases to 65 mm)"
-                                             " toggles at the release itself, but then the last release can switch"
-                                             " to the planner before /sim/task_success (test_e2e)",
+    gripper_open_above: float = params.param(0.06, "gripper state: open when the opening rises above this [m]"
+                                             " (skipvla label's --open-above; the stand-in releases to 65 mm)",
                                              low=0.0, high=0.2)
+    release_still_s: float = params.param(
+        0.1, "after a place the hand-over to the planner waits until the fingers rest (the opening within 1 mm)"
+        " this long, the VLA's chunk running on: the plan starts from their final opening, and a last release"
+        " is read by /sim/task_success first [s]; 0: at once", low=0.0, high=5.0)
+    release_wait_s: float = params.param(1.0, "... or this long at most [s]", low=0.0, high=10.0)
     height_threshold: float = params.param(0.03, "height mode: object height change that ends a skill [m]",
                                            low=0.001, high=0.5)
     height_source: str = params.param("boxes", "height mode: object heights from the detector's boxes or from"
