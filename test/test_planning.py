@@ -163,6 +163,27 @@ def test_a_block_grasped_at_the_tray_rim_is_held_and_the_tray_stays_the_target(p
     assert planner.plan(pl.PlanRequest(q, np.array([TRAY]), 0)).success
 
 
+def test_stack_top_is_the_box_resting_on_the_target_and_on_it_in_turn():
+    tower = [[0.30, 0.10, 0.02, 0.04, 0.04, 0.04], [0.305, 0.10, 0.06, 0.04, 0.04, 0.04], [0.30, 0.10, 0.10, 0.04, 0.04, 0.04]]
+    assert [pl.stack_top(tower, k) for k in range(3)] == [2, 2, 2]
+    assert pl.stack_top(tower, 0, exclude=[1]) == 0           # the held block: nothing rests on the base then
+    assert pl.stack_top([TRAY, [0.30, 0.10, 0.025, 0.04, 0.04, 0.04]], 0) == 0   # in the tray, not on it
+    assert pl.stack_top([BLOCK, [0.36, -0.15, 0.06, 0.04, 0.04, 0.04]], 0) == 0  # beside its footprint
+
+
+def test_a_place_on_a_tower_seen_as_two_boxes_hovers_above_its_top(planner):
+    """The detector saw the tower as two boxes, the base's top cut short by the block on it, and the scorer
+    picked the base: every hover over the base put the held block into the one on it (IK_FAILURE, the transit
+    handed to the VLA: `stack`, seed 2001, 6 s slower)."""
+    base, on_it = [0.32, -0.05, 0.0155, 0.04, 0.04, 0.031], [0.32, -0.05, 0.06, 0.04, 0.04, 0.04]
+    q = np.append(top_down_at(planner, [0.30, -0.15, 0.024]), 0.04)    # closed on BLOCK, after its grasp
+    response = planner.plan(pl.PlanRequest(q, np.array([BLOCK, base, on_it]), 1))
+    assert response.success, response.message
+    assert "box 1 has box 2 on it" in response.message
+    assert response.hover[0][2] == pytest.approx(0.08 + 0.08)         # the clearance above the top block
+    dense_check(planner, response)
+
+
 def test_check_start_retreats_out_of_the_tray_after_a_release(planner):
     q = top_down_at(planner, [0.30, 0.10, 0.038])           # open fingers inside the tray
     ctx = context(planner, np.append(q, 0.07), [TRAY, BLOCK], 1, ("check_request", "load_scene"))

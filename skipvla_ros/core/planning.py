@@ -19,7 +19,8 @@ is a plain function ``stage(ctx: PlanningContext) -> None`` that reads and fills
    and the TCP less than ``release_clearance`` above the surface under it, the retreat reaches that
    height, and is ``release_rise`` long, at least (a post-place retreat): what the fingers just let go of is
    not among the obstacles.
-4. ``target_pose``: the hover pose (:func:`hover_pose`) above the target box, one per candidate yaw.
+4. ``target_pose``: the hover pose (:func:`hover_pose`) above the target box, one per candidate yaw; above the
+   top of its stack where other boxes rest on it (:func:`stack_top`, chosen in ``load_scene``).
 5. ``goal_ik``: IK (``core.kinematics``, PyBullet DLS on the same URDF) of each yaw from the reference
    top-down posture turned towards the target (:meth:`Planner.posture_seed`); where no solution is within
    the joint limits and collision-free, from the start state and then random seeds. Of the free solutions
@@ -168,6 +169,23 @@ def finite_boxes(boxes) -> tuple[np.ndarray, np.ndarray]:
 
 
 _top_down_quat = lru_cache(maxsize=64)(top_down_quat)     # the candidate yaws repeat
+
+
+def stack_top(boxes, target: int, exclude=(), gap: float = 0.02) -> int:
+    """The box on top of the stack ``target`` is the bottom of: a box whose footprint centre lies within the one
+    under it and whose bottom face is within ``gap`` [m] of that one's top face rests on it (a tower the
+    detector saw as two boxes, its base's top cut short by the block on it). ``target`` if nothing rests on it;
+    boxes in ``exclude`` (the held one) are not part of a stack."""
+    boxes = np.asarray(boxes, dtype=float).reshape(-1, 6)
+    top, others = int(target), [k for k in range(len(boxes)) if k != int(target) and k not in exclude]
+    while True:
+        b = boxes[top]
+        on = [k for k in others if np.all(np.abs(boxes[k, :2] - b[:2]) <= b[3:5] / 2)
+              and abs((boxes[k, 2] - boxes[k, 5] / 2) - (b[2] + b[5] / 2)) <= gap]
+        if not on:
+            return top
+        top = max(on, key=lambda k: boxes[k, 2] + boxes[k, 5] / 2)
+        others.remove(top)
 
 
 def hover_pose(box, clearance: float = 0.08, yaw: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
@@ -539,6 +557,7 @@ class PlanningContext:
     start_pose: tuple | None = None           # its TCP (position [3], quaternion xyzw [4]), base frame
     opening: float = 0.0
     boxes: np.ndarray | None = None           # [M, 6] as requested
+    target: int = 0                           # the box the hover is above: the requested one, or the top of its stack
     attached: Attached | None = None
     held: list[int] = field(default_factory=list)      # index of the held box, if any (not an obstacle)
     q_retreat: np.ndarray | None = None       # [6] end of the retreat out of a start in contact
@@ -603,9 +622,13 @@ def load_scene(ctx: PlanningContext) -> None:
             ctx.attached = Attached(np.full(3, ctx.opening), np.eye(4), "opening")
         if int(ctx.request.target) in ctx.held:
             raise PlanningError(Result.NO_TARGET, f"the target box {ctx.request.target} is the one held in the gripper")
+    # A box with another resting on it: the hover is above the stack's top (seen: a tower seen as two boxes, the
+    # scorer picked its base, and every hover over the base put the fingers in the block on it: IK_FAILURE).
+    target = ctx.target = stack_top(ctx.boxes, int(ctx.request.target), ctx.held)
+    if target != int(ctx.request.target):
+        ctx.notes.append(f"box {ctx.request.target} has box {target} on it: the hover above the stack's top")
     grown = ctx.boxes.copy()
     grown[:, 3:] += 2 * cfg.box_margin
-    target = int(ctx.request.target)
     top = ctx.boxes[target, 2] + ctx.boxes[target, 5] / 2      # the target: no margin above its top face
     bottom = grown[target, 2] - grown[target, 5] / 2
     grown[target, 2], grown[target, 5] = (top + bottom) / 2, top - bottom
@@ -670,7 +693,7 @@ def check_start(ctx: PlanningContext) -> None:
 
 def target_pose(ctx: PlanningContext) -> None:
     """Hover poses above the target box, one per candidate yaw (nearest the current wrist yaw first)."""
-    box = ctx.boxes[int(ctx.request.target)]
+    box = ctx.boxes[ctx.target]
     _, quat = ctx.start_pose
     for yaw in hover_yaws(box, tcp_yaw(quat), ctx.config.square_tolerance, ctx.request.target_yaw):
         pos, q = hover_pose(box, ctx.config.clearance, yaw)
