@@ -15,12 +15,12 @@ kept when the TCP is in the workspace in front of the arm (radius 0.12..0.5 m, |
 Starts (``--starts``): ``random`` (the scenes above, default), or ``toggles``: the plan requests of SkipVLA
 episodes. For each task (``--tasks``) and layout seed 2001.. (those of ``bench e2e``) the scripted expert
 (STAND-IN) runs its episode in-process; the requests are its start, and each gripper toggle read with the
-arbiter's hysteresis (``core.indicator``), with the boxes then (``--boxes``: with ``detector`` the frame is
-rendered with the arm where it is, the detector drops the points of the arm, the gripper and what it holds, and
-its boxes are tracked over frames at 2 Hz of sim time, a box hidden behind the arm remembered, as in the graph:
-:class:`DetectedBoxes`) and, as target, the top box at the next skill's object: the block nearest the TCP at the next
-close, or the top of what lies under it at the next release (or at the episode's end). The expert comparison is
-for random starts only.
+arbiter's hysteresis (``core.indicator``; a release once the fingers rest, as the arbiter waits for them), with
+the boxes then (``--boxes``: with ``detector`` the frame is rendered with the arm where it is, the detector
+drops the points of the arm, the gripper and what it holds, and its boxes are tracked over frames at 2 Hz of
+sim time, a box hidden behind the arm remembered, as in the graph: :class:`DetectedBoxes`) and, as target, the
+top box at the next skill's object: the block nearest the TCP at the next close, or the top of what lies under
+it at the next release (or at the episode's end). The expert comparison is for random starts only.
 
 The scene generator is checked too: a target whose hover pose has no collision-free IK solution over
 every yaw and 32 seeds is the generator's failure, reported and left out of the success rate.
@@ -156,6 +156,7 @@ def toggle_requests(task: str, seed: int, sim, boxes_of=truth_boxes, watch=None)
     boxes from ``boxes_of(sim)`` (boxes [K, 6], yaws [K]) at each, ``watch(sim)`` called after every action:
     (label, the target's name, whether a block is held, ``PlanRequest``, or None where no box lies at the
     target) each."""
+    from skipvla_ros.core import arbitration as arb
     from skipvla_ros.core.indicator import Indicator
     from skipvla_ros.core.planning import PlanRequest
     from skipvla_ros.standins.expert import ScriptedExpert, run_episode
@@ -164,14 +165,24 @@ def toggle_requests(task: str, seed: int, sim, boxes_of=truth_boxes, watch=None)
     gripper = Indicator().gripper
     gripper.update(sim.joint_positions()[6])
     states = [("start", sim.joint_positions(), sim.objects(), sim.tcp_pose()[0], boxes_of(sim))]
+    release = None    # read open: (toggled at, opening, since when within GRIPPER_STILL_M of it) until they rest
 
     def on_action(_action) -> None:
+        nonlocal release
         if watch is not None:
             watch(sim)
-        q = sim.joint_positions()
+        q, now = sim.joint_positions(), sim.time
         was = gripper.closed
         if gripper.update(q[6]) != was:
-            states.append(("close" if gripper.closed else "release", q, sim.objects(), sim.tcp_pose()[0], boxes_of(sim)))
+            release = None if gripper.closed else (now, q[6], now)
+            if gripper.closed:
+                states.append(("close", q, sim.objects(), sim.tcp_pose()[0], boxes_of(sim)))
+        elif release is not None:
+            if abs(q[6] - release[1]) > arb.GRIPPER_STILL_M:
+                release = (release[0], q[6], now)
+            if now - release[2] >= arb.RELEASE_STILL_S or now - release[0] >= arb.RELEASE_WAIT_S:
+                release = None
+                states.append(("release", q, sim.objects(), sim.tcp_pose()[0], boxes_of(sim)))
 
     expert = ScriptedExpert(task, control_rate_hz=30.0)
     try:

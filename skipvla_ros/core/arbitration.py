@@ -69,6 +69,7 @@ GRIPPER_RATE_MARGIN = 0.95  # gripper commands move at most this fraction of its
 # receipt (fingers reversing their motion made it 0.204 m/s against 0.200 m/s, +2 % allowed, in sim_arm).
 GRIPPER_FIRST_STEP = 0.5
 GRIPPER_STILL_M = 0.001  # the fingers rest (release_still_s) while the opening stays within this of one value [m]
+RELEASE_STILL_S, RELEASE_WAIT_S = 0.1, 1.0   # the defaults of release_still_s and release_wait_s [s]
 
 
 @dataclass

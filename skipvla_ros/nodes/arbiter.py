@@ -58,10 +58,10 @@ class ArbiterParams(robot_model.LimitParams):
                                              " (skipvla label's --open-above; the stand-in releases to 65 mm)",
                                              low=0.0, high=0.2)
     release_still_s: float = params.param(
-        0.1, "after a place the hand-over to the planner waits until the fingers rest (the opening within 1 mm)"
+        arb.RELEASE_STILL_S, "after a place the hand-over to the planner waits until the fingers rest (the opening within 1 mm)"
         " this long, the VLA's chunk running on: the plan starts from their final opening, and a last release"
         " is read by /sim/task_success first [s]; 0: at once", low=0.0, high=5.0)
-    release_wait_s: float = params.param(1.0, "... or this long at most [s]", low=0.0, high=10.0)
+    release_wait_s: float = params.param(arb.RELEASE_WAIT_S, "... or this long at most [s]", low=0.0, high=10.0)
     height_threshold: float = params.param(0.03, "height mode: object height change that ends a skill [m]",
                                            low=0.001, high=0.5)
     height_source: str = params.param("boxes", "height mode: object heights from the detector's boxes or from"
