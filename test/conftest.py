@@ -19,6 +19,8 @@ import pytest
 from skipvla_ros import rosenv
 from skipvla_ros.runner import Graph
 
+pytest_plugins = ("vla_fixtures",)   # the tiny SmolVLA and observations, see vla_fixtures
+
 # This process's own participants (clients) use the project's environment too.
 rosenv.apply_to_this_process()
 

@@ -30,7 +30,6 @@ from skipvla_ros.core import robot_model
 from skipvla_ros.core.detection import Box
 from skipvla_ros.core.scorer import ScorerConfig, TargetScorer
 from skipvla_ros.runner import Graph
-from vla_fixtures import tiny_policy  # noqa: F401  (pytest fixture)
 
 ARM, ALL = robot_model.ARM_JOINTS, robot_model.ALL_JOINTS
 LIMITS = robot_model.joint_limits()

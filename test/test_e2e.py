@@ -15,7 +15,6 @@ from trajectory_msgs.msg import JointTrajectory
 
 from skipvla_ros import experiment, topics
 from skipvla_ros.episodes import EpisodeRunner, task_readers
-from vla_fixtures import graph_assets, tiny_policy  # noqa: F401  (pytest fixtures)
 
 
 def start_graph(graph, assets, **overrides):

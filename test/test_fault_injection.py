@@ -31,7 +31,6 @@ from skipvla_ros import experiment, recording, rosenv, topics
 from skipvla_ros.core import robot_model
 from skipvla_ros.episodes import metrics_values
 from skipvla_ros.runner import Graph, read_params
-from vla_fixtures import graph_assets, tiny_policy  # noqa: F401  (pytest fixtures)
 
 PERIOD = 1.0 / 30.0
 LIMITS = robot_model.joint_limits()

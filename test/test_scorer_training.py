@@ -6,7 +6,6 @@ import shutil
 
 import numpy as np
 import pytest
-from vla_fixtures import tiny_policy  # noqa: F401  (session fixture: the tiny SmolVLA)
 
 from skipvla_ros import cli
 from skipvla_ros.training import dataset as schema

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from vla_fixtures import TASK, make_observation, observation, tiny_policy  # noqa: F401  (fixtures)
+from vla_fixtures import TASK, make_observation
 
 from skipvla_ros.vla import backends
 from skipvla_ros.vla.backends import ObservationError

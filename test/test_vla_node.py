@@ -11,7 +11,7 @@ from sensor_msgs.msg import Image, JointState
 from std_msgs.msg import Float32MultiArray, Header, String
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import MarkerArray
-from vla_fixtures import TASK, make_observation, tiny_policy  # noqa: F401  (fixtures)
+from vla_fixtures import TASK, make_observation
 
 from skipvla_ros import conversions, topics
 from skipvla_ros.core import robot_model

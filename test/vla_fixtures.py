@@ -1,6 +1,7 @@
 """Shared VLA test assets: the tiny SmolVLA, built once per test session (offline), and observations.
 
-    from vla_fixtures import tiny_policy, observation  # noqa: F401  (pytest fixtures)
+Its fixtures (``tiny_policy``, ``graph_assets``, ``observation``) reach every test through conftest.py's
+``pytest_plugins``; a test imports only the helpers (``TASK``, ``make_observation``).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ def tiny_policy(tmp_path_factory) -> str:
 
 
 @pytest.fixture(scope="session")
-def graph_assets(tiny_policy, tmp_path_factory) -> dict:  # noqa: F811
+def graph_assets(tiny_policy, tmp_path_factory) -> dict:
     """Assets of a whole-graph test: the tiny SmolVLA and an UNTRAINED scorer of its latent size (its pick
     is arbitrary: the scripted VLA stand-in goes on to the task's own target from wherever the planner
     left the arm). The trained demo scorer (skipvla_ros.assets) takes minutes to build; bench scorer
