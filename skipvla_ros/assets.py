@@ -27,7 +27,11 @@ MARKER = ".skipvla_built.json"
 # in 0.5 of held-out frames at 256 px, 1.0 at 512 px (README, Benchmarks).
 DEMO_POLICY_SPEC = {"vision_image_size": 512}
 DEMO_TASKS = ("single",)
-DEMO_EPISODES = 120        # recorded in about 20 min here; with 60 the scorer reached 0.82 held-out, with 120 1.0
+# The scorer's reach target at a segment's start is the instruction's colour matched in the random tokens, and
+# it needs many episodes: with 60 it reached 0.82 held-out, with 120 1.0 (2026-12-21), but on the demonstrations
+# of the stand-in expert since a0ba007 120 gave 0.916 / 0.851 (seeds 0 / 1; 0.85 / 0.75 at segment starts), 180
+# gave 1.000 (72 of 72 segment starts).
+DEMO_EPISODES = 180
 DEMO_FRAME_STRIDE = 10     # 3 fps: neighbouring frames of a segment add little
 DEMO_EPOCHS = 40
 
