@@ -28,9 +28,9 @@ MARKER = ".skipvla_built.json"
 DEMO_POLICY_SPEC = {"vision_image_size": 512}
 DEMO_TASKS = ("single",)
 # The scorer's reach target at a segment's start is the instruction's colour matched in the random tokens, and
-# it needs many episodes: with 60 it reached 0.82 held-out, with 120 1.0 (2026-12-21), but on the demonstrations
-# of the stand-in expert since a0ba007 120 gave 0.916 / 0.851 (seeds 0 / 1; 0.85 / 0.75 at segment starts), 180
-# gave 1.000 (72 of 72 segment starts).
+# it needs many episodes: with 60 it reached 0.82 held-out, with 120 1.0 (2026-12-21, b9ea5d5); on the stand-in
+# expert's demonstrations of 2026-12-22 (the code of 1acc5cc; the expert's grasp yaw changed in a0ba007, not isolated as the
+# cause) 120 gave 0.916 / 0.851 (seeds 0 / 1; 0.85 / 0.75 at segment starts), 180 gave 1.000 (72 of 72 starts).
 DEMO_EPISODES = 180
 DEMO_FRAME_STRIDE = 10     # 3 fps: neighbouring frames of a segment add little
 DEMO_EPOCHS = 40

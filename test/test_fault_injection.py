@@ -159,10 +159,18 @@ def check_the_fault_and_the_record(ros, victim, number, mid, t_kill):
             age_ms = float(re.search(r"the newest measured (\d+) ms ago", reason).group(1))
             assert STALE_S * 1e3 <= age_ms < (STALE_S + 1.0) * 1e3, reason
             assert t_fault - t_kill < STALE_S + 2.0, (t_fault - t_kill, reason)
-        # The hold: one point at zero velocity, on the wire no later than a control period after the fault.
-        holds = [t for t, topic, m in ros.commands if topic == topics.ARM_COMMAND and t >= t_kill
-                 and len(m.points) == 1 and np.allclose(m.points[0].velocities, 0.0)]
-        assert holds and holds[0] <= t_fault + PERIOD, (holds[:1], t_fault)
+        # The hold: one point at zero velocity, on the wire no later than a control period after the fault. It is
+        # published before the mode, on another topic, so it may arrive after it; and after a SIGKILLed sim_arm the
+        # delivery stalls at times (above): the hold of .ci/run at f4f7867 came more than a control period after
+        # the mode, so for sim_arm a second more is allowed.
+        bound = t_fault + PERIOD + (1.0 if victim == "sim_arm" else 0.0)
+        while True:
+            holds = [t for t, topic, m in list(ros.commands) if topic == topics.ARM_COMMAND and t >= t_kill
+                     and len(m.points) == 1 and np.allclose(m.points[0].velocities, 0.0)]
+            if holds or time.monotonic() > bound:
+                break
+            time.sleep(0.01)
+        assert holds and holds[0] <= bound, (holds[:1], t_fault)
         if victim != "sim_arm":  # the arm is still while the fault lasts (JTC's stopped_velocity_tolerance)
             time.sleep(0.5)
             assert np.all(np.abs(ros.js.wait(timeout=2, new=True).velocity[:6]) < 0.01)
