@@ -165,24 +165,23 @@ def toggle_requests(task: str, seed: int, sim, boxes_of=truth_boxes, watch=None)
     gripper = Indicator().gripper
     gripper.update(sim.joint_positions()[6])
     states = [("start", sim.joint_positions(), sim.objects(), sim.tcp_pose()[0], boxes_of(sim))]
-    release = None    # read open: (toggled at, opening, since when within GRIPPER_STILL_M of it) until they rest
+    fingers = arb.FingerRest()
+    released_at = None    # read open then, the fingers not yet at rest
 
     def on_action(_action) -> None:
-        nonlocal release
+        nonlocal released_at
         if watch is not None:
             watch(sim)
         q, now = sim.joint_positions(), sim.time
+        fingers.update(float(q[6]), now)
         was = gripper.closed
         if gripper.update(q[6]) != was:
-            release = None if gripper.closed else (now, q[6], now)
+            released_at = None if gripper.closed else now
             if gripper.closed:
                 states.append(("close", q, sim.objects(), sim.tcp_pose()[0], boxes_of(sim)))
-        elif release is not None:
-            if abs(q[6] - release[1]) > arb.GRIPPER_STILL_M:
-                release = (release[0], q[6], now)
-            if now - release[2] >= arb.RELEASE_STILL_S or now - release[0] >= arb.RELEASE_WAIT_S:
-                release = None
-                states.append(("release", q, sim.objects(), sim.tcp_pose()[0], boxes_of(sim)))
+        elif released_at is not None and (fingers.at_rest(now) or now - released_at >= arb.RELEASE_WAIT_S):
+            released_at = None
+            states.append(("release", q, sim.objects(), sim.tcp_pose()[0], boxes_of(sim)))
 
     expert = ScriptedExpert(task, control_rate_hz=30.0)
     try:

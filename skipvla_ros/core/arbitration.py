@@ -73,6 +73,22 @@ RELEASE_STILL_S, RELEASE_WAIT_S = 0.1, 1.0   # the defaults of release_still_s a
 
 
 @dataclass
+class FingerRest:
+    """Whether the fingers rest, from the openings read: the readings stayed within GRIPPER_STILL_M of
+    ``opening`` since ``since`` [s]. The arbiter's hand-over after a place waits for it; bench planner's
+    release requests use the same rule."""
+    opening: float = 0.0
+    since: float = 0.0
+
+    def update(self, opening: float, now: float) -> None:
+        if abs(opening - self.opening) > GRIPPER_STILL_M:
+            self.opening, self.since = opening, now
+
+    def at_rest(self, now: float, still_s: float = RELEASE_STILL_S) -> bool:
+        return now - self.since >= still_s
+
+
+@dataclass
 class Trajectory:
     """A plan or an action chunk as it came: joint names, times [P] (from its start) [s], positions per point,
     velocities per point (or None)."""
@@ -144,7 +160,7 @@ class Arbitration:
         self.grip_command: tuple[float, np.ndarray, np.ndarray] | None = None  # last sent: (start, times, openings)
         self.speed = 0.0            # fastest arm joint [rad/s], from the last joint state
         self.settle_since: float | None = None   # VLA mode: waiting for the arm to settle before a request
-        self.grip_still = (0.0, 0.0)  # (opening [m], since when the readings stayed within GRIPPER_STILL_M of it)
+        self.fingers = FingerRest()   # from /joint_states
         self.release: tuple[float, str] | None = None  # VLA mode: a place ended (when, why), the fingers to rest
         self.success = False
         self.success_since: float | None = None
@@ -205,8 +221,7 @@ class Arbitration:
         # states worked off late on a loaded machine (seen: the last states of a killed driver, 0.5 s after)
         # is no evidence of a live driver. A stamp ahead of this clock, or none, counts as the receipt.
         now = self.now()
-        if abs(float(q[6]) - self.grip_still[0]) > GRIPPER_STILL_M:
-            self.grip_still = (float(q[6]), now)
+        self.fingers.update(float(q[6]), now)
         self.q, self.q_received, self.js_stamp = q, now, stamp
         self.q_stamp = min(stamp, now) if stamp > 0.0 else now
 
@@ -579,9 +594,9 @@ class Arbitration:
         a `single` episode crossed 60 mm 36 ms before /sim/task_success, and the episode went on in planner
         mode)."""
         since, reason = self.release
-        opening, rest_since = self.grip_still
-        if now - rest_since >= self.p.release_still_s:
-            self._enter_planner(f"{reason}; fingers at rest at {opening * 1000:.0f} mm {now - since:.2f} s later")
+        if self.fingers.at_rest(now, self.p.release_still_s):
+            self._enter_planner(f"{reason}; fingers at rest at {self.fingers.opening * 1000:.0f} mm"
+                                f" {now - since:.2f} s later")
         elif now - since >= self.p.release_wait_s:
             self._enter_planner(f"{reason}; fingers still moving after release_wait_s {self.p.release_wait_s:.1f} s")
 
