@@ -76,7 +76,7 @@ vla:
 
 recorder:
   ros__parameters:
-    # Every episode: ep<number>_<time>/ with an MCAP rosbag2 and summary.json (README: records).
+    # Every episode: ep<number>_<time>/ with an MCAP rosbag2 and summary.json (README: The nodes, recorder).
     output_dir: ~/.cache/skipvla_ros/episodes
     downsampled_topics: ["/joint_states=20", "/skipvla/obs/workspace/rgb=1", "/skipvla/obs/wrist/rgb=1"]
     flush_period_s: 1.0

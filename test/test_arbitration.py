@@ -183,14 +183,73 @@ def test_stale_joint_states_hold_and_fault_then_fresh_ones_resume_the_activity(r
     assert rig.core.episode.faults == 1 and rig.core.episode.recoveries == 1
 
 
-def test_states_measured_long_ago_are_stale_though_just_received(rig):
+def test_states_measured_long_ago_are_stale_though_just_received():
+    rig = Rig()                                      # a driver whose clock is 2 s behind this one's
     rig.core.start_episode("task")
-    for _ in range(3):
+    for _ in range(4):
         rig.t += 1 / 30
         rig.core.joint_state(rig.q.copy(), rig.t - 2.0)
         rig.core.tick()
     assert rig.core.mode == FAULT and "delivered late, or the driver's clock is behind" in rig.core.episode.last_fault
 
+
+
+def test_a_state_from_long_ago_is_not_taken_for_a_restarted_driver(rig):
+    # A jump back of more than a second is a restarted source only if the state is fresh: an old one (a
+    # second publisher, a late delivery) taken would make the next hold drive the arm to where it was then.
+    rig.core.start_episode("task")
+    rig.step()
+    rig.core.joint_state(rig.q + np.array([0.25, 0, 0, 0, 0, 0, 0]), rig.t - 1.5)
+    assert rig.core.rejected["joint_state_out_of_order"] == 1 and np.allclose(rig.core.q, rig.q)
+    rig.core.hold()
+    _, _, positions = rig.out.arm[-1]
+    assert np.allclose(positions, [rig.q[:6]])
+
+
+def test_a_restarted_driver_whose_clock_went_back_is_followed(rig):
+    rig.step()
+    rig.t -= 5.0                                     # a simulator restarted: this clock went back with it
+    rig.step()
+    assert rig.core.rejected["joint_state_out_of_order"] == 0 and rig.core.q_stamp == pytest.approx(rig.t)
+
+
+def test_a_state_stamped_ahead_of_the_clock_does_not_reject_the_good_ones_after_it(rig):
+    rig.core.start_episode("task")
+    rig.plan()
+    rig.step()
+    rig.core.joint_state(rig.q.copy(), rig.t + 0.8)  # one bad stamp
+    for _ in range(10):
+        rig.step()
+    assert rig.core.rejected["joint_state_out_of_order"] == 0 and rig.core.mode == PLANNER
+
+
+def test_a_success_published_again_and_again_settles_from_the_first(rig):
+    rig = ready_rig(success_settle_s=0.5)
+    rig.core.start_episode("task")
+    rig.plan()
+    for _ in range(30):                              # 1 s of a success source at 30 Hz
+        rig.core.set_success(True)
+        rig.step()
+        if rig.core.mode == DONE:
+            break
+    assert rig.core.episode.result == "success" and rig.core.episode.end - rig.core.episode.start < 0.6
+
+
+@pytest.mark.parametrize("value", ["nan", "inf", "-5"])
+def test_status_times_that_are_no_times_leave_the_metrics_finite(rig, value):
+    rig.core.start_episode("task")
+    rig.core.plan_status(rig.core.plan_id, {"result": "success", "total_ms": value}, False, "")
+    rig.core.vla_status("x", True, "", {"compute_ms": value, "emulated_wait_ms": "1.0"})
+    assert rig.core.rejected["planner_status"] == 1 and rig.core.rejected["vla_status"] == 1
+    assert all(np.isfinite(v) for v in (rig.core.episode.planner_compute_ms, rig.core.episode.vla_compute_s,
+                                          rig.core.episode.vla_wait_s))
+
+
+def test_request_ids_differ_between_arbiter_processes():
+    a, b = ready_rig(), ready_rig()
+    a.core.start_episode("task")
+    b.core.start_episode("task")
+    assert a.core.plan_id != b.core.plan_id          # a restarted arbiter's plan-1-1 is not its predecessor's
 
 def test_chunks_that_fail_are_retried_then_fault_and_a_probe_answered_resumes():
     rig = ready_rig(mode="vla_only", chunk_retries=1)
@@ -207,6 +266,41 @@ def test_chunks_that_fail_are_retried_then_fault_and_a_probe_answered_resumes():
     _, steps, _ = rig.out.arm[-1]
     assert len(steps) == rig.p.n_action_steps        # the probe's chunk is executed
 
+
+
+def test_retries_and_a_pending_error_do_not_pass_into_the_next_request_or_episode():
+    rig = ready_rig(mode="vla_only", chunk_retries=1)
+    rig.core.start_episode("task")
+    rig.settle_and_request()
+    rig.core.vla_status(rig.core.chunk_id, False, "policy raised", {})
+    rig.step()                                       # retry 1 of 1
+    rig.settle_and_request()
+    rig.core.vla_status(rig.core.chunk_id, False, "policy raised", {})
+    rig.core.start_episode("task")                   # a new episode before the tick saw the error
+    rig.settle_and_request()
+    rig.step()
+    assert rig.core.mode == VLA and rig.core.chunk_id is not None   # the old error did not fail the new request
+    rig.core.vla_status(rig.core.chunk_id, False, "policy raised", {})
+    rig.step()
+    assert rig.core.mode == VLA and rig.core.chunk_retry == 1       # a retry, not a fault: its count started over
+
+
+def test_a_chunk_asked_for_early_times_out_from_the_arrival_not_the_request():
+    # Latency hiding asks one VLA latency before the trajectory ends; the VLA answers for an observation at
+    # its end, so the timeout (and the latency measured) count from there.
+    rig = ready_rig(vla_latency_prior_s=3.0, chunk_timeout_s=5.0)
+    rig.core.start_episode("task")
+    rig.plan(duration=4.0)
+    end = rig.core.plan_end
+    while not rig.out.chunks:
+        rig.step()
+    assert end - rig.t > 2.5
+    rig.q = Q_HOVER.copy()
+    while rig.t < end + 4.0:                         # 4 s past the arrival: 7 s after the request
+        rig.step()
+    assert rig.core.mode == VLA and len(rig.out.chunks) == 1 and rig.core.chunk_retry == 0
+    rig.chunk()
+    assert rig.core.vla_latency_s == pytest.approx(4.0, abs=0.05)
 
 def test_a_fault_that_does_not_clear_ends_the_episode():
     rig = ready_rig(mode="vla_only", chunk_retries=0, fault_timeout_s=2.0)

@@ -47,6 +47,7 @@ Safety (JTC- and MoveIt-style execution monitoring; nothing here stops a healthy
 from __future__ import annotations
 
 import itertools
+import secrets
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -115,6 +116,14 @@ class Outputs(Protocol):
         """``level``: info | warn; ``throttle_s``: at most one such message that often (the rejections)."""
 
 
+def duration(values: dict[str, str], key: str, default: str = "0") -> float:
+    """A time from a status's key-values: a finite number >= 0, else ValueError (a NaN would poison the sums)."""
+    value = float(values.get(key, default))
+    if not np.isfinite(value) or value < 0.0:
+        raise ValueError(f"{key} {value} is not a finite time >= 0")
+    return value
+
+
 def checked(limits: traj.JointLimits, names, times, positions, start, velocities=None) -> np.ndarray:
     """Never command what a driver must reject: names, NaN, limits, velocities between the points, and from
     ``start`` (where the controller's joints are now, in ``limits`` order) to the first point; the last is
@@ -150,6 +159,9 @@ class Arbitration:
         self.grip_limits = limits.subset((robot_model.GRIPPER_JOINT,))
         self.kinematics = Kinematics()
         self.ids = itertools.count(1)
+        # Request ids are plan-<episode>-<n>-<tag>: a restarted arbiter numbers from 1 again, and an answer to its
+        # predecessor's request still queued at the planner or the VLA must not pass for one to its own.
+        self.tag = secrets.token_hex(2)
         self.mode = IDLE
         self.episode: Episode | None = None
         self.episodes = 0
@@ -157,6 +169,8 @@ class Arbitration:
         self.q_stamp = 0.0          # when the last joint state was measured: its header stamp, at most its receipt
         self.q_received = 0.0
         self.js_stamp = 0.0         # header stamp of the last accepted joint state
+        self.js_order = 0.0         # ... at most its receipt: a later state must not be older (one from ahead of
+                                    # this clock would otherwise reject the good ones after it)
         self.grip_command: tuple[float, np.ndarray, np.ndarray] | None = None  # last sent: (start, times, openings)
         self.speed = 0.0            # fastest arm joint [rad/s], from the last joint state
         self.settle_since: float | None = None   # VLA mode: waiting for the arm to settle before a request
@@ -174,7 +188,7 @@ class Arbitration:
         self.target: np.ndarray | None = None
         # vla mode
         self.chunk_id: str | None = None
-        self.chunk_sent = 0.0
+        self.chunk_from = 0.0       # when the outstanding request's observation could first be taken
         self.chunk_retry = 0
         self.next_chunk_at = 0.0
         self.chunk_error: str | None = None  # why the outstanding request failed (the VLA's error status)
@@ -209,9 +223,13 @@ class Arbitration:
     def joint_state(self, q: np.ndarray, stamp: float, arm_velocity: np.ndarray | None = None) -> None:
         """A joint state: positions ``q``, its header stamp (0: none), the arm's velocities if the driver gives
         them (encoder noise makes differences of positions 10 ms apart a poor measure of rest)."""
-        # Older than the last one: out of order (a jump back of more than a second is a restarted source).
-        if 0.0 < stamp < self.js_stamp and self.js_stamp - stamp < 1.0:
-            self.reject("joint_state_out_of_order", f"stamp {stamp:.3f} before the last {self.js_stamp:.3f}")
+        # Older than the last one: out of order. A jump back of more than a second is a restarted source, if the
+        # state is fresh (a simulator restarted turns this clock back with it); an old one is a late delivery
+        # or a second publisher, and taking it would hold the arm at where it was then.
+        now = self.now()
+        if 0.0 < stamp < self.js_order and (self.js_order - stamp < 1.0
+                                            or now - stamp > self.p.joint_state_timeout_s):
+            self.reject("joint_state_out_of_order", f"stamp {stamp:.3f} before the last {self.js_order:.3f}")
             return
         if arm_velocity is not None:
             self.speed = float(np.max(np.abs(arm_velocity)))
@@ -220,14 +238,19 @@ class Arbitration:
         # Freshness from the header stamp (as MoveIt's CurrentStateMonitor), not the receipt: a backlog of
         # states worked off late on a loaded machine (seen: the last states of a killed driver, 0.5 s after)
         # is no evidence of a live driver. A stamp ahead of this clock, or none, counts as the receipt.
-        now = self.now()
         self.fingers.update(float(q[6]), now)
         self.q, self.q_received, self.js_stamp = q, now, stamp
         self.q_stamp = min(stamp, now) if stamp > 0.0 else now
+        self.js_order = self.q_stamp if stamp > 0.0 else self.js_order
 
     def set_success(self, success: bool) -> None:
+        """The task's success; the settle time counts from the first of a run of successes (a source may
+        publish it again and again)."""
+        if success and not self.success:
+            self.success_since = self.now()
+        elif not success:
+            self.success_since = None
         self.success = success
-        self.success_since = self.now() if success else None
 
     # ---- episodes ----
     def start_episode(self, task: str, waited: bool = False) -> int | None:
@@ -252,6 +275,7 @@ class Arbitration:
         self.episodes += 1
         self.episode = Episode(self.episodes, task, self.now(), mode=self.mode)
         self.success, self.success_since, self.release = False, None, None
+        self.chunk_retry, self.chunk_error = 0, None
         # The last gripper command belongs to the episode before, whose end (a success while the block was
         # still held) may have left it squeezing; the scene has been reset since (the sim's /sim/reset opens
         # the fingers). A hold must not close an open gripper to it: that reads as a grasp (seen in the graph).
@@ -324,7 +348,7 @@ class Arbitration:
         self._hold_arm()
         self._set_mode(PLANNER, reason)
         self.target, self.plan_end = None, None
-        self.plan_id = f"plan-{self.episode.number}-{next(self.ids)}"
+        self.plan_id = f"plan-{self.episode.number}-{next(self.ids)}-{self.tag}"
         self.plan_sent = self.now()
         self.episode.planner_calls += 1
         self.out.request_plan(self.plan_id)
@@ -351,8 +375,11 @@ class Arbitration:
             self._request_chunk(not_before=self.plan_end)
 
     def _request_chunk(self, not_before: float | None = None) -> None:
-        self.chunk_id = f"chunk-{self.episode.number}-{next(self.ids)}"
-        self.chunk_sent = self.now()
+        self.chunk_id = f"chunk-{self.episode.number}-{next(self.ids)}-{self.tag}"
+        self.chunk_error = None
+        # A request made early (latency hiding) is answered no sooner than for an observation at not_before: its
+        # latency and its timeout count from then.
+        self.chunk_from = max(self.now(), not_before or 0.0)
         self.episode.chunk_queries += 1
         self.out.request_chunk(self.chunk_id, not_before)
 
@@ -361,9 +388,9 @@ class Arbitration:
         """The planner's status of a request (``values``: its key-values; ``error``: level ERROR)."""
         if self.episode is not None and "total_ms" in values:
             try:
-                self.episode.planner_compute_ms += float(values["total_ms"])
+                self.episode.planner_compute_ms += duration(values, "total_ms")
             except ValueError:
-                self.reject("planner_status", f"total_ms {values['total_ms']!r} is not a number")
+                self.reject("planner_status", f"total_ms {values['total_ms']!r} is not a finite time >= 0")
         if plan_id != self.plan_id or self.mode != PLANNER:
             return
         result = values.get("result", "")
@@ -403,17 +430,19 @@ class Arbitration:
         if values.get("kind") == "features":
             ep.feature_queries += 1
         try:
-            ep.vla_compute_s += float(values.get("compute_ms", 0.0)) / 1e3
-            ep.vla_wait_s += float(values.get("emulated_wait_ms", 0.0)) / 1e3
+            compute, wait = duration(values, "compute_ms") / 1e3, duration(values, "emulated_wait_ms") / 1e3
         except ValueError:
-            self.reject("vla_status", f"compute_ms / emulated_wait_ms not numbers in {values}")
+            self.reject("vla_status", f"compute_ms / emulated_wait_ms not finite times >= 0 in {values}")
+            return
+        ep.vla_compute_s += compute
+        ep.vla_wait_s += wait
 
     def chunk(self, chunk_id: str, chunk: Trajectory | Exception) -> None:
         """The VLA's action chunk for ``chunk_id`` (an exception: one that could not be read, and why)."""
         probing = self.mode == FAULT and self.fault_cause == "vla"
         if chunk_id != self.chunk_id or self.q is None:
             return
-        self.vla_latency_s = self.now() - self.chunk_sent
+        self.vla_latency_s = max(self.now() - self.chunk_from, 0.0)
         if self.running:
             self.episode.chunk_latency_s += self.vla_latency_s
             self.episode.chunks_received += 1
@@ -604,7 +633,7 @@ class Arbitration:
         """Why the outstanding chunk request failed (an error status, a rejected chunk, the timeout), or None."""
         if self.chunk_error:
             return self.chunk_error
-        if now - self.chunk_sent > self.p.chunk_timeout_s:
+        if now - self.chunk_from > self.p.chunk_timeout_s:
             return f"no chunk within {self.p.chunk_timeout_s:.1f} s"
         return None
 

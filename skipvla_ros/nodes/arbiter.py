@@ -69,8 +69,9 @@ class ArbiterParams(robot_model.LimitParams):
     control_rate_hz: float = params.param(30.0, "control rate: VLA actions are executed at this rate [Hz]",
                                           low=1.0, high=500.0)
     n_action_steps: int = params.param(25, "actions executed of each chunk before the next query", low=1, high=1000)
-    chunk_timeout_s: float = params.param(5.0, "a chunk that has not arrived by then is requested again [s]",
-                                          low=0.1, high=120.0)
+    chunk_timeout_s: float = params.param(
+        5.0, "a chunk that has not arrived by then is requested again [s]; one asked for early (latency_hiding)"
+        " counts from the arrival its observation waits for", low=0.1, high=120.0)
     chunk_retries: int = params.param(2, "requests again before the mode goes to fault", low=0, high=100)
     chunk_retry_delay_s: float = params.param(
         0.3, "a failed chunk request is made again after this [s] (and once the arm has settled)",
@@ -83,7 +84,8 @@ class ArbiterParams(robot_model.LimitParams):
                                            high=10.0)
     joint_state_timeout_s: float = params.param(
         0.1, "/joint_states measured (header stamp) longer ago than this: hold, mode fault [s]; a driver on"
-        " another machine needs its clock synced to this one", low=0.01, high=10.0)
+        " another machine needs its clock synced to this one. A state older than the last is ignored, unless"
+        " the stamps went back by more than 1 s and it is fresh (a restarted simulator)", low=0.01, high=10.0)
     start_wait_s: float = params.param(
         5.0, "a task that comes before the first /joint_states, or before the planner and the VLA node"
         " subscribe to this node's requests (DDS discovery after a start: a request published before is lost),"
@@ -110,8 +112,9 @@ class ArbiterParams(robot_model.LimitParams):
                                     low=1.0, high=3600.0)
     success_settle_s: float = params.param(0.0, "success must hold this long before the episode ends [s]",
                                            low=0.0, high=10.0)
-    metrics_rate_hz: float = params.param(1.0, "/skipvla/metrics publish rate during an episode [Hz]",
-                                          low=0.1, high=50.0)
+    metrics_rate_hz: float = params.param(
+        1.0, "/skipvla/metrics publish rate from the first episode on (idle: the last episode's final values) [Hz]",
+        low=0.1, high=50.0)
     diagnostics_period_s: float = params.param(1.0, "/diagnostics publish period [s]", low=0.1, high=60.0)
 
 

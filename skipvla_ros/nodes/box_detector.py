@@ -132,7 +132,7 @@ class BoxDetector(Node):
             self.create_subscription(Image, topics.OBS_WORKSPACE_RGB, self._on_rgb, sensor)
         self.create_subscription(JointState, topics.JOINT_STATES, self._on_joints, topics.qos("state"))
         self.create_subscription(Header, topics.BOXES_REQUEST, self._on_request, topics.qos("events"))
-        self.create_subscription(String, topics.TASK, self._on_task, topics.qos("events"))
+        self.create_subscription(String, topics.TASK, self._on_task, topics.qos("latched"))
         self.create_timer(self.p.diagnostics_period_s, self._publish_diagnostics)
         # Detection in its own thread, at the rate: requests and episode resets are answered while one runs.
         self.running = True
