@@ -253,15 +253,15 @@ def test_a_gripper_step_is_executed_as_a_ramp_from_the_measured_opening(fake_dri
 
 
 def test_joint_states_that_arrive_but_were_measured_long_ago_are_stale(fake_driver):
-    """The watchdog reads a joint state's header stamp, not its receipt: states coming on time but measured
-    2 s ago (a backlog worked off late, or a driver's clock behind) are a fault with that reason, and the
-    arbiter holds; states measured now clear it."""
+    """The watchdog reads a joint state's header stamp, not its receipt: states coming on time but stamped 2 s
+    back (the driver's clock stepped back) are ignored, and the fault says why; the arbiter holds; states
+    measured now clear it. (A driver's clock behind from the start: test_arbitration.)"""
     ros = fake_driver
     ros.grips.clear()
     ros.stamp_offset = -2.0
     ros.modes.wait(lambda m: m.data == "fault", timeout=5, new=True)
     values = metrics_values(ros.metrics.wait(lambda m: metrics_values(m)["last_fault"], timeout=3, new=True))
-    assert "though received" in values["last_fault"], values["last_fault"]
+    assert "ignored as out of order" in values["last_fault"], values["last_fault"]
     assert ros.grips.wait(lambda m: len(m.points) == 1, timeout=2)     # the hold
     ros.stamp_offset = 0.0
     assert ros.modes.wait(lambda m: m.data != "fault", timeout=5, new=True).data == "vla"

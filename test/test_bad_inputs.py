@@ -346,7 +346,7 @@ CASES = {
         setup=new_episode),
     "vla_status_garbage": Case("control", pub("vla_status", lambda w, c: DiagnosticStatus(
         hardware_id="x", values=[KeyValue(key="compute_ms", value="n/a")])), ((ARB, "rejected_vla_status"),),
-        "not numbers", setup=new_episode),
+        "not finite times", setup=new_episode),
     "plan_nan": Case("control", pub("plan", lambda w, c: trajectory(ARM, [0.5, 1.0], [q_now(w)[:6], [np.nan] * 6],
                                                                     frame_id=c)),
                      ((ARB, "rejected_plan"),), "NaN", setup=new_episode),

@@ -168,6 +168,7 @@ class Arbitration:
         self.q: np.ndarray | None = None
         self.q_stamp = 0.0          # when the last joint state was measured: its header stamp, at most its receipt
         self.q_received = 0.0
+        self.js_backwards = -1.0    # when a state last came stamped before the last accepted one
         self.js_stamp = 0.0         # header stamp of the last accepted joint state
         self.js_order = 0.0         # ... at most its receipt: a later state must not be older (one from ahead of
                                     # this clock would otherwise reject the good ones after it)
@@ -230,6 +231,7 @@ class Arbitration:
         if 0.0 < stamp < self.js_order and (self.js_order - stamp < 1.0
                                             or now - stamp > self.p.joint_state_timeout_s):
             self.reject("joint_state_out_of_order", f"stamp {stamp:.3f} before the last {self.js_order:.3f}")
+            self.js_backwards = now
             return
         if arm_velocity is not None:
             self.speed = float(np.max(np.abs(arm_velocity)))
@@ -545,7 +547,10 @@ class Arbitration:
     def _stale_reason(self, age: float, received_age: float) -> str:
         reason = (f"/joint_states stale: the newest measured {age * 1000:.0f} ms ago (joint_state_timeout_s"
                   f" {self.p.joint_state_timeout_s:.2f})")
-        if age - received_age > self.p.joint_state_timeout_s / 2:
+        if self.now() - self.js_backwards <= self.p.joint_state_timeout_s:
+            reason += (", though states keep coming, stamped before the last one (ignored as out of order): the"
+                       " driver's clock went back, or a second publisher")
+        elif age - received_age > self.p.joint_state_timeout_s / 2:
             reason += (f", though received {received_age * 1000:.0f} ms ago: delivered late, or the driver's"
                        " clock is behind this one (sync the clocks of a driver on another machine)")
         return reason
