@@ -99,6 +99,21 @@ def test_camera_bridge_pairs_converts_and_rejects(graph):
         assert int(values["rejected_size"]) >= 1 and int(values["rejected_out_of_order"]) >= 1
         for inbox in out.values():
             assert not any(abs(conversions.from_time(m.header.stamp) - (t0 + 1.2)) < 0.01 for m in inbox.messages)
+
+        # A frame dropped (unstamped) while a set waits for its wrist image does not reset the pairing.
+        t1 = t0 + 3.0
+        driver.pubs[topics.WORKSPACE_DEPTH_INFO].publish(info(64, 48, conversions.to_time(t1)))
+        time.sleep(0.02)
+        driver.pubs[topics.WORKSPACE_COLOR].publish(conversions.image_to_msg(rgb, "rgb8", conversions.to_time(t1), "cam"))
+        driver.pubs[topics.WORKSPACE_DEPTH].publish(
+            conversions.image_to_msg(depth_mm, "16UC1", conversions.to_time(t1 + 0.003), "cam"))
+        time.sleep(0.02)
+        driver.pubs[topics.WRIST_COLOR].publish(conversions.image_to_msg(wrist, "bgr8", conversions.to_time(0.0), "wrist"))
+        time.sleep(0.02)
+        driver.pubs[topics.WRIST_COLOR].publish(
+            conversions.image_to_msg(wrist, "bgr8", conversions.to_time(t1 - 0.002), "wrist"))
+        out[topics.OBS_WORKSPACE_RGB].wait(lambda m: abs(conversions.from_time(m.header.stamp) - t1) < 1e-6, timeout=5)
+        diag_values(diag, "camera_bridge", "rejected_unstamped", lambda v: int(v) >= 1)
         assert graph.crashed() == {}
 
 

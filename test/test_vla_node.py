@@ -39,8 +39,9 @@ class VlaClient:
                 ros.wait_for_subscribers(pub, timeout=60)
         self.n = 0
 
-    def publish_obs(self, obs=None, workspace_encoding="rgb8", wrist=True, data_bytes=None):
-        """One synchronised observation stamped now; returns the stamp (builtin_interfaces/Time)."""
+    def publish_obs(self, obs=None, workspace_encoding="rgb8", wrist=True, data_bytes=None, state_offset_s=0.0):
+        """One synchronised observation stamped now (its joint state ``state_offset_s`` from that); returns the
+        stamp (builtin_interfaces/Time)."""
         obs = obs or make_observation()
         stamp = self.ros.now().to_msg()
         ws = conversions.image_to_msg(obs.images["workspace"], "rgb8", stamp, "ws")
@@ -48,7 +49,8 @@ class VlaClient:
         if data_bytes is not None:
             ws.data = ws.data[:data_bytes]
         if self.js is not None:
-            self.js.publish(conversions.joint_state_msg(robot_model.ALL_JOINTS, obs.state, np.zeros(7), stamp))
+            js_stamp = conversions.to_time(conversions.from_time(stamp) + state_offset_s)
+            self.js.publish(conversions.joint_state_msg(robot_model.ALL_JOINTS, obs.state, np.zeros(7), js_stamp))
         self.ws.publish(ws)
         if wrist:
             self.wr.publish(conversions.image_to_msg(obs.images["wrist"], "rgb8", stamp, "wr"))
@@ -165,6 +167,7 @@ def test_features_request_gives_the_latent_only(vla):
     ({"obs": make_observation(workspace=(100, 100))}, "expects 320x240"),
     ({"data_bytes": 1000}, "data has 1000 bytes"),
     ({"wrist": False}, "no wrist image within"),
+    ({"state_offset_s": -1.0}, "no joint state within 0.1 s"),     # /joint_states stalled, the cameras not
 ])
 def test_malformed_observation_gives_an_error_and_no_chunk(vla, bad, reason):
     vla.publish_obs(**bad)
@@ -177,6 +180,17 @@ def test_malformed_observation_gives_an_error_and_no_chunk(vla, bad, reason):
     assert not [m for m in vla.chunks.messages if m.header.frame_id == request_id]
     # The node is still up and answers the next good request.
     vla.publish_obs()
+    good = vla.request()
+    vla.chunks.wait(lambda m: m.header.frame_id == good, timeout=20)
+
+
+def test_a_request_stamped_far_ahead_fails_at_once_and_blocks_nothing(vla):
+    """A requester whose clock is minutes ahead: waiting for its stamp would hold every request after it."""
+    vla.publish_obs()
+    far = conversions.to_time(conversions.from_time(vla.ros.now().to_msg()) + 600.0)
+    bad = vla.request(not_before=far)
+    status = vla.status_of(bad, timeout=5)
+    assert status.level == DiagnosticStatus.ERROR and "ahead of this node's clock" in status.message
     good = vla.request()
     vla.chunks.wait(lambda m: m.header.frame_id == good, timeout=20)
 

@@ -37,7 +37,7 @@ from std_msgs.msg import Header, String
 from visualization_msgs.msg import MarkerArray
 
 from skipvla_ros import conversions, params, rosnode, topics
-from skipvla_ros.core import detection, transforms
+from skipvla_ros.core import detection, robot_model, transforms
 
 _D = detection.DetectorConfig()  # the geometry's defaults
 
@@ -175,7 +175,9 @@ class BoxDetector(Node):
 
     def _on_joints(self, msg: JointState) -> None:
         try:
-            self.joints.append((conversions.from_time(msg.header.stamp), conversions.joint_state_dict(msg)))
+            named = conversions.joint_state_dict(msg)
+            conversions.joint_positions(msg, robot_model.ARM_JOINTS)   # the link boxes need every arm joint
+            self.joints.append((conversions.from_time(msg.header.stamp), named))
         except conversions.ConversionError as exc:
             self._error(f"joint_state: {exc}")
 
@@ -194,8 +196,9 @@ class BoxDetector(Node):
         self.pub.publish(markers)
 
     def _error(self, reason: str) -> None:
-        self.errors[reason.split(":", 1)[0]] += 1
-        self.last_error = reason
+        with self.lock:   # from the executor and the detection thread
+            self.errors[reason.split(":", 1)[0]] += 1
+            self.last_error = reason
         self.get_logger().warn(f"frame not used: {reason}", throttle_duration_sec=5.0)
 
     # ---- detection, at the rate (worker thread) ----

@@ -57,6 +57,8 @@ class Rejected(ValueError):
 def _check(msg: Image, info: CameraInfo | None, encodings: tuple[str, ...], what: str) -> None:
     if msg.encoding not in encodings:
         raise Rejected(f"encoding: {what} is {msg.encoding!r}, expected one of {list(encodings)}")
+    if msg.header.stamp.sec == 0 and msg.header.stamp.nanosec == 0:
+        raise Rejected(f"unstamped: {what} has no header.stamp: it cannot be paired")
     if info is None:
         raise Rejected(f"no_camera_info: no camera_info for {what} yet")
     if (msg.width, msg.height) != (info.width, info.height):
@@ -112,23 +114,27 @@ class CameraBridge(Node):
     def _on_image(self, name: str, msg: Image) -> None:
         encodings = DEPTH_ENCODINGS if name == "workspace_depth" else COLOUR_ENCODINGS
         stamp = conversions.from_time(msg.header.stamp)
+        info = self.info[name]
+        try:
+            _check(msg, info, encodings, name)
+        except Rejected as exc:  # before the clock-jump test: a frame dropped must not reset the pairing
+            self._reject(str(exc))
+            return
         if self.sync.last_stamp[name] - stamp > self.p.clock_jump_s:
             self.get_logger().warn(f"{name}: stamp went back {self.sync.last_stamp[name] - stamp:.1f} s;"
                                    " taking it as a clock reset")
             self.sync.reset()
         try:
-            _check(msg, self.info[name], encodings, name)
-            complete = self.sync.add(name, stamp, msg)
-        except Rejected as exc:
-            self._reject(str(exc))
-            return
+            complete = self.sync.add(name, stamp, (msg, info))   # with the camera_info it was checked against
         except OutOfOrder as exc:
             self._reject(f"out_of_order: {exc}")
             return
         if complete is not None:
-            self._publish({n: m for n, (_, m) in complete.items()})
+            self._publish({n: frame for n, (_, frame) in complete.items()})
 
-    def _publish(self, frames: dict[str, Image]) -> None:
+    def _publish(self, frames: dict[str, tuple[Image, CameraInfo]]) -> None:
+        depth_info = frames["workspace_depth"][1]
+        frames = {n: m for n, (m, _) in frames.items()}
         rgb, depth = frames["workspace_rgb"], frames["workspace_depth"]
         if (rgb.width, rgb.height) != (depth.width, depth.height):
             self._reject(f"not_registered: depth {depth.width}x{depth.height} is not registered to colour"
@@ -143,9 +149,8 @@ class CameraBridge(Node):
         stamp, frame_id = rgb.header.stamp, rgb.header.frame_id
         self.rgb_pub.publish(self._restamp(colour["workspace_rgb"], stamp))
         self.depth_pub.publish(conversions.image_to_msg(depth_m, "32FC1", stamp, depth.header.frame_id or frame_id))
-        info = self.info["workspace_depth"]
-        info.header.stamp = stamp
-        self.info_pub.publish(info)
+        depth_info.header.stamp = stamp
+        self.info_pub.publish(depth_info)
         if self.wrist_pub is not None:
             self.wrist_pub.publish(self._restamp(colour["wrist_rgb"], stamp))
         self.published += 1

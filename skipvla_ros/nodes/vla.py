@@ -92,6 +92,12 @@ class VlaParams:
         " where it lies ahead (then the newest), and for a task when a request comes before it [s]",
         low=0.0, high=10.0)
     joint_state_buffer: int = params.param(200, "joint states kept to match the image stamp", low=1, high=10000)
+    max_state_skew_s: float = params.param(
+        0.1, "largest stamp difference between the observation's joint state and its image [s]: the policy's"
+        " state (and the chunk's start) would be from another time", low=0.001, high=10.0)
+    max_request_lead_s: float = params.param(
+        30.0, "a request stamped further ahead of this node's clock fails at once [s]: waiting for it would"
+        " block every request after it (latency hiding leads by one VLA latency)", low=0.0, high=3600.0)
 
 
 def parse_feature_map(entries: list[str]) -> dict[str, str]:
@@ -189,15 +195,20 @@ class VlaNode(Node):
         self.get_logger().warn(f"ignored {kind}: {reason}", throttle_duration_sec=1.0)
 
     def _on_image(self, camera: str, msg: Image) -> None:
+        stamp = conversions.from_time(msg.header.stamp)
+        if stamp == 0.0:
+            self._reject("image", f"{CAMERA_TOPICS[camera]}: no header.stamp: it cannot be matched to a request")
+            return
+        valid = True
         try:
             conversions.check_image(msg, "rgb8")
         except conversions.ConversionError as exc:  # kept: the request that would use it says why it fails
             self._reject("image", f"{CAMERA_TOPICS[camera]}: {exc}")
-        stamp = conversions.from_time(msg.header.stamp)
+            valid = False
         with self.lock:
             buffer = self.images[camera]
             back = conversions.from_time(buffer[-1].header.stamp) - stamp if buffer else 0.0
-            if back > 1.0:  # a clock reset (a restarted driver on sim time), not a late frame: start over
+            if back > 1.0 and valid:  # a clock reset (a restarted driver on sim time), not a late frame: start over
                 buffer.clear()
             if 0.0 < back <= 1.0:
                 reason = f"{CAMERA_TOPICS[camera]}: stamped {back * 1e3:.0f} ms before the last image"
@@ -247,6 +258,13 @@ class VlaNode(Node):
                                     " matched")
             return
         request = Request(kind, msg.frame_id, time.monotonic(), conversions.from_time(msg.stamp))
+        lead = request.not_before - conversions.from_time(self.get_clock().now().to_msg())
+        if lead > self.p.max_request_lead_s:
+            reason = (f"{kind} request {msg.frame_id!r} stamped {lead:.1f} s ahead of this node's clock"
+                      f" (max_request_lead_s {self.p.max_request_lead_s:.0f}): is the requester's clock synced?")
+            self._reject("request", reason)
+            self._status(request, DiagnosticStatus.ERROR, reason, {})
+            return
         with self.lock:
             accept = self.pending < self.p.queue_size + 1
             if accept:
@@ -292,7 +310,11 @@ class VlaNode(Node):
                 raise backends.ObservationError(f"{cam} image on {CAMERA_TOPICS[cam]}: {e}") from None
         if not states:
             raise backends.ObservationError(f"no joint state received on {topics.JOINT_STATES}")
-        _, js = min(states, key=lambda s: abs(s[0] - stamp))
+        js_stamp, js = min(states, key=lambda s: abs(s[0] - stamp))
+        if abs(js_stamp - stamp) > self.p.max_state_skew_s:
+            raise backends.ObservationError(
+                f"no joint state within {self.p.max_state_skew_s} s of the {ref} image (stamp {stamp:.3f}): the"
+                f" nearest is {js_stamp - stamp:+.3f} s from it (is {topics.JOINT_STATES} stalled?)")
         try:
             named = conversions.joint_state_dict(js)
             state = np.array([named[n] for n in robot_model.ALL_JOINTS], dtype=float)
