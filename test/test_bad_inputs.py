@@ -322,6 +322,15 @@ CASES = {
     "boxes_nan": Case("perception", pub("boxes", lambda w, c: conversions.box_markers(
         [Box(np.array([np.nan, 0.0, 0.02]), np.full(3, 0.04), 10, True)], [1], w.now(), "base")),
         ((PL, "rejected_boxes"),), "1 of 1 boxes"),
+    "boxes_huge": Case("perception", pub("boxes", lambda w, c: conversions.box_markers(
+        [Box(np.array([0.3, 0.0, 0.02]), np.full(3, 400.0), 10, True)], [1], w.now(), "base")),
+        ((PL, "rejected_boxes"),), "extents outside"),
+    "boxes_nan_yaw": Case("perception", pub("boxes", lambda w, c: conversions.box_markers(
+        [Box(np.array([0.3, 0.0, 0.02]), np.full(3, 0.04), 10, True, float("nan"))], [1], w.now(), "base")),
+        ((PL, "rejected_boxes"),), "yaw not finite"),
+    "boxes_other_frame": Case("perception", pub("boxes", lambda w, c: conversions.box_markers(
+        [Box(np.array([0.3, 0.0, 0.02]), np.full(3, 0.04), 10, True)], [1], w.now(), "camera")),
+        ((PL, "rejected_boxes_frame"),), "expected 'base'"),
     "planner_request_no_id": Case("perception", pub("planner_request", lambda w, c: Header(stamp=w.now())),
                                   ((PL, "rejected_request"),), "without an id"),
     # sim_arm: the command topics (JointTrajectoryController semantics)

@@ -75,7 +75,7 @@ def test_hover_yaws_follow_the_box_axes_nearest_the_wrist_first():
 
 def test_the_hover_pose_lines_up_with_the_target_footprint(planner):
     request = pl.PlanRequest(np.append(top_down_at(planner, [0.25, -0.1, 0.15]), 0.07), np.array([BLOCK]), 0,
-                             target_yaw=0.4)
+                             yaws=[0.4])
     response = planner.plan(request)
     assert response.result is pl.Result.SUCCESS, response.message
     _, quat = planner.kin.fk(response.context.trajectory.positions[-1])
@@ -101,10 +101,34 @@ def test_the_goal_is_the_hover_solution_the_arm_reaches_soonest(planner):
             assert planner.kin.seconds_between(q_start, q, planner.vmax) >= seconds - 1e-6
 
 
-def test_nan_boxes_are_dropped():
-    boxes = np.array([BLOCK, [np.nan] * 6, TRAY, [0.3, 0, 0.02, 0.04, 0.0, 0.04]])
+def test_nan_huge_and_far_boxes_are_dropped():
+    # A huge box poisons the scene: PyBullet misses contacts with one of 1e16 m, a parked one of 400 m still
+    # encloses the arm, and taken for the held object it makes the collision checks' step count explode.
+    boxes = np.array([BLOCK, [np.nan] * 6, TRAY, [0.3, 0, 0.02, 0.04, 0.0, 0.04], [0.3, 0, 0.02, 400.0, 400.0, 400.0],
+                      [0.3, 0, 0.02, 0.04, 0.04, 1e16], [60.0, 0, 0.02, 0.04, 0.04, 0.04]])
     kept, index = pl.finite_boxes(boxes)
     assert index.tolist() == [0, 2] and np.allclose(kept, [BLOCK, TRAY])
+
+
+def test_a_box_does_not_inherit_a_removed_held_objects_pass_through_the_fingers():
+    """The pool of cuboid bodies evicts unused ones; PyBullet keeps a removed body's collision filter pairs and
+    gives its id to the next body: a box that got a held object's id passed through the gripper unseen."""
+    planner = pl.Planner(pl.PlannerConfig())
+    world = planner.world
+    world.POOL_SIZE = 2                                       # evict soon
+    try:
+        q = np.array([0.0, 1.0, 1.0, -np.pi / 2, 0.0, -np.pi / 2])      # TCP top-down at (0.12, 0, 0.15)
+        tcp = planner.kin.fk(q)[0]
+        world.set_scene(np.zeros((0, 6)), 0.0, 0.04, pl.Attached(np.full(3, 0.04), np.eye(4), "opening"))
+        held = world._attached
+        ids = []
+        for k in range(3):                                    # new sizes: the held object's body is evicted
+            world.set_scene(np.array([[*tcp, 0.02 + 0.005 * k, 0.02, 0.02]]), 0.0, 0.0)   # fingers closed on it
+            ids.append(world._boxes[0])
+            assert not world.valid(q), f"box {k} (body {ids[-1]}) between the closed fingers not seen"
+        assert held in ids                                    # the case: one box got the held object's id
+    finally:
+        planner.close()
 
 
 # ---- request checks ----
@@ -126,6 +150,10 @@ def test_check_request(planner):
     assert e.result is pl.Result.NO_TARGET and "no boxes" in str(e)
     assert failure(pl.check_request, context(planner, home(), [BLOCK], None)).result is pl.Result.NO_TARGET
     assert failure(pl.check_request, context(planner, home(), [BLOCK], 3)).result is pl.Result.NO_TARGET
+    for yaws in ([np.nan], [0.1, 0.2]):                       # one finite yaw per box
+        ctx = context(planner, home(), [BLOCK], 0)
+        ctx.request.yaws = yaws
+        assert failure(pl.check_request, ctx).result is pl.Result.NO_TARGET
 
 
 def test_load_scene_attaches_a_held_block_and_keeps_the_target_free_above(planner):
@@ -352,6 +380,25 @@ def test_validate_catches_a_trajectory_through_an_obstacle(planner):
     assert "velocity" in str(e)
 
 
+
+def test_validation_checks_every_segment_at_half_the_resolution(planner, monkeypatch):
+    """RRTConnect's edges are checked on OMPL's own grid, whose gaps the midpoints of the planner's grid do not
+    fill (a point up to 3 cm from a checked pose, the margins 1.5 cm): validation checks every segment of the
+    timed trajectory at most half ``check_resolution`` of motion apart by itself."""
+    ctx = wall_context(planner, ("check_request", "load_scene", "check_start", "target_pose", "goal_ik", "plan",
+                                 "simplify", "time_parameterize"))
+    assert ctx.planner_used == "rrtconnect"
+    checked = []
+    monkeypatch.setattr(planner.world, "valid", lambda q, allowed=frozenset(): checked.append(np.asarray(q)) or True)
+    pl.validate(ctx)
+    res, i = planner.config.check_resolution, 0
+    for a, b in zip(ctx.path[:-1], ctx.path[1:]):
+        n = 2 * planner.world.steps(a, b, res)
+        on_line = [a] + checked[i:i + n]
+        i += n
+        assert np.allclose(on_line[-1], b, atol=1e-6)
+        assert max(planner.world.sweep(u, v) for u, v in zip(on_line[:-1], on_line[1:])) <= res / 2 + 1e-6
+
 # ---- whole plans ----
 def dense_check(planner, response, period=0.005):
     """Independent re-check: positions every ``period`` s collision-free and within the limits, velocities
@@ -407,7 +454,7 @@ def test_a_straight_line_is_checked_at_the_states_validation_checks(planner):
         [0.24678514001311, -0.1530798264844809, 0.024989999999999984, 0.21184570700240127, 0.2118457070024013,
          0.050000000000000024]])
     try:
-        response = full.plan(pl.PlanRequest(q, boxes, 1, 0.5859691156499731))
+        response = full.plan(pl.PlanRequest(q, boxes, 1, [0.0, 0.5859691156499731, 0.0, 0.0]))
         assert response.success, response.message
         assert response.context.planner_used == "direct" and "lengthened" in response.message
     finally:
@@ -421,7 +468,7 @@ def test_a_line_check_with_midpoints_covers_every_state_validation_checks(planne
     checked = []
     monkeypatch.setattr(planner.world, "valid", lambda q, allowed=frozenset(): checked.append(np.asarray(q)) or True)
     assert planner.world.segment_valid(a, b, res, midpoints=True)
-    for frac in (np.arange(1, n + 1) - 0.5) / n:       # validate's states
+    for frac in np.arange(1, 2 * n + 1) / (2 * n):     # validate's states
         assert min(np.abs(c - (a + frac * (b - a))).max() for c in checked) < 1e-12
 
 

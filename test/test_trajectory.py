@@ -55,6 +55,25 @@ def test_bad_commands_are_rejected_with_a_reason(names, times, positions, veloci
         traj.build(LIMITS, np.zeros(2), 0.0, names, times, positions, velocities)
 
 
+
+def test_a_cubic_segment_that_swings_past_a_limit_between_the_points_is_rejected():
+    # Both points at joint a's upper limit, the first with a velocity out of it: the curve passes the limit.
+    with pytest.raises(traj.TrajectoryRejected, match="swings to"):
+        traj.build(LIMITS, np.array([1.0, 0.0]), 0.0, ["a"], [1.0, 2.0], [[1.0], [1.0]], [[0.99], [0.0]])
+
+
+def test_a_cubic_segment_faster_than_the_limit_between_the_points_is_rejected():
+    # 0.5 rad in 0.6 s from rest to rest: 0.83 rad/s on average, within the limit (1), 1.25 rad/s at its peak.
+    with pytest.raises(traj.TrajectoryRejected, match="between the points"):
+        traj.build(LIMITS, np.zeros(2), 0.0, ["a"], [0.6], [[0.5]], [[0.0]])
+
+
+def test_a_dense_smooth_trajectory_with_its_velocities_is_accepted():
+    t = np.linspace(0.01, 2.0, 200)
+    q = 0.9 * np.sin(np.pi * t / 2.0) ** 2          # at rest at both ends, peak 1.41 rad/s > limit a: use b
+    v = 0.9 * np.pi / 2.0 * np.sin(np.pi * t / 2.0 * 2) / 1.0
+    traj.build(LIMITS, np.zeros(2), 0.0, ["b"], t, q[:, None], v[:, None])
+
 def test_huge_command_is_rejected():
     n = 200_001
     with pytest.raises(traj.TrajectoryRejected, match="more than"):

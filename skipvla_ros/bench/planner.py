@@ -206,7 +206,7 @@ def toggle_requests(task: str, seed: int, sim, boxes_of=truth_boxes, watch=None)
         at = [i for i in range(len(boxes)) if np.linalg.norm(boxes[i, :2] - objects[target].position[:2]) < 0.03]
         box = max(at, key=lambda i: boxes[i, 2] + boxes[i, 5] / 2) if at else None    # the top one there
         requests.append((f"{task} {seed} {event} {k}", names[target], held is not None,
-                         None if box is None else PlanRequest(q, boxes, box, float(yaws[box]))))
+                         None if box is None else PlanRequest(q, boxes, box, yaws)))
     return requests
 
 

@@ -40,17 +40,20 @@ is a plain function ``stage(ctx: PlanningContext) -> None`` that reads and fills
    Ruckig sends it to a cloud API).
 9. ``validate``: the timed trajectory re-checked before it is returned: every sample within the
    position, velocity and acceleration limits and on the planned line, and collision-free at states
-   sampled from the timed trajectory no more than ``check_resolution`` apart, offset by half a step from
-   the states the planner checked (so planner and validation together check every half step).
+   sampled from the timed trajectory no more than ``check_resolution / 2`` apart (the planner's states on
+   a straight line and the midpoints between them; RRTConnect's edges were checked on OMPL's own grid).
 
 Collision model, held objects and the target (documented choices):
 
 - Resolution and margins: on a joint-space line no point of the arm (or of the held object) moves more
   than ``sum_i reach_i |dq_i|`` (``reach_i``: how far the geometry moved by joint i gets from its axis,
-  from the model). The planner checks states at most ``check_resolution`` [m] of that motion apart, the
-  validation the midpoints between them, so every point of the arm is within ``check_resolution / 4``
-  of a checked pose, which the margins (``box_margin``, ``table_margin`` >= ``check_resolution / 4``)
-  cover. RRTConnect's own edge checks use the equivalent L2 joint-space resolution.
+  from the model). The planner checks states at most ``check_resolution`` [m] of that motion apart (its
+  straight lines with the midpoints too), the validation states at most ``check_resolution / 2`` apart on
+  every segment of the timed trajectory, so every point of the arm is within ``check_resolution / 4`` of a
+  pose that validation checked, which the margins (``box_margin``, ``table_margin`` >=
+  ``check_resolution / 4``) cover. RRTConnect's own edge checks use the equivalent L2 joint-space
+  resolution, on a grid of their own: only the validation's covers its edges to ``check_resolution / 4``
+  (the midpoints of the planner's grid left points up to 3 cm from a checked pose on its edges).
 - Model: :func:`collision_urdf`, the corrected URDF with one convex hull of <= 64 vertices per link (at
   most 1.4 mm inside the full hulls), twice as fast to check. Self-collision: PyBullet's parent-child
   exclusion plus the pairs in contact at the zero pose (the two fingers); the finger opening is the start
@@ -161,10 +164,24 @@ class PlannerConfig:
 
 
 # ----------------------------------------------------------------------------- boxes and the hover pose
-def finite_boxes(boxes) -> tuple[np.ndarray, np.ndarray]:
-    """(boxes [K, 6] with finite centroid and positive finite extents, the indices kept of the input)."""
+MAX_BOX_EXTENT = 2.0    # [m] a box larger along any axis is no object on a tabletop (a detector fault)
+MAX_BOX_DISTANCE = 5.0  # [m] nor one whose centroid is further from the base
+
+
+def usable_boxes(boxes) -> np.ndarray:
+    """Per box [K, 6]: finite, extents in (0, MAX_BOX_EXTENT], centroid within MAX_BOX_DISTANCE of the base.
+    (Huge boxes poison the scene: PyBullet misses contacts with boxes of 1e16 m, a parked one of 400 m still
+    encloses the arm, and one taken for the held object makes the checks' step count explode.)"""
     arr = np.asarray(boxes, dtype=float).reshape(-1, 6)
-    keep = np.all(np.isfinite(arr), axis=1) & np.all(arr[:, 3:] > 0, axis=1)
+    with np.errstate(invalid="ignore"):
+        return (np.all(np.isfinite(arr), axis=1) & np.all(arr[:, 3:] > 0, axis=1)
+                & np.all(arr[:, 3:] <= MAX_BOX_EXTENT, axis=1) & (np.linalg.norm(arr[:, :3], axis=1) <= MAX_BOX_DISTANCE))
+
+
+def finite_boxes(boxes) -> tuple[np.ndarray, np.ndarray]:
+    """(the usable boxes [K, 6] (:func:`usable_boxes`), the indices kept of the input)."""
+    arr = np.asarray(boxes, dtype=float).reshape(-1, 6)
+    keep = usable_boxes(arr)
     return arr[keep], np.nonzero(keep)[0]
 
 
@@ -391,6 +408,10 @@ class CollisionWorld(robot_model.PyBulletClient):
         if sum(len(v) for v in self._pool.values()) >= self.POOL_SIZE:
             for bodies in self._pool.values():
                 for body in [b for b in bodies if b not in used]:
+                    # PyBullet keeps a body's collision filter pairs after removeBody and gives its id to the
+                    # next body created: a box must not inherit a held object's pairs with the fingers.
+                    for link in self._holding_links:
+                        p.setCollisionFilterPair(body, self._robot, -1, link, 1, physicsClientId=self._client)
                     p.removeBody(body, physicsClientId=self._client)
                     bodies.remove(body)
         shape = p.createCollisionShape(p.GEOM_BOX, halfExtents=half.tolist(), physicsClientId=self._client)
@@ -544,7 +565,8 @@ class PlanRequest:
     q_start: np.ndarray               # [7] joint1..joint6 [rad], gripper opening [m]
     boxes: np.ndarray                 # [M, 6] detected boxes: centroid xyz, extents xyz [m], base frame
     target: int | None                # index into ``boxes`` (the scorer's choice); None: no target
-    target_yaw: float = 0.0           # [rad] the target's footprint yaw (detection.Box.yaw): the hover lines up
+    yaws: np.ndarray | None = None    # [M] each box's footprint yaw [rad] (detection.Box.yaw; None: 0): the hover
+                                      # lines up with the faces of the box it is above (the target, or its stack's top)
 
 
 @dataclass
@@ -557,6 +579,7 @@ class PlanningContext:
     start_pose: tuple | None = None           # its TCP (position [3], quaternion xyzw [4]), base frame
     opening: float = 0.0
     boxes: np.ndarray | None = None           # [M, 6] as requested
+    yaws: np.ndarray | None = None            # [M] their footprint yaws [rad]
     target: int = 0                           # the box the hover is above: the requested one, or the top of its stack
     attached: Attached | None = None
     held: list[int] = field(default_factory=list)      # index of the held box, if any (not an obstacle)
@@ -589,9 +612,14 @@ def check_request(ctx: PlanningContext) -> None:
     ctx.start_pose = ctx.planner.kin.fk(ctx.q_start)
     ctx.opening = float(q[N_ARM])
     boxes = np.asarray(req.boxes, dtype=float).reshape(-1, 6)
-    if not np.all(np.isfinite(boxes)) or np.any(boxes[:, 3:] <= 0):
-        raise PlanningError(Result.NO_TARGET, "boxes must be finite with positive extents (drop NaN boxes first)")
+    if not np.all(usable_boxes(boxes)):
+        raise PlanningError(Result.NO_TARGET, f"boxes must be finite with extents in (0, {MAX_BOX_EXTENT}] m and"
+                            f" centroids within {MAX_BOX_DISTANCE} m (drop the others first: finite_boxes)")
     ctx.boxes = boxes
+    yaws = np.zeros(len(boxes)) if req.yaws is None else np.asarray(req.yaws, dtype=float).reshape(-1)
+    if len(yaws) != len(boxes) or not np.all(np.isfinite(yaws)):
+        raise PlanningError(Result.NO_TARGET, f"yaws must be {len(boxes)} finite values, one per box, got {yaws.tolist()}")
+    ctx.yaws = yaws
     if req.target is None or len(boxes) == 0:
         raise PlanningError(Result.NO_TARGET, "no target box" if len(boxes) else "no boxes detected")
     if not 0 <= int(req.target) < len(boxes):
@@ -695,7 +723,7 @@ def target_pose(ctx: PlanningContext) -> None:
     """Hover poses above the target box, one per candidate yaw (nearest the current wrist yaw first)."""
     box = ctx.boxes[ctx.target]
     _, quat = ctx.start_pose
-    for yaw in hover_yaws(box, tcp_yaw(quat), ctx.config.square_tolerance, ctx.request.target_yaw):
+    for yaw in hover_yaws(box, tcp_yaw(quat), ctx.config.square_tolerance, float(ctx.yaws[ctx.target])):
         pos, q = hover_pose(box, ctx.config.clearance, yaw)
         ctx.hover_poses.append((pos, q, yaw))
 
@@ -802,7 +830,7 @@ def time_parameterize(ctx: PlanningContext) -> None:
 
 def validate(ctx: PlanningContext) -> None:
     """Limits at every sample, samples on the planned lines, and collision checks along the timed
-    trajectory at the midpoints of the planner's checks."""
+    trajectory at most half ``check_resolution`` apart."""
     planner, cfg, traj, path = ctx.planner, ctx.config, ctx.trajectory, ctx.path
     lo, hi = planner.limits.lower[:N_ARM], planner.limits.upper[:N_ARM]
     tol = 1e-6
@@ -828,7 +856,7 @@ def validate(ctx: PlanningContext) -> None:
         t0, t1 = traj.waypoint_times[k], traj.waypoint_times[k + 1]
         n = planner.world.steps(path[k], path[k + 1], cfg.check_resolution)
         allowed = ctx.retreat_allowed if (k == 0 and ctx.q_retreat is not None) else frozenset()
-        for frac in (np.arange(1, n + 1) - 0.5) / n:        # the midpoints of the planner's checks
+        for frac in np.arange(1, 2 * n + 1) / (2 * n):      # the planner's grid and its midpoints
             q = _state_at_fraction(traj.segments[k], path[k], path[k + 1], frac)
             if not planner.world.valid(q, allowed):
                 raise PlanningError(Result.PLANNING_FAILURE, f"timed trajectory in collision between"

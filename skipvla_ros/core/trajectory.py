@@ -197,4 +197,34 @@ def build(limits: JointLimits, current: np.ndarray, start_time: float, joint_nam
             raise TrajectoryRejected("a commanded velocity is beyond its limit", "velocity_limit")
         full_vel = np.zeros_like(full)
         full_vel[1:, index] = vel
+        _check_between_points(limits, times, full, full_vel, vmax, position_tolerance)
     return Trajectory(float(start_time), times, full, full_vel)
+
+
+def _check_between_points(limits: JointLimits, times, positions, velocities, vmax, position_tolerance) -> None:
+    """The cubic Hermite segments between the points (:meth:`Trajectory.sample`) within the position and velocity
+    limits: points at a limit with velocities pointing out of it, or velocities that disagree with the points,
+    swing between them (points at the upper limit with 3.1 rad/s passed it by 0.23 rad)."""
+    h = np.diff(np.concatenate([[0.0], times]))[:, None]
+    a, c = positions[:-1], positions[1:]
+    b, d = velocities[:-1] * h, velocities[1:] * h
+    a3, a2 = 2 * a + b - 2 * c + d, -3 * a - 2 * b + 3 * c - d      # p(u) = a3 u^3 + a2 u^2 + b u + a
+    with np.errstate(divide="ignore", invalid="ignore"):
+        disc = np.sqrt(np.maximum(a2 ** 2 - 3 * a3 * b, 0.0))
+        roots = [(-a2 + disc) / (3 * a3), (-a2 - disc) / (3 * a3), -b / (2 * a2)]   # p'(u) = 0 (a3 = 0: linear)
+        vertex = -a2 / (3 * a3)                                      # p''(u) = 0: the speed's extremum
+    for u in roots + [vertex]:
+        u = np.where(np.isfinite(u), np.clip(u, 0.0, 1.0), 0.0)
+        q = ((a3 * u + a2) * u + b) * u + a
+        v = ((3 * a3 * u + 2 * a2) * u + b) / h
+        out = np.argwhere((q < limits.lower - position_tolerance) | (q > limits.upper + position_tolerance))
+        if out.size:
+            p, j = out[0]
+            raise TrajectoryRejected(f"segment to point {p}: {limits.names[j]} swings to {q[p, j]:.4f} between the"
+                                     f" points, outside its limits [{limits.lower[j]:.4f}, {limits.upper[j]:.4f}]"
+                                     " (velocities that disagree with the positions)", "position_limit")
+        fast = np.argwhere(np.abs(v) > vmax[None, :])
+        if fast.size:
+            p, j = fast[0]
+            raise TrajectoryRejected(f"segment to point {p}: {limits.names[j]} reaches {abs(v[p, j]):.3f}/s between"
+                                     f" the points, beyond its velocity limit {limits.velocity[j]:.3f}/s", "velocity_limit")

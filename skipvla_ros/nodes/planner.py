@@ -201,11 +201,21 @@ class PlannerNode(Node):
             self.joint_state = (time.monotonic(), msg)
 
     def _on_boxes(self, msg: MarkerArray) -> None:
+        frames = {m.header.frame_id for m in msg.markers if m.ns == conversions.BOX_NS} - {self.p.base_frame}
+        if frames:   # no TF here: boxes in another frame would be obstacles in the wrong place
+            self._reject("boxes_frame", f"boxes in frame {sorted(frames)}, expected {self.p.base_frame!r}:"
+                                        " the message is not used")
+            return
         found = conversions.boxes_from_markers(msg)
         raw = np.array([np.concatenate([c, e]) for _, c, e in found]).reshape(-1, 6)
         bad = len(raw) - len(planning.finite_boxes(raw)[1])
         if bad:
-            self._reject("boxes", f"{bad} of {len(raw)} boxes with NaN or non-positive extents (dropped when planning)")
+            self._reject("boxes", f"{bad} of {len(raw)} boxes not finite, with extents outside (0,"
+                                  f" {planning.MAX_BOX_EXTENT}] m or further than {planning.MAX_BOX_DISTANCE} m"
+                                  " (dropped when planning)")
+        bad_yaws = [i for i, yaw in conversions.box_yaws_from_markers(msg).items() if not np.isfinite(yaw)]
+        if bad_yaws:
+            self._reject("boxes", f"boxes {bad_yaws}: footprint yaw not finite (taken as 0 when planning)")
         with self.cond:
             self.boxes = (time.monotonic(), msg)
             self.cond.notify_all()
@@ -263,8 +273,9 @@ class PlannerNode(Node):
         except conversions.ConversionError as e:
             raise InputError(planning.Result.INVALID_START, f"joint state: {e}") from None
 
-    def _boxes(self, request_id: str) -> tuple[list[int], np.ndarray, dict[int, float], list[str]]:
-        """(track ids, boxes [M, 6], footprint yaw per id, notes): fresh boxes, NaN ones dropped."""
+    def _boxes(self, request_id: str) -> tuple[list[int], np.ndarray, np.ndarray, list[str]]:
+        """(track ids, boxes [M, 6], their footprint yaws [M] (0 where none or not finite), notes): fresh boxes,
+        unusable ones dropped (planning.finite_boxes)."""
         notes = []
         with self.cond:
             cached = self.boxes
@@ -291,9 +302,12 @@ class PlannerNode(Node):
         if len(keep) < len(raw):
             dropped = [ids[k] for k in range(len(raw)) if k not in set(keep.tolist())]
             self.dropped_boxes += len(dropped)
-            self.get_logger().warn(f"{request_id}: dropped boxes {dropped} (NaN or non-positive extents)")
+            self.get_logger().warn(f"{request_id}: dropped boxes {dropped} (not finite, too large or too far)")
             notes.append(f"dropped boxes {dropped}")
-        return [ids[k] for k in keep], boxes, conversions.box_yaws_from_markers(cached[1]), notes
+        kept = [ids[k] for k in keep]
+        yaw_of = conversions.box_yaws_from_markers(cached[1])
+        yaws = np.array([yaw_of.get(i, 0.0) for i in kept])
+        return kept, boxes, np.where(np.isfinite(yaws), yaws, 0.0), notes
 
     def _tokens(self, request_id: str, not_before) -> np.ndarray:
         """VL tokens [T, d] of an observation at most latent_max_age_s old and taken at or after ``not_before``
@@ -347,7 +361,7 @@ class PlannerNode(Node):
         t0 = time.perf_counter()
         values: dict = {}
         try:
-            q = self._state()
+            self._state()           # no joint state: fail before asking the VLA for tokens
             ids, boxes, yaws, notes = self._boxes(request_id)
             values["boxes_ms"] = f"{(time.perf_counter() - t0) * 1e3:.2f}"
             if len(boxes) == 0:
@@ -355,6 +369,7 @@ class PlannerNode(Node):
             t_latent = time.perf_counter()
             tokens = self._tokens(request_id, stamp)
             values["latent_ms"] = f"{(time.perf_counter() - t_latent) * 1e3:.2f}"
+            q = self._state()       # after the waits for boxes and tokens: the plan starts where the arm is now
             values["inputs_ms"] = f"{(time.perf_counter() - t0) * 1e3:.2f}"
             t1 = time.perf_counter()
             try:
@@ -373,7 +388,7 @@ class PlannerNode(Node):
         target = (f"box {ids[index]} (of the {len(boxes)} scored) at [{', '.join(f'{v:.4f}' for v in box[:3])}]"
                   f" (scorer logit {scores[index]:.3f})")
         self._publish_box(box, ids[index])
-        response = self.core.plan(planning.PlanRequest(q, boxes, int(index), yaws.get(ids[index], 0.0)))
+        response = self.core.plan(planning.PlanRequest(q, boxes, int(index), yaws))
         values.update({f"{name}_ms": f"{ms:.2f}" for name, ms in response.stage_ms.items()})
         values["pipeline_ms"] = f"{response.total_ms:.2f}"
         message = "; ".join([response.message] + notes)
