@@ -368,7 +368,7 @@ CASES = {
                      ((ARB, "rejected_plan"),), "NaN", setup=new_episode),
     "plan_huge": Case("control", pub("plan", lambda w, c: trajectory(
         ARM, steps(HUGE + 1, 1000.0), np.repeat(q_now(w)[None, :6], HUGE + 1, axis=0), frame_id=c)),
-        ((ARB, "rejected_plan"),), "more than the 100000", setup=new_episode),
+        ((ARB, "rejected_plan"),), "more than the 10000 ", setup=new_episode),
     "plan_too_fast": Case("control", pub("plan", lambda w, c: trajectory(
         ARM, [0.05, 0.1], [q_now(w)[:6], q_now(w)[:6] + 1.5], frame_id=c)),
         ((ARB, "rejected_plan"),), "velocity limit", setup=new_episode),

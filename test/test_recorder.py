@@ -60,14 +60,16 @@ def test_a_writer_killed_before_its_first_record_reached_the_disk_leaves_an_empt
     assert sorted(p.name for p in folder.iterdir()) == ["ep.mcap", "metadata.yaml"]
 
 
+ARBITER = {"mode": "vla_only", "timeout_s": 60.0, "chunk_timeout_s": 1.0, "chunk_retries": 100}
+
+
 @pytest.fixture
 def live(graph, tmp_path):
     out = tmp_path / "episodes"
     graph.start("sim_arm", params={"camera_rate_hz": 0.0, "seed": 4})
     # No VLA answers: the arbiter asks again every second (a first request can precede the discovery match of
     # its writer with the recorder on a loaded machine), and never gives up (no fault in these episodes).
-    graph.start("arbiter", params={"mode": "vla_only", "timeout_s": 60.0, "chunk_timeout_s": 1.0,
-                                   "chunk_retries": 100})
+    graph.start("arbiter", params=ARBITER)
     graph.start("recorder", params={"output_dir": str(out)})
     with graph.client("test_recorder") as ros:
         ros.task_pub = ros.publisher(topics.TASK, String, qos="latched")
@@ -166,6 +168,18 @@ def test_back_to_back_episodes_each_get_their_own_start(live):
         bag = read_bag(folder)
         assert [m.data for _, m in bag[topics.TASK]] == [f"put the red block in the box {k}"]
 
+
+
+def test_a_restarted_arbiters_episodes_are_recorded(live):
+    """A restarted arbiter numbers its episodes from 1 again: its first is an episode of its own (it was taken
+    for an old one: not recorded, and its messages went into the last bag)."""
+    graph, ros, out = live
+    start_episode(ros, out, "before the restart")
+    assert ros.call(topics.EPISODE_END, SetBool, SetBool.Request(data=True)).success
+    graph.stop("arbiter")
+    graph.start("arbiter", params=ARBITER)       # it takes up the latched task: its episode 1
+    wait_for(lambda: len(episode_folders(out)) == 2, timeout=60, describe=lambda: summaries(out))
+    assert [json.loads((f / "summary.json").read_text())["episode"] for f in episode_folders(out)] == [1, 1]
 
 def test_stopped_and_killed_recorders_leave_readable_records(live):
     graph, ros, out = live

@@ -105,6 +105,25 @@ def test_first_segment_checked_from_the_measured_position_when_given():
     assert t.sample(0.0)[0] == 0.0 and t.sample(1.0)[0] == 0.04
 
 
+
+def test_a_joint_between_its_set_point_and_the_first_point_starts_from_where_it_is():
+    grip = traj.JointLimits.make(("g",), [0.0], [0.09], [0.2])
+    # Squeezing a 4 cm block (set-point 0, fingers at 0.04), opened to 0.09 in 0.25 s: from the set-point the
+    # fingers would follow it at 0.36 m/s once it passed them, against a 0.2 m/s limit.
+    t = traj.build(grip, np.zeros(1), 0.0, ["g"], [0.25], [[0.09]], measured=np.array([0.04]))
+    assert t.sample(0.0)[0] == pytest.approx(0.04)
+    speeds = np.abs(np.diff([t.sample(x)[0] for x in np.linspace(0.0, 0.25, 51)])) / (0.25 / 50)
+    assert speeds.max() <= 0.2 + 1e-9
+    # A hold on the squeeze (the first point on the set-point's side) keeps it.
+    assert traj.build(grip, np.zeros(1), 0.0, ["g"], [0.5], [[0.0]], measured=np.array([0.04])).sample(0.25)[0] == 0.0
+
+
+def test_a_command_that_ended_before_its_receipt_is_rejected():
+    # Stamped 5 s back (another clock), 2 s long: the set-point would be at its last point on receipt.
+    with pytest.raises(traj.TrajectoryRejected, match="before it was received"):
+        traj.build(LIMITS, np.zeros(2), 95.0, ["a"], [2.0], [[0.5]], now=100.0)
+    assert traj.build(LIMITS, np.zeros(2), 99.0, ["a"], [2.0], [[0.5]], now=100.0).end_time == pytest.approx(101.0)
+
 def test_rate_limit_turns_a_step_into_a_ramp_and_keeps_nan():
     out = traj.rate_limit(np.array([0.05]), np.array([[0.0], [0.0], [0.0], [0.0]]), np.array([0.02]))
     assert np.allclose(out[:, 0], [0.03, 0.01, 0.0, 0.0])

@@ -114,3 +114,23 @@ def test_the_robot_profile_starts_the_driver(tmp_path):
             state = ros.subscribe(topics.JOINT_STATES, JointState).wait(timeout=10)
         assert list(state.name) == list(robot_model.ALL_JOINTS)
         assert graph.stop("yam_driver") == 0
+
+
+def test_the_driver_uses_only_what_the_real_arms_sdk_class_implements():
+    """The tests run the SDK's SimRobot; the real arm is a MotorChainRobot, which has no get_joint_state (the
+    base Robot's stub returns None: the driver read it, and on the real arm it could not start)."""
+    import ast
+    import inspect
+
+    from i2rt.robots.motor_chain_robot import MotorChainRobot
+    from i2rt.robots.robot import Robot
+
+    from skipvla_ros.nodes import yam_driver
+
+    tree = ast.parse(inspect.getsource(yam_driver))
+    called = {node.attr for node in ast.walk(tree) if isinstance(node, ast.Attribute)
+              and isinstance(node.value, ast.Attribute) and node.value.attr == "robot"}
+    assert {"command_joint_pos", "get_observations", "close"} <= called
+    for name in called:
+        assert getattr(MotorChainRobot, name, None) is not getattr(Robot, name, None), \
+            f"MotorChainRobot.{name} is the base class's stub (or missing)"

@@ -118,8 +118,8 @@ def rate_limit(start: np.ndarray, positions: np.ndarray, max_step: np.ndarray,
 
 def build(limits: JointLimits, current: np.ndarray, start_time: float, joint_names, times, positions,
           velocities=None, *, velocity_tolerance: float = 0.02, start_tolerance: float = 1e-3,
-          position_tolerance: float = 1e-3, max_points: int = 100_000,
-          measured: np.ndarray | None = None) -> Trajectory:
+          position_tolerance: float = 1e-3, max_points: int = 10_000,
+          measured: np.ndarray | None = None, now: float | None = None) -> Trajectory:
     """Check a command and turn it into a :class:`Trajectory` starting from ``current`` at ``start_time``.
 
     ``joint_names``: a subset of the controller's joints; ``times``: [P] time_from_start [s];
@@ -132,6 +132,10 @@ def build(limits: JointLimits, current: np.ndarray, start_time: float, joint_nam
     fingers at the block's width, and an arm pressing on an obstacle has its set-point inside it: a command
     from where they are moves them from there (checked from the set-point, every command a sender makes
     from the measured joints was rejected, and the held set-point kept the arm pinned: seen on `multi`).
+    ``now``: the receipt time on the caller's clock; a command that ends before it is rejected (as JTC: a
+    stamp on another clock, or one delayed past its end, would jump the set-point to its last point).
+    ``max_points``: 10 000 (100 s at 100 Hz; a planner trajectory has hundreds, a chunk tens): building one
+    runs under the driver's lock, which its control loop needs.
     Raises :class:`TrajectoryRejected` with the reason.
     """
     index = limits.index(list(joint_names))
@@ -159,6 +163,9 @@ def build(limits: JointLimits, current: np.ndarray, start_time: float, joint_nam
     if times[0] < 0 or np.any(np.diff(times) <= 0):
         raise TrajectoryRejected("time_from_start must be >= 0 and strictly increasing (time runs backwards)",
                                  "time_order")
+    if now is not None and start_time + times[-1] < now:
+        raise TrajectoryRejected(f"the command ended {now - start_time - times[-1]:.3f} s before it was received"
+                                 " (header.stamp on another clock, or a delayed command)", "in_the_past")
     lo, hi = limits.lower[index], limits.upper[index]
     bad = np.argwhere((pos < lo - position_tolerance) | (pos > hi + position_tolerance))
     if bad.size:
@@ -180,6 +187,14 @@ def build(limits: JointLimits, current: np.ndarray, start_time: float, joint_nam
         full[0] = full[1]
         times = times.copy()
         times[0] = min(1e-3, times[1] / 2) if times.size > 1 else 1e-3
+    if measured is not None:
+        # A joint whose measured position lies between its set-point and the first point starts from where it
+        # is (JTC's closed loop): from the set-point the command would sweep it at the set-point's speed once
+        # that passes it (a squeezing gripper opened, an arm pressed into an obstacle moved away). The
+        # set-point moves to the joint, which is there: no motion.
+        m = np.asarray(measured, dtype=float).reshape(len(limits.names))
+        between = (m - full[0]) * (full[1] - m) > 0
+        full[0] = np.where(between, m, full[0])
     vmax = limits.velocity * (1.0 + velocity_tolerance)
     moves = np.diff(full, axis=0)
     if measured is not None:

@@ -121,7 +121,8 @@ class Recorder(Node):
         self.out.mkdir(parents=True, exist_ok=True)
         self._repair_unfinished()
         self.episode: Episode | None = None
-        self.last_number = None          # the highest episode number seen in the metrics
+        self.last_number = None          # the episode number of the last metrics, and its result
+        self.last_result: str | None = None
         self.recorded = 0                # bags closed
         self.preroll: deque[tuple[int, str, str, bytes]] = deque()
         self.period = {t: 1.0 / r for t, r in rates.items()}
@@ -186,9 +187,18 @@ class Recorder(Node):
             self.episode.bag.write(topic, name, raw, t_ns)
             self.written += 1
         except Exception as exc:  # a full disk, a bad type: count it, keep recording the rest
-            self.errors += 1
-            self.last_error = f"{topic}: {exc}"
-            self.get_logger().error(f"write failed: {self.last_error}", throttle_duration_sec=5.0)
+            self._failed(f"write {topic}: {exc}")
+
+    def _write_summary(self, ep: Episode) -> None:
+        try:
+            ep.write_summary()
+        except Exception as exc:  # a full disk must not take the node down: the next write may succeed
+            self._failed(f"summary {ep.folder}: {exc}")
+
+    def _failed(self, reason: str) -> None:
+        self.errors += 1
+        self.last_error = reason
+        self.get_logger().error(f"recording: {reason}", throttle_duration_sec=5.0)
 
     def _on_metrics(self, msg: DiagnosticArray, now: float) -> None:
         values = metrics_values(msg)
@@ -196,7 +206,11 @@ class Recorder(Node):
             return
         number, result = int(values["episode"]), values["result"]
         first = self.last_number is None
-        if self.last_number is None or number > self.last_number:
+        # Another number is another episode, and so is one running again after it ended: a restarted arbiter
+        # numbers from 1 again (with `>` its episodes went unrecorded and the old bag took in their messages).
+        again = self.last_result not in (None, RUNNING) and result == RUNNING
+        self.last_result = result
+        if self.last_number is None or number != self.last_number or again:
             self.last_number = number
             if self.episode is not None:
                 self._close("a new episode began")
@@ -211,7 +225,7 @@ class Recorder(Node):
                           metrics=values)
         if result != RUNNING and ep.close_at is None:
             ep.close_at = now + self.p.postroll_s
-        ep.write_summary()
+        self._write_summary(ep)
 
     def _on_mode(self, mode: str, now: float) -> None:
         if self.episode is not None:
@@ -225,7 +239,11 @@ class Recorder(Node):
         while folder.exists():
             k += 1
             folder = folder.with_name(f"{folder.name.split('+')[0]}+{k}")
-        self.episode = Episode(folder, number, self.p.compress, now)
+        try:
+            self.episode = Episode(folder, number, self.p.compress, now)
+        except Exception as exc:  # a full disk, no permission: count it, record the next episode
+            self._failed(f"open {folder}: {exc}")
+            return
         for t_ns, topic, name, raw in self.preroll:
             self._write(topic, name, raw, t_ns)
             if topic == topics.MODE:  # the switches before the bag opened (episode start)
@@ -233,7 +251,7 @@ class Recorder(Node):
                 self.episode.summary["modes"].append({"t_s": round((t_ns - self.get_clock().now().nanoseconds)
                                                                    * 1e-9, 3), "mode": mode})
         self.preroll.clear()
-        self.episode.write_summary()
+        self._write_summary(self.episode)
         self.get_logger().info(f"episode {number}: recording to {folder}")
 
     def _close(self, why: str) -> None:
@@ -243,10 +261,8 @@ class Recorder(Node):
         try:
             ep.bag.close()
         except Exception as exc:
-            self.errors += 1
-            self.last_error = f"close {ep.folder}: {exc}"
-            self.get_logger().error(self.last_error)
-        ep.write_summary()
+            self._failed(f"close {ep.folder}: {exc}")
+        self._write_summary(ep)
         self.recorded += 1
         self.get_logger().info(f"episode {ep.number} ({ep.summary['result']}): {sum(ep.bag.counts.values())}"
                                f" messages in {ep.folder} ({why})")
@@ -268,8 +284,7 @@ class Recorder(Node):
             try:
                 ep.bag.flush()
             except Exception as exc:
-                self.errors += 1
-                self.last_error = f"flush: {exc}"
+                self._failed(f"flush: {exc}")
 
     def _publish_diagnostics(self) -> None:
         ep = self.episode

@@ -142,9 +142,13 @@ class SimArm(Node):
 
     # ---- commands (JointTrajectoryController semantics, see core/trajectory.py) ----
     def _command(self, msg: JointTrajectory, limits: traj.JointLimits, which: str) -> None:
-        now = self._now()
-        start = traj.start_time(conversions.from_time(msg.header.stamp), now)
+        try:   # read outside the lock: the simulation step needs it
+            arrays = conversions.trajectory_arrays(msg)
+        except conversions.ConversionError as exc:
+            arrays = exc
         with self.lock:
+            now = self._now()
+            start = traj.start_time(conversions.from_time(msg.header.stamp), now)
             # A new command continues from the current set-point (where the controller is commanding now),
             # so that a gripper squeezing a block or an arm lagging its command moves on without a jump.
             active = self.arm_traj if which == "arm" else self.grip_traj
@@ -152,10 +156,12 @@ class SimArm(Node):
             q = self.sim.joint_positions()          # the first segment is checked from here (core/trajectory.build)
             measured = q[6:] if which == "gripper" else q[:6]
             try:
-                times, positions, velocities = conversions.trajectory_arrays(msg)
+                if isinstance(arrays, Exception):
+                    raise arrays
+                times, positions, velocities = arrays
                 new = traj.build(limits, current, start, msg.joint_names, times, positions, velocities,
                                  velocity_tolerance=self.p.velocity_tolerance,
-                                 start_tolerance=self.p.start_tolerance, measured=measured)
+                                 start_tolerance=self.p.start_tolerance, measured=measured, now=now)
             except (traj.TrajectoryRejected, conversions.ConversionError) as exc:
                 self.rejected += 1
                 self.rejected_kinds[f"{which}_{getattr(exc, 'kind', 'size')}"] += 1  # ConversionError: point sizes

@@ -9,7 +9,9 @@ to the SDK's conventions (gripper 0 = closed .. 1 = open): :mod:`skipvla_ros.cor
 
 A control loop thread runs at ``rate_hz``: it samples the current arm and gripper trajectories at the
 loop time, sends the set-point with ``command_joint_pos`` (the SDK's own thread runs the motors' PD loop
-over CAN), reads ``get_joint_state`` and publishes it. ``sim: true`` uses the SDK's MuJoCo ``SimRobot``
+over CAN), reads the state with ``get_observations`` (``joint_pos`` and ``gripper_pos``, their velocities: the
+API the real ``MotorChainRobot`` and ``SimRobot`` share; the real one has no ``get_joint_state``) and
+publishes it. ``sim: true`` uses the SDK's MuJoCo ``SimRobot``
 instead of CAN (kinematic: it sets the joints to each set-point; offline, up in about 2 s).
 
 Safety at the driver, whoever sends the commands:
@@ -22,8 +24,9 @@ Safety at the driver, whoever sends the commands:
   never makes the set-point jump); its first segment's velocity is checked from the measured position, so a
   set-point pressed into an obstacle moves back to the joints fast. Start time: the package's one rule for
   both drivers (``core.trajectory.start_time``: the header stamp, or the receipt when it is zero; a stamp in
-  the future holds until then). NOTE: a stamp in the past skips the elapsed part of the command, a set-point
-  jump on the real arm; the graph's senders stamp zero (the arbiter) or now (the expert driver).
+  the future holds until then). A command that ended before it was received is rejected (as JTC). NOTE: a
+  stamp in the past otherwise skips the elapsed part of the command, a set-point jump on the real arm; the
+  graph's senders stamp zero (the arbiter) or now (the expert driver).
 - ``cmd_timeout`` [s], per controller (arm, gripper): when a trajectory is still moving and no new
   command for that controller has been received for ``cmd_timeout`` seconds, the driver abandons it and
   holds the set-point it last sent. So a command stream (VLA action chunks, replaced at the control
@@ -124,12 +127,18 @@ class YamDriver(Node):
         except Exception as exc:   # CAN down, motors off or out of their limits, a bad calibration...
             raise SdkStartError(f"could not start the I2RT SDK ({self.hardware_id}): {type(exc).__name__}: {exc}"
                                 " (README, On the robot: CAN set-up)") from exc
-        if self.p.sim:
-            initial = np.asarray(self.p.sim_initial_positions, dtype=float)
-            if initial.size != 7 or np.any(initial < limits.lower - 1e-9) or np.any(initial > limits.upper + 1e-9):
-                raise ValueError(f"sim_initial_positions {initial.tolist()}: 7 values within the joint limits expected")
-            self.robot.command_joint_pos(self.conv.command_to_sdk(initial))
-        self.setpoint = self.conv.positions_from_sdk(self.robot.get_joint_state()["pos"])
+        try:
+            if self.p.sim:
+                initial = np.asarray(self.p.sim_initial_positions, dtype=float)
+                if initial.size != 7 or np.any(initial < limits.lower - 1e-9) or np.any(initial > limits.upper + 1e-9):
+                    raise ValueError(f"sim_initial_positions {initial.tolist()}: 7 values within the joint limits"
+                                     " expected")
+                self.robot.command_joint_pos(self.conv.command_to_sdk(initial))
+            self.setpoint = self._read_state()[0]
+        except Exception as exc:   # the SDK's threads are not daemons: close it, or the process hangs
+            self.robot.close()
+            raise SdkStartError(f"the I2RT SDK ({self.hardware_id}) started but its first state could not be read:"
+                                f" {type(exc).__name__}: {exc}") from exc
         self.measured = self.setpoint.copy()
         self.get_logger().info(f"I2RT SDK up in {time.monotonic() - tic:.2f} s ({self.hardware_id}),"
                                f" joints at {np.round(self.setpoint, 4).tolist()}")
@@ -185,17 +194,23 @@ class YamDriver(Node):
     # ---- commands (JointTrajectoryController semantics, see core/trajectory.py) ----
     def _on_command(self, msg: JointTrajectory, which: str) -> None:
         ctrl = self.controllers[which]
-        now = self._now()
-        start = traj.start_time(conversions.from_time(msg.header.stamp), now)
+        try:   # read outside the lock: the control loop needs it
+            arrays = conversions.trajectory_arrays(msg)
+        except conversions.ConversionError as exc:
+            arrays = exc
         with self.lock:
+            now = self._now()   # here: a command stamped zero starts now, not when the loop let go of the lock
+            start = traj.start_time(conversions.from_time(msg.header.stamp), now)
             current = self.setpoint[ctrl.index].copy()
             # The first segment is checked from where the joints are (see core/trajectory.build).
             measured = self.measured[ctrl.index].copy()
             try:
-                times, positions, velocities = conversions.trajectory_arrays(msg)
+                if isinstance(arrays, Exception):
+                    raise arrays
+                times, positions, velocities = arrays
                 ctrl.trajectory = traj.build(ctrl.limits, current, start, msg.joint_names, times, positions,
                                              velocities, velocity_tolerance=self.p.velocity_tolerance,
-                                             start_tolerance=self.p.start_tolerance, measured=measured)
+                                             start_tolerance=self.p.start_tolerance, measured=measured, now=now)
                 ctrl.last_command = now
             except (traj.TrajectoryRejected, conversions.ConversionError) as exc:
                 self.rejected += 1
@@ -233,14 +248,21 @@ class YamDriver(Node):
         self.last_sdk_error = text
         self.get_logger().error(f"I2RT SDK: {text}", throttle_duration_sec=1.0)
 
-    def _publish_state(self, state: dict) -> None:
-        positions = self.conv.positions_from_sdk(state["pos"])
+    def _read_state(self) -> tuple[np.ndarray, np.ndarray]:
+        """(positions [7], velocities [7]) in our conventions, from ``get_observations``; ValueError or KeyError
+        for a state that is not one (no gripper, wrong sizes)."""
+        obs = self.robot.get_observations()
+        pos = np.concatenate([np.ravel(obs["joint_pos"]), np.ravel(obs["gripper_pos"])])
+        vel = np.concatenate([np.ravel(obs["joint_vel"]), np.ravel(obs["gripper_vel"])])
+        return self.conv.positions_from_sdk(pos), self.conv.velocities_from_sdk(vel)
+
+    def _publish_state(self, state: tuple[np.ndarray, np.ndarray]) -> None:
+        positions, velocities = state
         with self.lock:
             self.measured = positions
         try:
             self.js_pub.publish(conversions.joint_state_msg(
-                robot_model.ALL_JOINTS, positions,
-                self.conv.velocities_from_sdk(state["vel"]), self.get_clock().now().to_msg()))
+                robot_model.ALL_JOINTS, positions, velocities, self.get_clock().now().to_msg()))
         except Exception:
             if self.context.ok():
                 raise
@@ -271,7 +293,7 @@ class YamDriver(Node):
                 q = self._tick(self._now())
             try:
                 self.robot.command_joint_pos(self.conv.command_to_sdk(q))
-                state = self.robot.get_joint_state()
+                state = self._read_state()     # converted here: a malformed state is an SDK error, not the loop's end
                 healthy, reason = self._sdk_healthy()
             except Exception as exc:  # the SDK's failures are many and untyped; none may stop the loop
                 state, healthy, reason = None, False, f"{type(exc).__name__}: {exc}"
