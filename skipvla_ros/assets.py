@@ -11,10 +11,13 @@ Everything is a STAND-IN: random policy weights, scripted sim expert demonstrati
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
 from pathlib import Path
+
+import numpy as np
 
 DEMO_VERSION = "2"
 DEMO_CACHE = "~/.cache/skipvla_ros/demo"
@@ -63,12 +66,17 @@ def ensure_policy(folder: str | Path, spec: dict | None = None) -> Path:
 def ensure_dataset(folder: str | Path, tasks, episodes: int, seed: int = 0, frame_stride: int = DEMO_FRAME_STRIDE,
                    progress: bool = True) -> Path:
     """A recorded and labelled dataset (``skipvla record`` + ``skipvla label``) at ``folder``."""
-    from skipvla_ros.training.label import LABELS, LabelConfig, label_dataset
+    from skipvla_ros.bench.detector import sim_camera
+    from skipvla_ros.training.label import LABELS, LabelConfig, label_dataset, make_detector
     from skipvla_ros.training.record import record
 
     folder = Path(folder).expanduser().resolve()
+    # What the recording and the labels depend on in config/sim.yaml too: the camera, the detector.
+    camera = {k: np.asarray(v).round(9).tolist() for k, v in sim_camera().items()}
+    detector = {k: v for k, v in make_detector(LabelConfig().params)[3].items() if k != "params"}
     params = {"step": "record+label", "tasks": list(tasks), "episodes": int(episodes), "seed": int(seed),
-              "frame_stride": int(frame_stride), "label": LabelConfig().__dict__}
+              "frame_stride": int(frame_stride), "label": LabelConfig().__dict__, "camera": camera,
+              "detector": json.loads(json.dumps(detector))}
     if not _built(folder, params):
         print(f"[assets] recording {episodes} episode(s) of {', '.join(tasks)} with the scripted sim expert"
               f" (stand-in) in {folder}", flush=True)
@@ -90,11 +98,14 @@ def ensure_scorer(folder: str | Path, dataset: str | Path, policy: str | Path, p
                   **train) -> Path:
     """A scorer trained (``skipvla train-scorer``) on ``dataset`` with ``policy``'s tokens at ``folder``."""
     from skipvla_ros.training.dataset import DemoDataset
+    from skipvla_ros.training.label import LABELS
     from skipvla_ros.training.train_scorer import TrainConfig, policy_fingerprint, train_scorer
 
     folder = Path(folder).expanduser().resolve()
     config = TrainConfig(**train)
+    labels = Path(dataset).expanduser().resolve() / LABELS
     params = {"step": "train-scorer", "dataset": DemoDataset(dataset).fingerprint(),
+              "labels": hashlib.sha256(labels.read_bytes()).hexdigest()[:16] if labels.is_file() else None,
               "policy": policy_fingerprint(policy), "config": config.__dict__}
     if not _built(folder, params):
         print(f"[assets] training the target scorer in {folder}", flush=True)
@@ -102,7 +113,8 @@ def ensure_scorer(folder: str | Path, dataset: str | Path, policy: str | Path, p
         summary = train_scorer(dataset, str(policy), folder, config, progress=progress)
         val = summary["val_eval"]
         if val:
-            print(f"[assets] scorer: held-out top-1 {val['accuracy']:.3f} {val['per_task']}", flush=True)
+            print(f"[assets] scorer: validation top-1 {val['accuracy']:.3f} {val['per_task']} (held-out episodes;"
+                  " the best epoch was chosen on them)", flush=True)
         _mark(folder, params)
     return folder
 

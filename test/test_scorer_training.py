@@ -136,3 +136,17 @@ def test_nan_tokens_are_a_clear_error(recorded, trained, tiny_policy, tmp_path):
     np.savez(cache, **arrays)
     with pytest.raises(ValueError, match="NaN or Inf in the policy's VL tokens"):
         train_scorer(ds, tiny_policy, tmp_path / "out", progress=False)
+
+
+def test_labels_of_other_cameras_and_zero_epochs_are_clear_errors(recorded, tiny_policy, tmp_path):  # noqa: F811
+    from skipvla_ros.training.train_scorer import TrainConfig, train_scorer
+
+    with pytest.raises(ValueError, match="epochs must be >= 1"):
+        train_scorer(recorded, tiny_policy, tmp_path / "out", TrainConfig(epochs=0), progress=False)
+    # The extrinsics corrected after labelling: the labels' boxes are in the old camera's frame.
+    ds = copy_dataset(recorded, tmp_path / "ds")
+    meta = json.loads((ds / schema.SIDECAR).read_text())
+    meta["cameras"]["workspace"]["T_base_camera_optical"][0][3] += 0.01
+    (ds / schema.SIDECAR).write_text(json.dumps(meta))
+    with pytest.raises(ValueError, match="other cameras"):
+        train_scorer(ds, tiny_policy, tmp_path / "out", TrainConfig(epochs=1), progress=False)

@@ -161,6 +161,12 @@ class DemoDataset:
             raise ValueError(f"{self.root}: frame indices are not 0..N-1")
         self._rows = order                                   # global index -> hf row
         self.state = np.asarray(cols[self.schema.state], dtype=np.float64)[order]
+        names = (self.lerobot.features[self.schema.state].get("names") or STATE_NAMES)
+        names = list(names.values())[0] if isinstance(names, dict) else list(names)   # lerobot: list, or {axis: list}
+        if self.state.ndim != 2 or self.state.shape[1] != len(STATE_NAMES) or names != STATE_NAMES:
+            raise ValueError(f"{self.root}: {self.schema.state} must be {STATE_NAMES} (gripper opening in m), got"
+                             f" {list(self.state.shape[1:])} values named {names}: the labels read the gripper and"
+                             " the kinematics from those columns")
         self.episode = np.asarray(cols["episode_index"], dtype=np.int64)[order]
         self.frame = np.asarray(cols["frame_index"], dtype=np.int64)[order]
         task_names = {int(i): t for t, i in zip(self.lerobot.meta.tasks.index, self.lerobot.meta.tasks["task_index"])}
@@ -186,6 +192,12 @@ class DemoDataset:
         for path in sorted((self.root / "meta" / "episodes").rglob("*.parquet")):
             h.update(path.read_bytes())
         return h.hexdigest()[:16]
+
+    def sidecar_hash(self) -> str:
+        """Changes with meta/skipvla.json (the cameras' intrinsics and extrinsics the labels' boxes depend on)."""
+        import hashlib
+
+        return hashlib.sha256((self.root / SIDECAR).read_bytes()).hexdigest()[:16]
 
     def _item(self, i: int, keys: list[str]) -> dict:
         # straight from the Arrow table and cv2 (about 1 ms a frame; the torch-formatted rows take ~50 ms)

@@ -120,7 +120,8 @@ def label_dataset(root: str | Path, config: LabelConfig = LabelConfig(), progres
     report = {"dataset": str(ds.root), "labels": str(ds.root / LABELS), "episodes": episodes,
               "frames": len(ds), "labelled": sum(r["target"] >= 0 for r in rows), "boxed": len(rows),
               "detector_errors": detect_errors, "wall_s": round(time.perf_counter() - t0, 1)}
-    meta = {"dataset_fingerprint": ds.fingerprint(), "detector": settings, "label": dataclasses.asdict(config),
+    meta = {"dataset_fingerprint": ds.fingerprint(), "sidecar": ds.sidecar_hash(), "detector": settings,
+            "label": dataclasses.asdict(config),
             "report": report}
     _write(ds.root / LABELS, rows, segs, meta)
     return report
@@ -149,6 +150,19 @@ def _write(path: Path, rows: list[dict], segs: list[dict], meta: dict) -> None:
         seg_episode=np.array([s["episode"] for s in segs], np.int64), seg_start=np.array([s["start"] for s in segs], np.int64),
         seg_end=np.array([s["end"] for s in segs], np.int64), seg_kind=np.array([s["kind"] for s in segs], dtype=str),
         seg_ee=np.array([s["ee"] for s in segs], np.float64).reshape(-1, 3), meta=np.array(json.dumps(meta)))
+
+
+def labelled_rows(ds, labels: dict) -> np.ndarray:
+    """The rows of ``labels`` with a target and boxes; ValueError if the labels are not of this recording and
+    its cameras (labelled before a change of either), or if there are none."""
+    meta = labels["meta"]
+    if meta["dataset_fingerprint"] != ds.fingerprint() or meta.get("sidecar", ds.sidecar_hash()) != ds.sidecar_hash():
+        raise ValueError(f"{ds.root}: the labels are of another recording or other cameras (meta/skipvla.json);"
+                         f" run `skipvla label {ds.root}` again")
+    rows = np.flatnonzero((labels["target"] >= 0) & (labels["n_boxes"] > 0))
+    if len(rows) == 0:
+        raise ValueError(f"{ds.root}: no labelled frames with boxes (see the report of `skipvla label`)")
+    return rows
 
 
 def load_labels(root: str | Path) -> dict:

@@ -2,8 +2,10 @@
 (a STAND-IN for a human demonstrator) on the PyBullet YAM stand-in, in-process (no ROS), written as a
 LeRobotDataset of the schema in :mod:`skipvla_ros.training.dataset`.
 
-Episode ``i`` of a task uses layout seed ``seed + i`` (``single``: the block colour drawn from it too,
-unless ``--colour``); an episode the expert fails is not saved and the next seed is tried (reported).
+The layout seeds run on from ``seed``, one per episode, through the tasks in turn (``single``: the block colour
+drawn from it too, unless ``--colour``): no two episodes share a layout, so a held-out episode of one task is
+no training episode's scene of another (seeds restarting per task gave them the same layouts and targets). An
+episode the expert fails is not saved and the next seed is tried (reported).
 The expert runs at the control rate (30 Hz); every ``frame_stride``-th control step is a frame
 (``fps = control_rate / frame_stride``), its action the target of the last step before the next frame.
 Cameras as sim_arm publishes them: the workspace RGB-D camera with config/sim.yaml's extrinsics and
@@ -99,11 +101,12 @@ def record(tasks: list[str], episodes: int, out: str | Path, seed: int = 0, colo
     t0 = time.perf_counter()
     bar = tqdm(total=episodes * len(tasks), desc="record", unit="episode", disable=not progress)
     try:
+        s = seed
         for task in tasks:
-            done, s = 0, seed
+            done, first = 0, s
             summary["failed_seeds"][task] = []
             while done < episodes:
-                if s - seed >= 2 * episodes + 5:
+                if s - first >= 2 * episodes + 5:
                     raise RuntimeError(f"{task}: the expert failed on {len(summary['failed_seeds'][task])} seeds")
                 col = episode_colour(task, s, colour)
                 sim.task, sim.colour = task, col

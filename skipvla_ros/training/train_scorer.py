@@ -185,7 +185,7 @@ class Samples:
     target: "torch.Tensor"      # [N]
     rgb: "torch.Tensor"         # [N, M, 3] (NaN: unknown)
     kind: np.ndarray            # [N] task kind
-    segment_start: np.ndarray   # [N] bool: the first labelled frame of its segment (where the scorer is queried)
+    segment_start: np.ndarray   # [N] bool: the frame its segment starts at (where the planner asks)
     episode: np.ndarray         # [N]
 
     def __len__(self):
@@ -212,8 +212,9 @@ def make_samples(labels: dict, rows: np.ndarray, tokens: dict, state: np.ndarray
     n_boxes = labels["n_boxes"][rows]
     m = max(1, int(n_boxes.max(initial=1)))
     bmask = np.arange(m)[None, :] < n_boxes[:, None]
-    seg = labels["segment"][rows]
-    first = np.r_[True, seg[1:] != seg[:-1]]
+    # The frame where its segment starts (the planner asks there); not the first labelled one, which is later
+    # where the target was hidden at the start.
+    first = labels["frame"][rows] == labels["seg_start"][labels["segment"][rows]]
     return Samples(torch.from_numpy(labels["boxes"][rows, :m].astype(np.float32)), torch.from_numpy(bmask),
                    torch.from_numpy(tok), torch.from_numpy(tmask), torch.from_numpy(state[index].astype(np.float32)),
                    torch.from_numpy(labels["target"][rows].astype(np.int64)),
@@ -295,17 +296,15 @@ def train_scorer(dataset: str | Path, policy: str, out: str | Path, config: Trai
 
     from skipvla_ros.core.scorer import ScorerConfig, TargetScorer
     from skipvla_ros.training.dataset import DemoDataset
-    from skipvla_ros.training.label import load_labels
+    from skipvla_ros.training.label import labelled_rows, load_labels
 
+    if config.epochs < 1:
+        raise ValueError(f"epochs must be >= 1, got {config.epochs}")
     if config.torch_threads > 0:
         torch.set_num_threads(config.torch_threads)
     ds = DemoDataset(dataset)
     labels = load_labels(ds.root)
-    if labels["meta"]["dataset_fingerprint"] != ds.fingerprint():
-        raise ValueError(f"{ds.root}: the labels are of another recording; run `skipvla label {ds.root}` again")
-    rows = np.flatnonzero((labels["target"] >= 0) & (labels["n_boxes"] > 0))
-    if len(rows) == 0:
-        raise ValueError(f"{ds.root}: no labelled frames with boxes (see the report of `skipvla label`)")
+    rows = labelled_rows(ds, labels)
     t0 = time.perf_counter()
     tokens, source, computed, cache_path = vl_tokens(ds, labels["index"][rows], policy, progress, config.torch_threads)
     tokens_s = time.perf_counter() - t0
@@ -316,6 +315,9 @@ def train_scorer(dataset: str | Path, policy: str, out: str | Path, config: Trai
     held = split_episodes(labels["episode"][rows], ds.tasks[labels["index"][rows]], config.val_fraction, config.seed)
     is_val = np.isin(labels["episode"][rows], sorted(held))
     train_rows, val_rows = rows[~is_val], rows[is_val]
+    if len(train_rows) == 0:
+        raise ValueError(f"{ds.root}: every labelled frame is held out (val_fraction {config.val_fraction},"
+                         f" {len(held)} episodes held out): lower it or record more episodes")
     lengths = [len(t) for t in tokens.values()]
     train = make_samples(labels, train_rows, tokens, ds.state, ds.tasks, max(lengths))
     val = make_samples(labels, val_rows, tokens, ds.state, ds.tasks, max(lengths)) if len(val_rows) else None
@@ -384,12 +386,12 @@ def evaluate_dataset(scorer_dir: str | Path, dataset: str | Path, policy: str, p
     episodes recorded apart for testing), with tokens from the same frozen policy (cached as in training)."""
     from skipvla_ros.core.scorer import TargetScorer
     from skipvla_ros.training.dataset import DemoDataset
-    from skipvla_ros.training.label import load_labels
+    from skipvla_ros.training.label import labelled_rows, load_labels
 
     model = TargetScorer.load(scorer_dir)
     ds = DemoDataset(dataset)
     labels = load_labels(ds.root)
-    rows = np.flatnonzero((labels["target"] >= 0) & (labels["n_boxes"] > 0))
+    rows = labelled_rows(ds, labels)
     tokens, source, _, _ = vl_tokens(ds, labels["index"][rows], policy, progress, torch_threads)
     lengths = {len(t) for t in tokens.values()}
     c = model.config
@@ -429,6 +431,7 @@ def run_cli(args) -> int:
           f" best epoch {s['best_epoch']}")
     print(f"train top-1 {s['train_eval']['accuracy']:.3f}" + (
         f"; val top-1 {s['val_eval']['accuracy']:.3f} {json.dumps(s['val_eval']['per_task'])},"
-        f" at segment starts {s['val_eval']['at_segment_start']:.3f}" if s["val_eval"] else ""))
+        f" at segment starts {s['val_eval']['at_segment_start']:.3f} (the best epoch was chosen on them: an"
+        " unbiased figure needs episodes apart: `skipvla bench scorer`)" if s["val_eval"] else ""))
     print(f"saved {s['out']} (scorer.pt, scorer.json, loss.png)")
     return 0
