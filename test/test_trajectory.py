@@ -62,10 +62,10 @@ def test_a_cubic_segment_that_swings_past_a_limit_between_the_points_is_rejected
         traj.build(LIMITS, np.array([1.0, 0.0]), 0.0, ["a"], [1.0, 2.0], [[1.0], [1.0]], [[0.99], [0.0]])
 
 
-def test_a_cubic_segment_faster_than_the_limit_between_the_points_is_rejected():
-    # 0.5 rad in 0.6 s from rest to rest: 0.83 rad/s on average, within the limit (1), 1.25 rad/s at its peak.
-    with pytest.raises(traj.TrajectoryRejected, match="between the points"):
-        traj.build(LIMITS, np.zeros(2), 0.0, ["a"], [0.6], [[0.5]], [[0.0]])
+def test_a_rest_to_rest_segment_within_the_limit_on_average_is_accepted():
+    # 0.5 rad in 0.6 s: 0.83 rad/s on average, 1.25 at its peak (the limit 1); JTC runs it, and the arbiter's
+    # holds are such segments.
+    traj.build(LIMITS, np.zeros(2), 0.0, ["a"], [0.6], [[0.5]], [[0.0]])
 
 
 def test_a_dense_smooth_trajectory_with_its_velocities_is_accepted():
@@ -105,17 +105,6 @@ def test_first_segment_checked_from_the_measured_position_when_given():
     assert t.sample(0.0)[0] == 0.0 and t.sample(1.0)[0] == 0.04
 
 
-
-def test_a_joint_between_its_set_point_and_the_first_point_starts_from_where_it_is():
-    grip = traj.JointLimits.make(("g",), [0.0], [0.09], [0.2])
-    # Squeezing a 4 cm block (set-point 0, fingers at 0.04), opened to 0.09 in 0.25 s: from the set-point the
-    # fingers would follow it at 0.36 m/s once it passed them, against a 0.2 m/s limit.
-    t = traj.build(grip, np.zeros(1), 0.0, ["g"], [0.25], [[0.09]], measured=np.array([0.04]))
-    assert t.sample(0.0)[0] == pytest.approx(0.04)
-    speeds = np.abs(np.diff([t.sample(x)[0] for x in np.linspace(0.0, 0.25, 51)])) / (0.25 / 50)
-    assert speeds.max() <= 0.2 + 1e-9
-    # A hold on the squeeze (the first point on the set-point's side) keeps it.
-    assert traj.build(grip, np.zeros(1), 0.0, ["g"], [0.5], [[0.0]], measured=np.array([0.04])).sample(0.25)[0] == 0.0
 
 
 def test_a_command_that_ended_before_its_receipt_is_rejected():

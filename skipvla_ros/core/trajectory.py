@@ -187,14 +187,6 @@ def build(limits: JointLimits, current: np.ndarray, start_time: float, joint_nam
         full[0] = full[1]
         times = times.copy()
         times[0] = min(1e-3, times[1] / 2) if times.size > 1 else 1e-3
-    if measured is not None:
-        # A joint whose measured position lies between its set-point and the first point starts from where it
-        # is (JTC's closed loop): from the set-point the command would sweep it at the set-point's speed once
-        # that passes it (a squeezing gripper opened, an arm pressed into an obstacle moved away). The
-        # set-point moves to the joint, which is there: no motion.
-        m = np.asarray(measured, dtype=float).reshape(len(limits.names))
-        between = (m - full[0]) * (full[1] - m) > 0
-        full[0] = np.where(between, m, full[0])
     vmax = limits.velocity * (1.0 + velocity_tolerance)
     moves = np.diff(full, axis=0)
     if measured is not None:
@@ -212,14 +204,16 @@ def build(limits: JointLimits, current: np.ndarray, start_time: float, joint_nam
             raise TrajectoryRejected("a commanded velocity is beyond its limit", "velocity_limit")
         full_vel = np.zeros_like(full)
         full_vel[1:, index] = vel
-        _check_between_points(limits, times, full, full_vel, vmax, position_tolerance)
+        _check_between_points(limits, times, full, full_vel, position_tolerance)
     return Trajectory(float(start_time), times, full, full_vel)
 
 
-def _check_between_points(limits: JointLimits, times, positions, velocities, vmax, position_tolerance) -> None:
-    """The cubic Hermite segments between the points (:meth:`Trajectory.sample`) within the position and velocity
-    limits: points at a limit with velocities pointing out of it, or velocities that disagree with the points,
-    swing between them (points at the upper limit with 3.1 rad/s passed it by 0.23 rad)."""
+def _check_between_points(limits: JointLimits, times, positions, velocities, position_tolerance) -> None:
+    """The cubic Hermite segments between the points (:meth:`Trajectory.sample`) within the position limits:
+    points at a limit with velocities pointing out of it, or velocities that disagree with the points, swing
+    past it between them (points at the upper limit with 3.1 rad/s passed it by 0.23 rad). Not their speed, as
+    JTC does not: a rest-to-rest segment peaks at 1.5 times its average (the arbiter's holds are such), and
+    rejecting those dropped blocks in the graph (the hand-over's close of the gripper was refused)."""
     h = np.diff(np.concatenate([[0.0], times]))[:, None]
     a, c = positions[:-1], positions[1:]
     b, d = velocities[:-1] * h, velocities[1:] * h
@@ -227,19 +221,12 @@ def _check_between_points(limits: JointLimits, times, positions, velocities, vma
     with np.errstate(divide="ignore", invalid="ignore"):
         disc = np.sqrt(np.maximum(a2 ** 2 - 3 * a3 * b, 0.0))
         roots = [(-a2 + disc) / (3 * a3), (-a2 - disc) / (3 * a3), -b / (2 * a2)]   # p'(u) = 0 (a3 = 0: linear)
-        vertex = -a2 / (3 * a3)                                      # p''(u) = 0: the speed's extremum
-    for u in roots + [vertex]:
+    for u in roots:
         u = np.where(np.isfinite(u), np.clip(u, 0.0, 1.0), 0.0)
         q = ((a3 * u + a2) * u + b) * u + a
-        v = ((3 * a3 * u + 2 * a2) * u + b) / h
         out = np.argwhere((q < limits.lower - position_tolerance) | (q > limits.upper + position_tolerance))
         if out.size:
             p, j = out[0]
             raise TrajectoryRejected(f"segment to point {p}: {limits.names[j]} swings to {q[p, j]:.4f} between the"
                                      f" points, outside its limits [{limits.lower[j]:.4f}, {limits.upper[j]:.4f}]"
                                      " (velocities that disagree with the positions)", "position_limit")
-        fast = np.argwhere(np.abs(v) > vmax[None, :])
-        if fast.size:
-            p, j = fast[0]
-            raise TrajectoryRejected(f"segment to point {p}: {limits.names[j]} reaches {abs(v[p, j]):.3f}/s between"
-                                     f" the points, beyond its velocity limit {limits.velocity[j]:.3f}/s", "velocity_limit")
