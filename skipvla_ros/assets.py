@@ -41,7 +41,7 @@ DEMO_EPOCHS = 40
 
 def _built(folder: Path, params: dict) -> bool:
     marker = folder / MARKER
-    return marker.is_file() and json.loads(marker.read_text()) == params
+    return marker.is_file() and json.loads(marker.read_text()) == json.loads(json.dumps(params))  # tuples: lists
 
 
 def _mark(folder: Path, params: dict) -> None:
@@ -76,7 +76,7 @@ def ensure_dataset(folder: str | Path, tasks, episodes: int, seed: int = 0, fram
     detector = {k: v for k, v in make_detector(LabelConfig().params)[3].items() if k != "params"}
     params = {"step": "record+label", "tasks": list(tasks), "episodes": int(episodes), "seed": int(seed),
               "frame_stride": int(frame_stride), "label": LabelConfig().__dict__, "camera": camera,
-              "detector": json.loads(json.dumps(detector))}
+              "detector": detector}
     if not _built(folder, params):
         print(f"[assets] recording {episodes} episode(s) of {', '.join(tasks)} with the scripted sim expert"
               f" (stand-in) in {folder}", flush=True)

@@ -136,7 +136,7 @@ def test_box_detector_boxes_on_rate_and_request_hidden_and_bad_input(graph):
                 "info": ros.publisher(topics.OBS_WORKSPACE_INFO, CameraInfo, qos="sensor"),
                 "js": ros.publisher(topics.JOINT_STATES, JointState),
                 "request": ros.publisher(topics.BOXES_REQUEST, Header, qos="events"),
-                "task": ros.publisher(topics.TASK, String, qos="events")}
+                "task": ros.publisher(topics.TASK, String, qos="latched")}
         for pub in pubs.values():
             ros.wait_for_subscribers(pub)
 

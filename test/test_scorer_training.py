@@ -150,3 +150,22 @@ def test_labels_of_other_cameras_and_zero_epochs_are_clear_errors(recorded, tiny
     (ds / schema.SIDECAR).write_text(json.dumps(meta))
     with pytest.raises(ValueError, match="other cameras"):
         train_scorer(ds, tiny_policy, tmp_path / "out", TrainConfig(epochs=1), progress=False)
+
+
+def test_train_scorer_feeds_the_policy_as_the_vla_node_does(recorded, trained, tiny_policy, tmp_path,
+                                                          capsys):  # noqa: F811
+    """--feature-map maps the policy's inputs to the observations (the vla node's feature_map); the tokens of
+    another feeding are cached apart, and the scorer keeps how it was fed (evaluation feeds the same)."""
+    from skipvla_ros.core.scorer import TargetScorer
+    from skipvla_ros.training.train_scorer import evaluate_dataset
+
+    out = tmp_path / "swapped"
+    swapped = ["observation.images.workspace=wrist", "observation.images.wrist=workspace", "observation.state=state"]
+    base = ["train-scorer", "--dataset", str(recorded), "--policy", tiny_policy, "--out", str(out), "--epochs", "1",
+            "--resize-images", "--feature-map"]                      # the wrist image is smaller: resized
+    assert cli.main(base + swapped) == 0
+    assert "VL tokens: 0 computed" not in capsys.readouterr().out      # not the default feeding's cache
+    assert TargetScorer.load(out).meta["train"]["config"]["feature_map"] == swapped
+    assert evaluate_dataset(out, recorded, tiny_policy, progress=False)["frames"] > 0
+    with pytest.raises(ValueError, match="has no observation in the feature map"):
+        cli.main(base + ["observation.images.workspace=workspace"])

@@ -100,16 +100,6 @@ class VlaParams:
         " block every request after it (latency hiding leads by one VLA latency)", low=0.0, high=3600.0)
 
 
-def parse_feature_map(entries: list[str]) -> dict[str, str]:
-    out = {}
-    for entry in entries:
-        name, sep, key = entry.partition("=")
-        if not sep or not name.strip() or not key.strip():
-            raise ValueError(f"feature_map entry {entry!r}: expected feature=observation")
-        out[name.strip()] = key.strip()
-    return out
-
-
 INCOMPLETE_RETRY_S = 0.1  # a failing observation is tried again this long before its error is raised
 
 
@@ -173,7 +163,7 @@ class VlaNode(Node):
 
     def _make_backend(self) -> backends.Backend:
         p = self.p
-        common = {"feature_map": parse_feature_map(p.feature_map), "device": p.device,
+        common = {"feature_map": backends.parse_feature_map(p.feature_map), "device": p.device,
                   "torch_threads": p.torch_threads, "resize_images": p.resize_images, "vlm_path": p.vlm_path}
         if p.backend == "lerobot":
             if not p.policy_path:

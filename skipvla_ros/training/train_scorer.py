@@ -50,6 +50,17 @@ class TrainConfig:
     fourier_bands: int = 3         # of the box centroid; more bands let it memorise the training layouts
     dropout: float = 0.1           # in the cross-attention
     torch_threads: int = 0       # > 0: torch.set_num_threads
+    # How the policy is fed, as the vla node feeds it (its parameters of the same names): the tokens must be those
+    # the planner gets online. feature_map: the policy's input feature = workspace | wrist | state.
+    feature_map: tuple = ()
+    resize_images: bool = False
+    vlm_path: str = ""
+
+    def policy_inputs(self) -> tuple:
+        """(feature_map items, resize_images, vlm_path): hashable, for the backend and the token cache."""
+        from skipvla_ros.vla.backends import parse_feature_map
+
+        return tuple(sorted(parse_feature_map(self.feature_map).items())), bool(self.resize_images), self.vlm_path
 
 
 def policy_fingerprint(policy_path: str | Path) -> str:
@@ -103,37 +114,44 @@ class TokenCache:
         os.replace(tmp, self.path)
 
 
+DEFAULT_INPUTS = ((), False, "")   # TrainConfig().policy_inputs(): the policy's own feature names, no resize
+
+
 @functools.lru_cache(maxsize=1)
-def _backend(policy_path: str, torch_threads: int):
+def _backend(policy_path: str, torch_threads: int, inputs: tuple = DEFAULT_INPUTS):
     from skipvla_ros.vla.backends import LeRobotBackend
 
-    return LeRobotBackend(policy_path, torch_threads=torch_threads)
+    feature_map, resize_images, vlm_path = inputs
+    return LeRobotBackend(policy_path, feature_map=dict(feature_map) or None, torch_threads=torch_threads,
+                          resize_images=resize_images, vlm_path=vlm_path)
 
 
-def token_grid(ds, policy_path: str, torch_threads: int = 0) -> dict | None:
+def token_grid(ds, policy_path: str, torch_threads: int = 0, inputs: tuple = DEFAULT_INPUTS) -> dict | None:
     """``ScorerConfig.grid`` of the dataset's workspace camera under the policy (None: layout not known)."""
     import dataclasses
 
     from skipvla_ros.core.scorer import grid_spec
     from skipvla_ros.vla.backends import WORKSPACE
 
-    layout = _backend(policy_path, torch_threads).token_grid(WORKSPACE)
+    layout = _backend(policy_path, torch_threads, inputs).token_grid(WORKSPACE)
     if layout is None:
         return None
     return grid_spec(camera=dataclasses.asdict(ds.workspace_camera), T_base_camera=ds.T_base_camera, **layout)
 
 
-def vl_tokens(ds, indices, policy_path: str, progress: bool = True, torch_threads: int = 0):
-    """{frame index: tokens [T, d] float32} of the frames, from the cache or the frozen policy; and the
-    feature source text."""
+def vl_tokens(ds, indices, policy_path: str, progress: bool = True, torch_threads: int = 0,
+              inputs: tuple = DEFAULT_INPUTS):
+    """{frame index: tokens [T, d] float32} of the frames, from the cache or the frozen policy fed as
+    ``inputs`` (TrainConfig.policy_inputs); and the feature source text."""
     from tqdm import tqdm
 
     from skipvla_ros.vla.backends import Observation
 
-    key = hashlib.sha256(f"{ds.fingerprint()}:{policy_fingerprint(policy_path)}".encode()).hexdigest()[:16]
+    fed = "" if inputs == DEFAULT_INPUTS else f":{inputs}"     # the default keeps the caches made before
+    key = hashlib.sha256(f"{ds.fingerprint()}:{policy_fingerprint(policy_path)}{fed}".encode()).hexdigest()[:16]
     cache = TokenCache(ds.root / TOKENS_DIR / f"{key}.npz")
     todo = cache.missing(indices)
-    backend = _backend(policy_path, torch_threads)
+    backend = _backend(policy_path, torch_threads, inputs)
     source = feature_source(policy_path, backend)
     if todo:
         last_save = time.perf_counter()
@@ -306,7 +324,8 @@ def train_scorer(dataset: str | Path, policy: str, out: str | Path, config: Trai
     labels = load_labels(ds.root)
     rows = labelled_rows(ds, labels)
     t0 = time.perf_counter()
-    tokens, source, computed, cache_path = vl_tokens(ds, labels["index"][rows], policy, progress, config.torch_threads)
+    tokens, source, computed, cache_path = vl_tokens(ds, labels["index"][rows], policy, progress, config.torch_threads,
+                                                     config.policy_inputs())
     tokens_s = time.perf_counter() - t0
     for i, t in tokens.items():
         if not np.all(np.isfinite(t)):
@@ -327,7 +346,7 @@ def train_scorer(dataset: str | Path, policy: str, out: str | Path, config: Trai
     state = train.state.numpy()
     scorer_config = ScorerConfig(token_dim=train.tokens.shape[2], num_tokens=max(lengths), min_tokens=min(lengths),
                                  model_dim=config.model_dim, heads=config.heads, fourier_bands=config.fourier_bands,
-                                 dropout=config.dropout, grid=token_grid(ds, policy, config.torch_threads),
+                                 dropout=config.dropout, grid=token_grid(ds, policy, config.torch_threads, config.policy_inputs()),
                                  state_mean=state.mean(0).tolist(), state_std=(state.std(0) + 1e-3).tolist())
     model = TargetScorer(scorer_config)
     opt = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
@@ -392,7 +411,10 @@ def evaluate_dataset(scorer_dir: str | Path, dataset: str | Path, policy: str, p
     ds = DemoDataset(dataset)
     labels = load_labels(ds.root)
     rows = labelled_rows(ds, labels)
-    tokens, source, _, _ = vl_tokens(ds, labels["index"][rows], policy, progress, torch_threads)
+    trained = TrainConfig(**{k: v for k, v in model.meta.get("train", {}).get("config", {}).items()
+                             if k in TrainConfig.__dataclass_fields__})   # fed as in training
+    tokens, source, _, _ = vl_tokens(ds, labels["index"][rows], policy, progress, torch_threads,
+                                     trained.policy_inputs())
     lengths = {len(t) for t in tokens.values()}
     c = model.config
     if tokens and (next(iter(tokens.values())).shape[1] != c.token_dim or max(lengths) > c.num_tokens):
@@ -420,10 +442,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default = getattr(d, name)
         parser.add_argument(f"--{name.replace('_', '-')}", type=type(default), default=default,
                             help=f"{help_text} (default {default})")
+    parser.add_argument("--feature-map", nargs="*", default=[], metavar="FEATURE=OBS",
+                        help="the policy's input features as the vla node feeds them (its feature_map parameter):"
+                             " feature=workspace|wrist|state; default: the policy's own names")
+    parser.add_argument("--resize-images", action="store_true",
+                        help="resize the images to the policy's input size (the vla node's resize_images)")
+    parser.add_argument("--vlm-path", default="", help="SmolVLA: a local VLM folder (the vla node's vlm_path)")
 
 
 def run_cli(args) -> int:
     config = TrainConfig(**{k: getattr(args, k) for k in TrainConfig.__dataclass_fields__})
+    config.feature_map = tuple(config.feature_map)
     s = train_scorer(args.dataset, args.policy, args.out, config)
     print(f"features: {s['features']}")
     print(f"VL tokens: {s['tokens_computed']} computed ({s['tokens_s']} s), cache {s['token_cache']}")

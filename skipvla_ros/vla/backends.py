@@ -81,6 +81,17 @@ class NoFeaturesError(RuntimeError):
     """The policy has no vision-language backbone to read tokens from (e.g. ACT)."""
 
 
+def parse_feature_map(entries) -> dict[str, str]:
+    """``feature=observation`` entries (the vla node's ``feature_map``, ``train-scorer --feature-map``) as a dict."""
+    out = {}
+    for entry in entries:
+        name, sep, key = entry.partition("=")
+        if not sep or not name.strip() or not key.strip():
+            raise ValueError(f"feature_map entry {entry!r}: expected feature=observation")
+        out[name.strip()] = key.strip()
+    return out
+
+
 @dataclass
 class Observation:
     """One synchronised observation O_s, p_s."""
