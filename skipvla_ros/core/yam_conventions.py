@@ -4,7 +4,8 @@ What the SDK (``dreamscale-i2rt``, ``i2rt.robots.get_robot.get_yam_robot``) take
 its source (``i2rt/robots/motor_chain_robot.py``, ``sim_robot.py``, ``utils.py``) and checked against its
 MuJoCo model in ``test/test_yam_conventions.py``:
 
-- One vector of 7 for commands (``command_joint_pos``) and states (``get_joint_state()["pos"|"vel"]``):
+- One vector of 7 for commands (``command_joint_pos``) and states (``get_observations()``' ``joint_pos`` then
+  ``gripper_pos``, and their velocities; ``SimRobot`` alone has ``get_joint_state``):
   ``joint1``..``joint6`` at indices 0..5, the gripper at index 6 (``MotorChainRobot`` names them
   ``joint1``..``joint6``, ``gripper``). That is :data:`~skipvla_ros.core.robot_model.ALL_JOINTS`.
 - Arm joints: radians, with the same zero, sign and axes as the URDF the package uses (the SDK's MJCF
