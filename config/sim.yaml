@@ -36,8 +36,9 @@ box_detector:
 
 planner:
   ros__parameters:
-    # The trained target scorer (skipvla train-scorer; `skipvla demo` builds one and passes its own path).
-    scorer_path: ~/.cache/skipvla_ros/demo/scorer
+    # The trained target scorer (skipvla train-scorer): the one `make demo` builds (its cache's v2: assets.py
+    # DEMO_VERSION), trained on the tokens of the demo's tiny SmolVLA below.
+    scorer_path: ~/.cache/skipvla_ros/demo/v2/scorer
     clearance: 0.08             # hover TCP height above the target's top face [m] (a realistic pre-grasp)
     box_margin: 0.015
     table_margin: 0.015
@@ -64,10 +65,11 @@ arbiter:
 vla:
   ros__parameters:
     # The sim STAND-IN for a VLA: scripted expert actions charged an emulated pi0.5-class latency, VL tokens
-    # from a real lerobot checkpoint. Build the tiny SmolVLA once: skipvla make-tiny-policy ~/.cache/skipvla_ros/tiny_smolvla
+    # from a real lerobot checkpoint: the demo's tiny SmolVLA (512 px, random weights), built by `make demo`, whose
+    # tokens the scorer above was trained on (another checkpoint's tokens would not fit it).
     # A real policy instead: backend: lerobot, policy_path: <checkpoint folder> (README: the VLA node).
     backend: scripted
-    feature_policy_path: ~/.cache/skipvla_ros/tiny_smolvla/policy
+    feature_policy_path: ~/.cache/skipvla_ros/demo/v2/tiny_smolvla/policy
     latency_s: 0.25
     features_latency_frac: 0.6
     control_rate_hz: 30.0
