@@ -9,7 +9,6 @@ services. It is how a test observes "what crosses the wire".
 
 from __future__ import annotations
 
-import os
 import threading
 import time
 from collections import deque
@@ -75,7 +74,7 @@ class RosClient:
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.signals import SignalHandlerOptions
 
-        os.environ.update(rosenv.ros_environment(domain_id))
+        rosenv.prepare_client(domain_id)
         self.context = Context()
         rclpy.init(context=self.context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)
         self.node = rclpy.create_node(name, context=self.context)

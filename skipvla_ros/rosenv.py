@@ -163,7 +163,18 @@ def ros_environment(domain_id: int | None = None, base: dict[str, str] | None = 
 
 
 def apply_to_this_process(domain_id: int | None = None) -> dict[str, str]:
-    """Set :func:`ros_environment` on ``os.environ`` (before ``rclpy.init``): for in-process clients."""
+    """Set :func:`ros_environment` on ``os.environ`` (before ``rclpy.init``), its domain id included: for a
+    process whose own participants all live in one domain (the test session, a benchmark's client)."""
     env = ros_environment(domain_id)
     os.environ.update(env)
     return env
+
+
+def prepare_client(domain_id: int) -> None:
+    """Set the project's environment on ``os.environ`` for an rclpy context of this process in ``domain_id``,
+    which the caller passes to ``rclpy.init``: everything but ``ROS_DOMAIN_ID`` itself. A graph of this
+    process whose domain was found free (and locked) must not leave its id behind as the caller's own: a later
+    graph would take it up unlocked, after the first had released it to other processes."""
+    env = ros_environment(domain_id)
+    del env["ROS_DOMAIN_ID"]
+    os.environ.update(env)

@@ -218,7 +218,7 @@ class _GraphProbe:
         from rclpy.context import Context
         from rclpy.signals import SignalHandlerOptions
 
-        os.environ.update(rosenv.ros_environment(domain_id))
+        rosenv.prepare_client(domain_id)
         self.context = Context()
         # No rclpy signal handlers here: the runner (or pytest) keeps its own.
         rclpy.init(context=self.context, domain_id=domain_id, signal_handler_options=SignalHandlerOptions.NO)

@@ -3,6 +3,7 @@ even when the runner is killed with SIGKILL."""
 
 from __future__ import annotations
 
+import os
 import signal
 import subprocess
 import sys
@@ -144,3 +145,20 @@ def test_every_yields_while_running_and_skips_missed_periods():
             time.sleep(0.05)   # 50 periods late: the next pass starts at once, then one period apart
     assert len(passes) == 3
     assert passes[2] - passes[1] >= 0.0009
+
+
+def test_a_graph_in_a_found_domain_leaves_no_domain_id_behind(monkeypatch):
+    """A graph whose domain was found free (and locked) and its in-process client do not export that id as
+    the caller's own: the next graph of the process, after the first released its lock, finds one of its own
+    instead of taking the released id up unlocked."""
+    from skipvla_ros.runner import Graph
+
+    monkeypatch.delenv("ROS_DOMAIN_ID", raising=False)
+    with Graph("sim.yaml") as first:
+        with first.client("domain_probe"):
+            pass
+        first._graph_probe()
+    assert "ROS_DOMAIN_ID" not in os.environ
+    assert first.domain_id not in rosenv._held_locks
+    with Graph("sim.yaml") as second:
+        assert second.domain_id in rosenv._held_locks
