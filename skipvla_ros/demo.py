@@ -24,11 +24,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--expert", action="store_true", help="only the stand-in arm, driven by the scripted expert")
     parser.add_argument("--task", default="single", choices=("single", "multi", "stack"))
     parser.add_argument("--episodes", type=int, default=3, help="episodes per mode")
-    parser.add_argument("--modes", default="skipvla,vla_only", help="arbiter modes to compare")
+    parser.add_argument("--modes", default="skipvla,vla_only", type=_modes,
+                        help="arbiter modes to compare (comma-separated)")
     parser.add_argument("--latency", type=float, default=0.25, help="emulated VLA latency of the stand-in [s]")
     parser.add_argument("--seed", type=int, default=100, help="layout seed before the first episode")
     parser.add_argument("--out", default="out/demo", help="folder for the CDF plot and the node logs")
     parser.add_argument("--cache", default=None, help="asset cache (default ~/.cache/skipvla_ros/demo)")
+
+
+def _modes(text: str) -> list[str]:
+    """``--modes``, each checked when the arguments are read (not after the assets are built)."""
+    from skipvla_ros.experiment import arbiter_params
+
+    modes = text.split(",")
+    for mode in modes:
+        try:
+            arbiter_params(mode)
+        except ValueError as exc:
+            raise argparse.ArgumentTypeError(str(exc)) from None
+    return modes
 
 
 def run_cli(args) -> int:
@@ -84,10 +98,16 @@ def run_full(args) -> int:
               flush=True)
         graph.start_all([n for n in experiment.NODES if n != "arbiter"], timeout=180.0)
         experiment.wait_ready(graph)
-        rows = experiment.run_modes(graph, args.task, args.modes.split(","), args.episodes, args.latency)
+        try:
+            rows, aborted = experiment.run_modes(graph, args.task, args.modes, args.episodes, args.latency), None
+        except experiment.ExperimentAborted as exc:
+            rows, aborted = exc.rows, exc
     print()
     print(experiment.table(rows))
     plot = experiment.cdf_plot(rows, out / f"cdf_{args.task}.png",
                                f"PyBullet YAM stand-in, scripted-expert VLA stand-in, latency {args.latency:.2f} s")
     print(f"\nCDF of success against wall-clock budget: {plot}")
+    if aborted is not None:
+        print(f"\nskipvla demo: ABORTED {aborted}", flush=True)
+        return 1
     return 0 if all(row.successes for row in rows) else 1

@@ -6,6 +6,7 @@ timeout, fault, estop, aborted; a fault the arbiter recovers from is no end), an
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from diagnostic_msgs.msg import DiagnosticArray
@@ -42,10 +43,12 @@ def metrics_values(msg: DiagnosticArray) -> dict | None:
 
 
 class EpisodeRunner:
-    """``readers``: the nodes that must have the task before it counts as given (:func:`task_readers`)."""
+    """``readers``: the nodes that must have the task before it counts as given (:func:`task_readers`).
+    ``check``: called about once a second while an episode runs; what it raises (a node of the graph has
+    exited) ends the wait at once instead of at the episode's timeout."""
 
-    def __init__(self, ros: RosClient, readers=()):
-        self.ros, self.readers = ros, tuple(readers)
+    def __init__(self, ros: RosClient, readers=(), check: Callable[[], None] | None = None):
+        self.ros, self.readers, self.check = ros, tuple(readers), check
         self.modes = ros.subscribe(topics.MODE, String, qos="latched", maxlen=1000)
         self.metrics = ros.subscribe(topics.METRICS, DiagnosticArray, qos="events", maxlen=100)
         self.task_pub = ros.publisher(topics.TASK, String, qos="latched")
@@ -60,7 +63,12 @@ class EpisodeRunner:
         self.task_pub.publish(String(data=task))
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            msg = self.metrics.wait(timeout=max(0.1, deadline - time.monotonic()), new=True)
+            if self.check is not None:
+                self.check()
+            try:
+                msg = self.metrics.wait(timeout=min(1.0, max(0.1, deadline - time.monotonic())), new=True)
+            except TimeoutError:
+                continue
             values = metrics_values(msg)
             if values and int(values["episode"]) > previous and values["result"] != RUNNING:
                 modes = [m.data for m in self.modes.messages]

@@ -123,28 +123,63 @@ def arbiter_params(mode: str) -> dict:
     return {"mode": mode}
 
 
+class ExperimentAborted(RuntimeError):
+    """A run that could not go on: a node of the graph exited, a node did not come back up, or an episode
+    never ended. ``rows``: what was measured before it (the mode it happened in holds the episodes it
+    finished)."""
+
+    def __init__(self, reason: str, rows: list[Row]):
+        super().__init__(reason)
+        self.rows = rows
+
+
+def check_alive(graph: Graph) -> None:
+    """Raise when a node of ``graph`` has exited, with the end of its log."""
+    crashed = graph.crashed()
+    if crashed:
+        logs = "".join(f"\n----- {name} (exit code {code}), last lines -----\n" + _log_tail(graph, name)
+                       for name, code in crashed.items())
+        raise RuntimeError(f"node(s) exited: {crashed}; logs in {graph.log_dir}{logs}")
+
+
+def _log_tail(graph: Graph, name: str, lines: int = 15) -> str:
+    path = graph.nodes[name].log_path
+    if path is None or not path.is_file():
+        return "(no log file)\n"
+    return "\n".join(path.read_text(errors="replace").splitlines()[-lines:]) + "\n"
+
+
 def run_modes(graph: Graph, task: str, modes: list[str], episodes: int, latency_s: float, log=print) -> list[Row]:
     """Episodes of ``task`` in each mode (:func:`arbiter_params`) on a running graph; the arbiter is
-    restarted per mode, and so is the stand-in arm (at its first seed again): every mode gets the same
-    layouts."""
-    rows = []
+    restarted per mode with that mode's parameters alone (on top of the graph's own overrides: none of one
+    mode's carry over into the next), and so is the stand-in arm (at its first seed again): every mode gets
+    the same layouts. Every mode is checked before the first episode. A node that exits, or an episode
+    that never ends, raises :class:`ExperimentAborted` with the rows measured so far."""
+    mode_params = {mode: arbiter_params(mode) for mode in modes}
+    base = dict(graph.overrides.get("arbiter", {}))
+    rows: list[Row] = []
     for k, mode in enumerate(modes):
-        params = arbiter_params(mode)
-        graph.stop("arbiter")
-        if k:
-            graph.stop("sim_arm")
-            graph.start("sim_arm")
-        graph.start("arbiter", params=params)
-        with graph.client("experiment_" + re.sub(r"\W", "_", mode)) as ros:
-            runner = EpisodeRunner(ros, task_readers(graph))
-            records = []
-            for i in range(episodes):
-                record = runner.run(TASKS[task], timeout_s=TIMEOUTS[task] + 30.0)
-                records.append(record)
-                log(f"  {task:6s} {mode:8s} latency {latency_s:.2f} s  episode {i + 1}/{episodes}: {record.result:8s}"
-                    f" {record.wall_s:6.1f} s  {record.vla_queries:3d} VLA queries"
-                    f"  planner share {float(record.metrics.get('planner_share', 0)):.2f}  ({record.layout})")
-        rows.append(Row(task, mode, latency_s, records))
+        records: list[EpisodeRecord] = []
+        where = f"{task} {mode} latency {latency_s:g} s"
+        try:
+            graph.stop("arbiter")
+            graph.overrides["arbiter"] = {**base, **mode_params[mode]}
+            if k:
+                graph.stop("sim_arm")
+                graph.start("sim_arm")
+            graph.start("arbiter")
+            rows.append(Row(task, mode, latency_s, records))
+            with graph.client("experiment_" + re.sub(r"\W", "_", mode)) as ros:
+                runner = EpisodeRunner(ros, task_readers(graph), check=lambda: check_alive(graph))
+                for i in range(episodes):
+                    where = f"{task} {mode} latency {latency_s:g} s, episode {i + 1}/{episodes}"
+                    record = runner.run(TASKS[task], timeout_s=TIMEOUTS[task] + 30.0)
+                    records.append(record)
+                    log(f"  {task:6s} {mode:8s} latency {latency_s:.2f} s  episode {i + 1}/{episodes}:"
+                        f" {record.result:8s} {record.wall_s:6.1f} s  {record.vla_queries:3d} VLA queries"
+                        f"  planner share {float(record.metrics.get('planner_share', 0)):.2f}  ({record.layout})")
+        except (TimeoutError, RuntimeError) as exc:
+            raise ExperimentAborted(f"{where}: {exc}", rows) from exc
     return rows
 
 

@@ -87,3 +87,120 @@ def test_bench_e2e_takes_one_scorer_or_one_per_task():
     assert scorers_by_task("single=/a,multi=/b,stack=/c", {"single", "multi"})["multi"] == Path("/b")
     with pytest.raises(ValueError, match="stack"):
         scorers_by_task("single=/a", {"single", "stack"})
+
+
+class FakeGraph:
+    """What run_modes uses of a Graph, with the arbiter's parameters at each start written down."""
+
+    def __init__(self, tmp_path):
+        self.overrides = {"arbiter": {"timeout_s": 90.0}}
+        self.started: list[dict] = []
+        self.exited: dict[str, int] = {}
+        self.log_dir = tmp_path
+        (tmp_path / "vla.log").write_text("loading the policy\nSegmentation fault\n")
+        self.nodes = {"vla": type("Node", (), {"log_path": tmp_path / "vla.log"})()}
+        self.calls: list[str] = []
+
+    def stop(self, name):
+        self.calls.append(f"stop {name}")
+
+    def start(self, name):
+        self.calls.append(f"start {name}")
+        if name == "arbiter":
+            self.started.append(dict(self.overrides["arbiter"]))
+
+    def crashed(self):
+        return dict(self.exited)
+
+    def client(self, name):
+        import contextlib
+
+        return contextlib.nullcontext(None)
+
+
+class FakeRunner:
+    """An EpisodeRunner whose episodes succeed at once; the second one sees the vla node exit."""
+
+    runs = 0
+
+    def __init__(self, ros, readers, check=None):
+        self.check = check
+        self.graph = FakeRunner.graph
+
+    def run(self, task, timeout_s):
+        from skipvla_ros.episodes import EpisodeRecord
+
+        FakeRunner.runs += 1
+        if FakeRunner.runs == FakeRunner.dies_at:
+            self.graph.exited["vla"] = -11
+            self.check()
+        return EpisodeRecord(True, "success", {"wall_time_s": "8.0", "vla_queries": "9"})
+
+
+@pytest.fixture
+def fake_graph(tmp_path, monkeypatch):
+    graph = FakeGraph(tmp_path)
+    FakeRunner.graph, FakeRunner.runs, FakeRunner.dies_at = graph, 0, None
+    monkeypatch.setattr(experiment, "EpisodeRunner", FakeRunner)
+    monkeypatch.setattr(experiment, "task_readers", lambda graph: [])
+    return graph
+
+
+def test_run_modes_checks_every_mode_before_the_first_episode(fake_graph):
+    with pytest.raises(ValueError, match="vla-only"):
+        experiment.run_modes(fake_graph, "single", ["skipvla", "vla-only"], 2, 0.25, log=lambda _: None)
+    assert fake_graph.calls == []
+
+
+def test_run_modes_gives_each_mode_its_own_arbiter_parameters_alone(fake_graph):
+    rows = experiment.run_modes(fake_graph, "single", ["skipvla-hiding", "skipvla"], 2, 0.25, log=lambda _: None)
+    assert [r.mode for r in rows] == ["skipvla-hiding", "skipvla"] and all(len(r.records) == 2 for r in rows)
+    assert fake_graph.started == [{"timeout_s": 90.0, "mode": "skipvla", "latency_hiding": False},
+                                  {"timeout_s": 90.0, "mode": "skipvla"}]   # hiding back to the arbiter's default
+
+
+def test_run_modes_ends_with_what_it_measured_when_a_node_exits(fake_graph):
+    FakeRunner.dies_at = 5   # the second episode of the second mode
+    with pytest.raises(experiment.ExperimentAborted) as aborted:
+        experiment.run_modes(fake_graph, "single", ["skipvla", "vla_only", "height"], 3, 0.25, log=lambda _: None)
+    message = str(aborted.value)
+    assert message.startswith("single vla_only latency 0.25 s, episode 2/3: node(s) exited: {'vla': -11}")
+    assert "Segmentation fault" in message   # the end of the dead node's log
+    assert [(r.mode, len(r.records)) for r in aborted.value.rows] == [("skipvla", 3), ("vla_only", 1)]
+
+
+def test_an_episode_wait_ends_when_the_check_raises():
+    """The check runs while the episode's metrics are awaited, not only at its timeout."""
+    import time
+    from types import SimpleNamespace
+
+    from skipvla_ros.episodes import EpisodeRunner
+
+    class Inbox:
+        messages = []
+
+        def last(self):
+            return None
+
+        def clear(self):
+            pass
+
+        def wait(self, timeout, new):
+            time.sleep(min(timeout, 0.2))
+            raise TimeoutError("nothing")
+
+    ros = SimpleNamespace(subscribe=lambda *a, **k: Inbox(), publisher=lambda *a, **k: SimpleNamespace(
+        publish=lambda msg: None), call=lambda *a: SimpleNamespace(message="layout"),
+        wait_for_subscribers=lambda *a, **k: None)
+    calls = []
+
+    def check():
+        calls.append(1)
+        if len(calls) == 3:
+            raise RuntimeError("node(s) exited: {'arbiter': 1}")
+
+    runner = EpisodeRunner(ros, check=check)
+    tic = time.monotonic()
+    with pytest.raises(RuntimeError, match="arbiter"):
+        runner.run("a task", timeout_s=60.0)
+    assert time.monotonic() - tic < 5.0

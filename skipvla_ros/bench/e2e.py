@@ -6,7 +6,9 @@ Full mode: the three tasks and the three modes at an emulated VLA latency of 0.2
 0.25 s: VLA-only over SkipVLA median wall time >= 3x on ``single`` and >= 2x on ``multi``, median VLA
 queries >= 2.5x fewer, success rate not lower on any task. ``--quick``: ``single`` only, 0.25 s, 3 episodes
 per mode. Last line: ``{"bench": "e2e", "hover_clearance_m": ..., "latency_s": {"0.25": {"single":
-{"skipvla": {"sr": ..., "wall_s_median": ..., "queries_median": ..., "planner_share": ...}, ...}}}}``.
+{"skipvla": {"sr": ..., "wall_s_median": ..., "queries_median": ..., "planner_share": ...}, ...}}}, "aborted":
+[...]}``. A task whose graph lost a node (or whose episode never ended) is listed under ``aborted`` with the
+reason; its rows hold the episodes it finished, the other tasks still run, and the exit code is 1.
 """
 
 from __future__ import annotations
@@ -55,6 +57,11 @@ def main(argv: list[str] | None = None) -> int:
                  tuple(args.modes.split(",")) if args.modes else modes, n)
                 for latency, tasks, modes, n in plan if latencies is None or latency in latencies]
         plan = [step for step in plan if step[1]]
+    for mode in {m for _, _, modes, _ in plan for m in modes}:
+        try:
+            experiment.arbiter_params(mode)
+        except ValueError as exc:
+            parser.error(f"--modes: {exc}")
     if (args.policy is None) != (args.scorer is None):
         parser.error("--policy and --scorer go together (a scorer reads the tokens of the policy it was trained on)")
     planned_tasks = {t for _, tasks, _, _ in plan for t in tasks}
@@ -70,6 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     result: dict = {}
+    aborted = []
     log = lambda line: print(line, file=sys.stderr, flush=True)  # noqa: E731  (stdout ends with the JSON line)
     for latency, tasks, modes, episodes in plan:
         for task in tasks:
@@ -79,7 +87,12 @@ def main(argv: list[str] | None = None) -> int:
             with Graph("sim.yaml", log_dir=log_dir, overrides=overrides) as graph:
                 graph.start_all([n for n in experiment.NODES if n != "arbiter"], timeout=180.0)
                 experiment.wait_ready(graph)
-                rows = experiment.run_modes(graph, task, list(modes), episodes, latency, log=log)
+                try:
+                    rows = experiment.run_modes(graph, task, list(modes), episodes, latency, log=log)
+                except experiment.ExperimentAborted as exc:   # the next task gets a graph of its own
+                    rows = exc.rows
+                    aborted.append({"latency_s": latency, "task": task, "reason": str(exc).split("\n")[0]})
+                    log(f"ABORTED {exc}")
             log(experiment.table(rows))
             result.setdefault(f"{latency:g}", {})[task] = {row.mode: row.summary() for row in rows}
             experiment.cdf_plot(rows, out / f"cdf_{task}_{latency:g}.png",
@@ -91,9 +104,9 @@ def main(argv: list[str] | None = None) -> int:
     clearance = section.get("clearance", defaults.clearance)
     scales = {k: section.get(k, getattr(defaults, k)) for k in ("velocity_scale", "acceleration_scale")}
     print(json.dumps({"bench": "e2e", "hover_clearance_m": clearance, "planner": scales,
-                      "scorer": {t: str(d) for t, d in scorers.items()}, "latency_s": result,
+                      "scorer": {t: str(d) for t, d in scorers.items()}, "latency_s": result, "aborted": aborted,
                       "note": "PyBullet YAM stand-in, scripted-expert VLA stand-in with emulated latency"}), flush=True)
-    return 0
+    return 1 if aborted else 0
 
 
 def scorers_by_task(arg: str, tasks: set[str]) -> dict[str, Path]:
