@@ -8,6 +8,7 @@ import time
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool
 from trajectory_msgs.msg import JointTrajectory
 
 from skipvla_ros import conversions, topics
@@ -95,3 +96,30 @@ def diagnostic_values(ros, name_prefix: str, predicate, timeout=5.0) -> dict[str
         return None
 
     return values(ros.diag.wait(lambda m: values(m) is not None, timeout=timeout))
+
+
+def check_estop(ros, name_prefix: str) -> None:
+    """The driver's own e-stop: ``true`` mid-move stops the arm short of its goal and holds it there, commands
+    are refused (counted on /diagnostics) while it lasts, and ``false`` lets them through again."""
+    estop = ros.publisher(topics.ESTOP, Bool, qos="events")
+    ros.wait_for_subscribers(estop)
+    start = q_now(ros)[:6]
+    goal = towards_middle(start, [0.8, 0.0, 0.0, 0.0, 0.0, 0.0])
+    try:
+        ros.arm.publish(conversions.trajectory_msg(ARM, [2.0], [goal], stamp=ros.now().to_msg()))
+        time.sleep(0.8)
+        estop.publish(Bool(data=True))
+        time.sleep(0.5)
+        held = q_now(ros)
+        ros.arm.publish(conversions.trajectory_msg(ARM, [1.0], [goal], stamp=ros.now().to_msg()))
+        time.sleep(1.5)
+        after = q_now(ros)
+        assert abs(held[0] - start[0]) > 0.1 and abs(goal[0] - held[0]) > 0.2, (start, held, goal)
+        assert np.abs(after - held).max() < 2e-3, (held, after)
+        diagnostic_values(ros, name_prefix, lambda kv: kv["estop"] == "on" and int(kv.get("rejected_arm_estop", 0)) >= 1)
+    finally:
+        estop.publish(Bool(data=False))
+    time.sleep(0.3)
+    move_arm(ros, goal, duration=1.0, settle=0.5)
+    assert abs(q_now(ros)[0] - goal[0]) < 2e-3
+    diagnostic_values(ros, name_prefix, lambda kv: kv["estop"] == "off")

@@ -7,7 +7,7 @@ import time
 import numpy as np
 import pytest
 from arm_driver_helpers import (
-    ARM, connect, diagnostic_values, joint_state_rate, move_arm, move_gripper, q_now, send_bad_commands,
+    ARM, check_estop, connect, diagnostic_values, joint_state_rate, move_arm, move_gripper, q_now, send_bad_commands,
     towards_middle)
 from sensor_msgs.msg import CameraInfo, Image
 from std_srvs.srv import Trigger
@@ -70,6 +70,10 @@ def test_bad_commands_are_rejected_and_the_arm_holds(sim):
     after = q_now(sim)
     assert np.abs(after - held).max() < 2e-3
     diagnostic_values(sim, "sim_arm", lambda kv: int(kv["rejected_commands"]) >= sent)
+
+
+def test_the_estop_holds_the_arm_and_refuses_commands_until_released(sim):
+    check_estop(sim, "sim_arm")
 
 
 def test_an_arm_pinned_on_the_table_takes_a_command_from_where_it_is(sim):

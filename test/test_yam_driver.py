@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 from arm_driver_helpers import (
-    ARM, connect, diagnostic_values, joint_state_rate, move_arm, move_gripper, q_now, send_bad_commands,
+    ARM, check_estop, connect, diagnostic_values, joint_state_rate, move_arm, move_gripper, q_now, send_bad_commands,
     towards_middle)
 from sensor_msgs.msg import JointState
 
@@ -65,6 +65,10 @@ def test_bad_commands_are_rejected_and_the_arm_holds(arm):
     time.sleep(1.0)
     assert np.abs(q_now(arm) - held).max() < 1e-6
     diagnostic_values(arm, NAME, lambda kv: int(kv["rejected_commands"]) >= before + sent)
+
+
+def test_the_estop_holds_the_arm_and_refuses_commands_until_released(arm):
+    check_estop(arm, NAME)
 
 
 def test_a_stopped_command_stream_holds_within_cmd_timeout(arm):

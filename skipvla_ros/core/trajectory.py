@@ -18,11 +18,14 @@ import numpy as np
 class TrajectoryRejected(ValueError):
     """A command that must not be executed; ``str()`` is the reason, for the log, ``kind`` a short name of
     it for per-reason counters (unknown_joint, duplicate_joint, no_joints, empty, too_many_points, size,
-    nan, time_order, position_limit, start_tolerance, velocity_limit)."""
+    nan, time_order, position_limit, start_tolerance, velocity_limit; the drivers add estop)."""
 
     def __init__(self, reason: str, kind: str = "invalid"):
         super().__init__(reason)
         self.kind = kind
+
+
+ESTOP_REFUSAL = "the e-stop is on (/skipvla/estop true): commands are refused until it is false"
 
 
 @dataclass(frozen=True)

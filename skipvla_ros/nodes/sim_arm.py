@@ -100,6 +100,8 @@ class SimArm(Node):
         self.rejected = 0
         self.rejected_kinds: Counter = Counter()   # "<arm|gripper>_<TrajectoryRejected.kind>"
         self.last_rejection = ""
+        self.estopped = False   # the drivers' own e-stop (yam_driver): hold, refuse commands until it is false
+        self.estops = 0
         self.rtf = 1.0
         self.step_ms = 0.0
         self.frames = 0
@@ -120,6 +122,7 @@ class SimArm(Node):
         self.create_subscription(JointTrajectory, topics.ARM_COMMAND, self._on_arm_command, topics.qos("state"))
         self.create_subscription(JointTrajectory, topics.GRIPPER_COMMAND, self._on_gripper_command,
                                  topics.qos("state"))
+        self.create_subscription(Bool, topics.ESTOP, self._on_estop, topics.qos("events"))
         self.create_service(Trigger, topics.SIM_RESET, self._on_reset)
         self.create_timer(1.0, self._publish_diagnostics)
         self.create_timer(1.0 / self.p.ground_truth_rate_hz, self._publish_ground_truth)
@@ -156,6 +159,8 @@ class SimArm(Node):
             q = self.sim.joint_positions()          # the first segment is checked from here (core/trajectory.build)
             measured = q[6:] if which == "gripper" else q[:6]
             try:
+                if self.estopped:
+                    raise traj.TrajectoryRejected(traj.ESTOP_REFUSAL, kind="estop")
                 if isinstance(arrays, Exception):
                     raise arrays
                 times, positions, velocities = arrays
@@ -178,6 +183,19 @@ class SimArm(Node):
 
     def _on_gripper_command(self, msg: JointTrajectory) -> None:
         self._command(msg, self.grip_limits, "gripper")
+
+    def _on_estop(self, msg: Bool) -> None:
+        with self.lock:
+            if msg.data and not self.estopped:
+                now = self._now()
+                self.arm_traj = traj.hold(now, self.sim.joint_positions()[:6])   # where the arm is, as JTC holds
+                self.grip_traj = traj.hold(now, self.grip_traj.sample(now))    # a squeezed block stays held
+                self.estops += 1
+                self.get_logger().error("e-stop: holding the arm where it is; commands refused until"
+                                        f" {topics.ESTOP} is false")
+            elif not msg.data and self.estopped:
+                self.get_logger().info("e-stop released: commands accepted again")
+            self.estopped = bool(msg.data)
 
     # ---- physics against the wall clock ----
     def _physics_loop(self) -> None:
@@ -289,14 +307,17 @@ class SimArm(Node):
     def _publish_diagnostics(self) -> None:
         level = DiagnosticStatus.OK
         message = "running"
-        if self.rtf < self.p.rtf_warn_below:
+        if self.estopped:
+            level, message = DiagnosticStatus.ERROR, "e-stop on: holding, commands refused"
+        elif self.rtf < self.p.rtf_warn_below:
             level, message = DiagnosticStatus.WARN, f"physics behind the wall clock: real-time factor {self.rtf:.2f}"
             self.get_logger().warn(message, throttle_duration_sec=10.0)
         values = {"real_time_factor": f"{self.rtf:.3f}", "step_ms": f"{self.step_ms:.3f}",
                   "camera_frames": self.frames, "render_ms": f"{self.render_ms:.1f}",
                   "rejected_commands": self.rejected,
                   **{f"rejected_{k}": v for k, v in sorted(self.rejected_kinds.items())},
-                  "last_rejection": self.last_rejection, "seed": self.seed,
+                  "last_rejection": self.last_rejection, "estop": "on" if self.estopped else "off",
+                  "estops": self.estops, "seed": self.seed,
                   "task": self.sim.task_text()}
         status = _status("sim_arm: PyBullet YAM stand-in", level, message, values)
         array = conversions.diagnostic_array(self.get_clock().now().to_msg(), status)

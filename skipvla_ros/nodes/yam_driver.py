@@ -35,6 +35,10 @@ Safety at the driver, whoever sends the commands:
   which counts from a trajectory's last point (and so never cuts one short), ours counts from the
   receipt of the last command: a single trajectory longer than ``cmd_timeout`` (a planner transit) is
   cut short unless its sender re-sends it (the remaining part) before the timeout.
+- E-stop, the driver's own (whatever the arbiter does): ``/skipvla/estop`` ``true`` holds the arm where it
+  is measured (as JTC holds) and the gripper at its set-point (a squeezed block stays held), and every
+  command is refused (counted as ``rejected_<arm|gripper>_estop``) until ``false``. The arbiter stays
+  stopped until its ``/skipvla/estop/reset``; the driver needs only the release.
 - When the SDK fails (an exception, or its motor thread is gone), the error is logged and counted, and
   /joint_states stops (no stale state is published) while /diagnostics reports ERROR.
 - On shutdown (SIGINT, SIGTERM): the control loop stops, the last set-point is held for
@@ -59,6 +63,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
 from sensor_msgs.msg import JointState
+from std_msgs.msg import Bool
 from trajectory_msgs.msg import JointTrajectory
 
 from skipvla_ros import conversions, params, rosnode, topics
@@ -155,6 +160,8 @@ class YamDriver(Node):
         self.rejected_kinds: collections.Counter = collections.Counter()   # "<arm|gripper>_<kind>"
         self.last_rejection = ""
         self.timeouts = 0
+        self.estopped = False
+        self.estops = 0
         self.sdk_errors = 0
         self.last_sdk_error = ""
         self.sdk_alive = True
@@ -169,6 +176,7 @@ class YamDriver(Node):
                                  lambda msg: self._on_command(msg, "arm"), topics.qos("state"))
         self.create_subscription(JointTrajectory, topics.GRIPPER_COMMAND,
                                  lambda msg: self._on_command(msg, "gripper"), topics.qos("state"))
+        self.create_subscription(Bool, topics.ESTOP, self._on_estop, topics.qos("events"))
         self.create_timer(1.0, self._publish_diagnostics)
         self.running = True
         self.loop_thread = rosnode.start_thread(self._control_loop, "control_loop")
@@ -205,6 +213,8 @@ class YamDriver(Node):
             # The first segment is checked from where the joints are (see core/trajectory.build).
             measured = self.measured[ctrl.index].copy()
             try:
+                if self.estopped:
+                    raise traj.TrajectoryRejected(traj.ESTOP_REFUSAL, kind="estop")
                 if isinstance(arrays, Exception):
                     raise arrays
                 times, positions, velocities = arrays
@@ -218,6 +228,20 @@ class YamDriver(Node):
                 self.last_rejection = f"{which}: {exc}"
                 ctrl.trajectory = traj.hold(now, current)
                 self.get_logger().error(f"rejected {which} command: {exc}; holding position")
+
+    def _on_estop(self, msg: Bool) -> None:
+        with self.lock:
+            if msg.data and not self.estopped:
+                now = self._now()
+                hold = {"arm": self.measured, "gripper": self.setpoint}
+                for ctrl in self.controllers.values():
+                    ctrl.trajectory = traj.hold(now, hold[ctrl.name][ctrl.index])
+                self.estops += 1
+                self.get_logger().error("e-stop: holding the arm where it is; commands refused until"
+                                        f" {topics.ESTOP} is false")
+            elif not msg.data and self.estopped:
+                self.get_logger().info("e-stop released: commands accepted again")
+            self.estopped = bool(msg.data)
 
     # ---- the control loop ----
     def _tick(self, now: float) -> np.ndarray:
@@ -332,6 +356,8 @@ class YamDriver(Node):
         level, message = DiagnosticStatus.OK, "running"
         if not self.sdk_alive:
             level, message = DiagnosticStatus.ERROR, f"SDK failing: {self.last_sdk_error}"
+        elif self.estopped:
+            level, message = DiagnosticStatus.ERROR, "e-stop on: holding, commands refused"
         elif stats["rate_hz"] < self.p.rate_warn_below * self.p.rate_hz:
             level, message = DiagnosticStatus.WARN, f"control loop at {stats['rate_hz']:.1f} Hz of {self.p.rate_hz:g}"
         elif stats["jitter_ms_p99"] > self.p.jitter_warn_ms:
@@ -344,7 +370,8 @@ class YamDriver(Node):
                   "overruns": self.overruns, "rejected_commands": self.rejected,
                   **{f"rejected_{k}": v for k, v in sorted(self.rejected_kinds.items())},
                   "last_rejection": self.last_rejection,
-                  "cmd_timeouts": self.timeouts, "sdk_errors": self.sdk_errors, "last_sdk_error": self.last_sdk_error}
+                  "cmd_timeouts": self.timeouts, "estop": "on" if self.estopped else "off", "estops": self.estops,
+                  "sdk_errors": self.sdk_errors, "last_sdk_error": self.last_sdk_error}
         status = DiagnosticStatus(level=level, name="yam_driver: I2RT YAM", message=message,
                                   hardware_id=self.hardware_id,
                                   values=conversions.key_values(values))
