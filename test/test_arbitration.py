@@ -149,11 +149,13 @@ def test_vla_only_never_asks_the_planner():
     assert rig.core.mode == VLA and rig.out.plans == []
 
 
-@pytest.mark.parametrize("failure", ["status", "timeout", "out_of_limits"])
+@pytest.mark.parametrize("failure", ["status", "superseded", "timeout", "out_of_limits"])
 def test_a_failed_transit_falls_back_to_the_vla(rig, failure):
     rig.core.start_episode("task")
     if failure == "status":
         rig.core.plan_status(rig.core.plan_id, {"result": "no_target"}, False, "no box matches")
+    elif failure == "superseded":      # another sender's request came after it: the planner serves the newest
+        rig.core.plan_status(rig.core.plan_id, {"result": "superseded"}, False, "superseded by other-1")
     elif failure == "timeout":
         rig.step(rig.p.planner_timeout_s + 0.1)
     else:

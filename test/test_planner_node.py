@@ -57,11 +57,14 @@ def planner_graph(module_graph, tmp_path_factory):
         ros.wait_for_subscribers(latent_pub, timeout=10)
         ros.wait_for_subscribers(vla_status_pub, timeout=10)
 
-        def request(request_id, boxes, ids):
+        def request(request_id, boxes, ids, burst=()):
+            """``burst``: ids of requests published just before this one, at once."""
             stamp = ros.now().to_msg()
             pubs["boxes"].publish(conversions.box_markers(boxes, ids, stamp, "base"))
             pubs["joints"].publish(conversions.joint_state_msg(robot_model.ALL_JOINTS, STATE, np.zeros(7), stamp))
             time.sleep(0.2)                     # delivered before the request
+            for earlier in burst:
+                pubs["request"].publish(Header(stamp=stamp, frame_id=earlier))
             pubs["request"].publish(Header(stamp=stamp, frame_id=request_id))
             status = inbox["status"].wait(lambda m: m.name == request_id, timeout=20)
             return status, {kv.key: kv.value for kv in status.values}
@@ -113,6 +116,19 @@ def test_a_failing_request_gives_a_failure_status(planner_graph):
     assert values["result"] == "no_target" and "no boxes" in status.message
     with pytest.raises(TimeoutError):
         inbox["trajectory"].wait(lambda m: m.header.frame_id in ("plan-far", "plan-none"), timeout=0.5)
+
+
+def test_a_burst_of_requests_serves_the_newest_and_answers_each_older_one_at_once(planner_graph):
+    request, inbox, *_ = planner_graph
+    burst = [f"burst-{k}" for k in range(1, 6)]
+    status, values = request("burst-6", [box([0.30, -0.15, 0.02])], [1], burst=burst)
+    assert values["result"] == "success", status.message
+    answered = {m.name: {kv.key: kv.value for kv in m.values} for m in inbox["status"].messages
+                if m.name.startswith("burst-")}
+    assert set(answered) == {*burst, "burst-6"}
+    superseded = [i for i in burst if answered[i]["result"] == "superseded"]
+    assert len(superseded) >= 3, answered     # the first may be in service already when the rest arrive
+    assert inbox["trajectory"].wait(lambda m: m.header.frame_id == "burst-6", timeout=5)
 
 
 def test_a_vla_error_on_the_features_request_fails_the_request_at_once_with_its_reason(planner_graph):

@@ -61,7 +61,7 @@ from skipvla_ros.core import trajectory as traj
 from skipvla_ros.core.episode import DONE, ESTOP, FAULT, IDLE, PLANNER, VLA, Episode
 from skipvla_ros.core.kinematics import Kinematics
 
-PLANNER_FAILURES = ("no_target", "ik_failure", "planning_failure", "invalid_start")
+PLANNER_FAILURES = ("no_target", "ik_failure", "planning_failure", "invalid_start", "superseded")
 HOLD_S = 0.1  # a hold command reaches the held position after this [s]
 MAX_CHUNK_POINTS = 1000  # an action chunk longer than this is malformed (policies give tens)
 GRIPPER_RATE_MARGIN = 0.95  # gripper commands move at most this fraction of its velocity limit per step

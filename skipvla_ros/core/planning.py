@@ -111,6 +111,7 @@ class Result(str, enum.Enum):
     IK_FAILURE = "ik_failure"
     PLANNING_FAILURE = "planning_failure"
     INVALID_START = "invalid_start"
+    SUPERSEDED = "superseded"   # not planned: a newer request came before it was served (the newest is served)
 
 
 class PlanningError(Exception):

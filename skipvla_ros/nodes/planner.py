@@ -3,7 +3,8 @@ the detected boxes and the VLA's VL tokens, then a hover pose above the box it p
 planner P (Eq. 9; ``skipvla_ros.core.planning``: IK, OMPL, Ruckig, on PyBullet).
 
 A request on ``/skipvla/planner/request`` (std_msgs/Header, ``frame_id`` = request id) is served in a worker
-thread, in order:
+thread; when requests queue up behind one being served, only the newest is served and each older one is
+answered at once (result ``superseded``). Serving a request:
 
 1. inputs: the latest ``/joint_states``; the latest boxes from ``/skipvla/boxes`` (older than
    ``boxes_max_age_s``: a ``/skipvla/boxes/request`` and up to ``boxes_wait_s`` for the reply; boxes with
@@ -23,7 +24,7 @@ every ``sample_period`` s from the first sample after the start, positions and v
 it starts on receipt) and, for EVERY request, ``/skipvla/planner/status`` (diagnostic_msgs/DiagnosticStatus:
 ``name`` = request id, ``level`` OK / WARN (a planning result other than success) / ERROR (an internal
 error), ``message`` = the reason, ``values``: ``result`` = success | no_target | ik_failure |
-planning_failure | invalid_start, the time of each stage ``<stage>_ms``, ``boxes_ms`` and ``latent_ms`` (the
+planning_failure | invalid_start | superseded, the time of each stage ``<stage>_ms``, ``boxes_ms`` and ``latent_ms`` (the
 waits for the inputs), ``inputs_ms`` (both), ``scorer_ms``, ``pipeline_ms`` (the planning stages together),
 ``total_ms`` (from the request to the status), and the target: ``target_box_id``, ``target_box`` (centre and
 extents [m]), ``target_score`` and ``scores`` (the scorer's logits, one per box in /skipvla/boxes order); the
@@ -345,6 +346,14 @@ class PlannerNode(Node):
     def _work(self) -> None:
         while True:
             request = self.requests.get()
+            # Only the newest request is served; one still queued behind a newer one is answered at once (a
+            # burst served in order delayed the live request past its sender's timeout).
+            while request is not None and not self.requests.empty():
+                newer = self.requests.get()
+                if newer is not None:
+                    self._status(request[0], DiagnosticStatus.WARN, planning.Result.SUPERSEDED,
+                                 f"superseded by {newer[0]} before it was served", {})
+                request = newer
             if request is None:
                 return
             request_id, stamp = request
