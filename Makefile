@@ -29,7 +29,8 @@ bench: install
 
 install: $(PKG_STAMP)
 
-$(VENV)/bin/python:
+# The venv is done when uv is in it: a creation that failed half way (no uv yet) is done again by the next make.
+$(UV):
 	@for p in $(APT_PACKAGES); do dpkg -s $$p >/dev/null 2>&1 || missing="$$missing $$p"; done; \
 	if [ -n "$$missing" ]; then \
 	  echo "installing Debian packages:$$missing"; \
@@ -38,12 +39,15 @@ $(VENV)/bin/python:
 	$(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/python -m pip install -q uv==$(UV_VERSION)
 
-$(DEPS_STAMP): $(VENV)/bin/python
+$(DEPS_STAMP): $(UV)
 	$(UV_INSTALL) -r requirements/base.txt -c requirements/lock.txt --override requirements/overrides.txt
 	rm -f $(VENV)/.stamp-deps-* $(VENV)/.stamp-pkg-*
 	touch $@
 
+# setuptools builds in build/lib and never removes from it: a module deleted from the tree stayed in the wheel.
+# (colcon's own build folders, build/<package>, stay.)
 $(PKG_STAMP): $(DEPS_STAMP)
+	rm -rf build/lib build/bdist.*
 	$(UV_INSTALL) --no-deps --reinstall-package skipvla_ros .
 	rm -f $(VENV)/.stamp-pkg-*
 	touch $@
