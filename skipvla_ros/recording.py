@@ -6,7 +6,8 @@ summary JSON beside it, both written so that a fault never loses the record.
   in memory until it reaches 1 MiB and has no public flush, so this closes the chunk early), so a killed
   process loses at most what came after the last flush.
 - :func:`repair`: the bag of a killed writer (no ``metadata.yaml``, no MCAP summary or footer) made
-  readable again: its complete records are kept, the rest cut, and the bag rewritten with an index.
+  readable again: its complete records are kept, the rest cut, and the bag rewritten with an index;
+  :func:`message_counts` then says what it kept.
 - :func:`write_json`: a file replaced atomically (a reader never sees half of it).
 
 Readers: ``rosbags.rosbag2.Reader`` or ``rosbags.highlevel.AnyReader`` (deserialize with the typestore
@@ -21,6 +22,7 @@ import shutil
 from collections import Counter
 from pathlib import Path
 
+import yaml
 from rosbags.rosbag2 import Writer
 from rosbags.rosbag2.enums import CompressionFormat, CompressionMode, StoragePlugin
 from rosbags.rosbag2.storage_mcap import McapReader
@@ -116,11 +118,22 @@ def repair(path: str | Path) -> Path:
             _copy_complete_records(mcap, data[:end], bag)
     finally:
         bag.close()
-    mcap.unlink()
-    for f in rebuilt.iterdir():
+    # Each file replaces its namesake atomically, metadata.yaml (what marks the bag complete) last: killed
+    # on the way, the folder holds the old MCAP or the rebuilt one, never neither, and is repaired again.
+    moved = sorted(rebuilt.iterdir(), key=lambda f: f.name == "metadata.yaml")
+    for f in moved:
         f.replace(path / f.name)
+    if mcap.name not in {f.name for f in moved}:
+        mcap.unlink()
     shutil.rmtree(work)
     return path
+
+
+def message_counts(path: str | Path) -> dict[str, int]:
+    """Messages per topic of a complete bag, from its ``metadata.yaml``."""
+    info = yaml.safe_load((Path(path) / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    counts = {t["topic_metadata"]["name"]: int(t["message_count"]) for t in info["topics_with_message_count"]}
+    return dict(sorted(counts.items()))
 
 
 def _copy_complete_records(mcap: Path, complete: bytes, bag: EpisodeBag) -> None:

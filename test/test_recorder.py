@@ -42,6 +42,7 @@ def test_a_killed_writer_keeps_everything_up_to_its_last_flush(tmp_path):
     recording.repair(tmp_path / "ep")
     messages = read_bag(tmp_path / "ep")["/chatter"]
     assert [m.data for _, m in messages] == [f"m{i}" for i in range(200)]
+    assert recording.message_counts(tmp_path / "ep") == {"/chatter": 200}
     # A complete bag is left as it is.
     done = recording.EpisodeBag(tmp_path / "done")
     done.write("/chatter", STRING, cdr_string("x"), 1)
@@ -49,6 +50,32 @@ def test_a_killed_writer_keeps_everything_up_to_its_last_flush(tmp_path):
     before = sorted(p.stat().st_mtime_ns for p in (tmp_path / "done").iterdir())
     recording.repair(tmp_path / "done")
     assert sorted(p.stat().st_mtime_ns for p in (tmp_path / "done").iterdir()) == before
+
+
+@pytest.mark.parametrize("killed_at", [".mcap", "metadata.yaml"])
+def test_a_repair_killed_half_way_loses_nothing_and_is_done_again(tmp_path, monkeypatch, killed_at):
+    """Killed as the rebuilt MCAP replaces the old one, or after it but before metadata.yaml: the next repair
+    still has every message."""
+    import pathlib
+
+    bag = recording.EpisodeBag(tmp_path / "ep")
+    for i in range(50):
+        bag.write("/chatter", STRING, cdr_string(f"m{i}"), 1_000_000_000 + i * 1_000_000)
+    bag.flush()
+    replace = pathlib.Path.replace
+
+    def killed(self, target):
+        if self.name.endswith(killed_at):
+            raise KeyboardInterrupt("killed")
+        return replace(self, target)
+
+    monkeypatch.setattr(pathlib.Path, "replace", killed)
+    with pytest.raises(KeyboardInterrupt):
+        recording.repair(tmp_path / "ep")
+    monkeypatch.setattr(pathlib.Path, "replace", replace)
+    assert not recording.is_complete(tmp_path / "ep") and list((tmp_path / "ep").glob("*.mcap"))
+    recording.repair(tmp_path / "ep")
+    assert [m.data for _, m in read_bag(tmp_path / "ep")["/chatter"]] == [f"m{i}" for i in range(50)]
 
 
 def test_a_writer_killed_before_its_first_record_reached_the_disk_leaves_an_empty_readable_bag(tmp_path):
@@ -206,5 +233,6 @@ def test_stopped_and_killed_recorders_leave_readable_records(live):
              timeout=60)  # a restart is seconds of imports on a loaded machine
     summary = json.loads((killed / "summary.json").read_text())
     assert summary["result"] == "running"
+    assert summary["messages"] == recording.message_counts(killed)   # what the bag kept
     bag = read_bag(killed)
     assert topics.MODE in bag and len(bag[topics.JOINT_STATES]) >= 20  # at least the first second and more

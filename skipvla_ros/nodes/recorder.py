@@ -151,6 +151,7 @@ class Recorder(Node):
                     if summary.is_file():
                         data = json.loads(summary.read_text())
                         data["closed"] = "repaired: the recorder was killed; kept up to its last flush"
+                        data["messages"] = recording.message_counts(folder)   # what the bag kept, not what it was given
                         recording.write_json(summary, data)
                     self.get_logger().warn(f"repaired {folder} (left by a killed recorder)")
                 except Exception as exc:  # a broken leftover must not stop the recorder
