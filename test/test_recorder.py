@@ -196,6 +196,23 @@ def test_back_to_back_episodes_each_get_their_own_start(live):
         assert [m.data for _, m in bag[topics.TASK]] == [f"put the red block in the box {k}"]
 
 
+def test_a_task_in_mid_episode_starts_the_next_bag(live):
+    """The arbiter aborts the running episode for the new task: the task is the next bag's first message (it
+    came while the old bag was open, before the metrics that open the next one)."""
+    graph, ros, out = live
+    start_episode(ros, out, "put the red block in the box")
+    time.sleep(0.5)
+    start_episode(ros, out, "put the blue block in the box")
+    assert ros.call(topics.EPISODE_END, SetBool, SetBool.Request(data=True)).success
+    wait_for(lambda: len(episode_folders(out)) == 2 and all(
+        json.loads((f / "summary.json").read_text())["closed"] for f in episode_folders(out)),
+        describe=lambda: summaries(out))
+    first, second = episode_folders(out)
+    assert json.loads((first / "summary.json").read_text())["result"] == "aborted"
+    bag = read_bag(second)
+    assert [m.data for _, m in bag[topics.TASK]] == ["put the blue block in the box"]
+    assert min(t for messages in bag.values() for t, _ in messages) == bag[topics.TASK][0][0]
+
 
 def test_a_restarted_arbiters_episodes_are_recorded(live):
     """A restarted arbiter numbers its episodes from 1 again: its first is an episode of its own (it was taken

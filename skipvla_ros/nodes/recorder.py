@@ -6,7 +6,8 @@ from the arbiter's ``/skipvla/metrics`` (a new episode number opens a bag; the e
 no longer ``running``, closes it ``postroll_s`` later) and ``/skipvla/mode``. While no bag is open it
 keeps the last ``preroll_s`` of messages and writes them first, so a bag starts with the task and the
 first mode switch (the post-roll of the previous episode ends early when a new task or an active mode
-comes). One folder per episode under ``output_dir``: ``ep<number>_<start time>/`` holds the
+comes; a task that comes while an episode runs, which the arbiter aborts for it, goes into the old bag and
+again first into the next). One folder per episode under ``output_dir``: ``ep<number>_<start time>/`` holds the
 bag (``metadata.yaml``, ``*.mcap``) and ``summary.json`` (task, result, reason, times, the final metrics,
 the mode switches, message counts).
 
@@ -125,6 +126,7 @@ class Recorder(Node):
         self.last_result: str | None = None
         self.recorded = 0                # bags closed
         self.preroll: deque[tuple[int, str, str, bytes]] = deque()
+        self.last_task: tuple[int, str, str, bytes] | None = None   # (t_ns, topic, type, raw) of the last task
         self.period = {t: 1.0 / r for t, r in rates.items()}
         self.last_write: dict[str, float] = {}
         self.written = 0
@@ -176,6 +178,8 @@ class Recorder(Node):
             self._on_metrics(deserialize_message(raw, cls), now)
         elif mode is not None:
             self._on_mode(mode, now)
+        if topic == topics.TASK:
+            self.last_task = (t_ns, topic, name, raw)
         if self.episode is not None:
             self._write(topic, name, raw, t_ns)
         else:
@@ -245,6 +249,10 @@ class Recorder(Node):
         except Exception as exc:  # a full disk, no permission: count it, record the next episode
             self._failed(f"open {folder}: {exc}")
             return
+        task = self.last_task
+        if task is not None and all(m[1] != topics.TASK for m in self.preroll) \
+                and self.get_clock().now().nanoseconds - task[0] < self.p.preroll_s * 1e9:
+            self._write(task[1], task[2], task[3], task[0])   # a task that came mid-episode (into the old bag)
         for t_ns, topic, name, raw in self.preroll:
             self._write(topic, name, raw, t_ns)
             if topic == topics.MODE:  # the switches before the bag opened (episode start)
