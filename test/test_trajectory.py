@@ -111,7 +111,16 @@ def test_a_command_that_ended_before_its_receipt_is_rejected():
     # Stamped 5 s back (another clock), 2 s long: the set-point would be at its last point on receipt.
     with pytest.raises(traj.TrajectoryRejected, match="before it was received"):
         traj.build(LIMITS, np.zeros(2), 95.0, ["a"], [2.0], [[0.5]], now=100.0)
-    assert traj.build(LIMITS, np.zeros(2), 99.0, ["a"], [2.0], [[0.5]], now=100.0).end_time == pytest.approx(101.0)
+
+
+
+def test_a_command_stamped_in_the_past_starts_on_receipt_whole():
+    # Stamped 1 s back, 2 s long: sampled from its stamp the set-point would jump half-way (0.25) on receipt.
+    late = traj.build(LIMITS, np.zeros(2), 99.0, ["a"], [2.0], [[0.5]], now=100.0)
+    assert np.allclose(late.sample(100.0), [0.0, 0.0]) and np.allclose(late.sample(101.0), [0.25, 0.0])
+    assert late.end_time == pytest.approx(102.0)
+    # In the future, it still waits for its stamp.
+    assert traj.build(LIMITS, np.zeros(2), 103.0, ["a"], [2.0], [[0.5]], now=100.0).end_time == pytest.approx(105.0)
 
 def test_rate_limit_turns_a_step_into_a_ramp_and_keeps_nan():
     out = traj.rate_limit(np.array([0.05]), np.array([[0.0], [0.0], [0.0], [0.0]]), np.array([0.02]))

@@ -136,7 +136,8 @@ def build(limits: JointLimits, current: np.ndarray, start_time: float, joint_nam
     from where they are moves them from there (checked from the set-point, every command a sender makes
     from the measured joints was rejected, and the held set-point kept the arm pinned: seen on `multi`).
     ``now``: the receipt time on the caller's clock; a command that ends before it is rejected (as JTC: a
-    stamp on another clock, or one delayed past its end, would jump the set-point to its last point).
+    stamp on another clock, or one delayed past its end, would jump the set-point to its last point), and one
+    stamped before it starts at it, whole (unlike JTC, which skips the part already elapsed: a jump).
     ``max_points``: 10 000 (100 s at 100 Hz; a planner trajectory has hundreds, a chunk tens): building one
     runs under the driver's lock, which its control loop needs.
     Raises :class:`TrajectoryRejected` with the reason.
@@ -169,6 +170,10 @@ def build(limits: JointLimits, current: np.ndarray, start_time: float, joint_nam
     if now is not None and start_time + times[-1] < now:
         raise TrajectoryRejected(f"the command ended {now - start_time - times[-1]:.3f} s before it was received"
                                  " (header.stamp on another clock, or a delayed command)", "in_the_past")
+    if now is not None:
+        # One stamped in the past but not over starts on receipt: JTC samples it at the stamp's time and so skips
+        # its elapsed part, a jump of the set-point (on the real arm, as fast as the motors' PD loop goes).
+        start_time = max(start_time, now)
     lo, hi = limits.lower[index], limits.upper[index]
     bad = np.argwhere((pos < lo - position_tolerance) | (pos > hi + position_tolerance))
     if bad.size:

@@ -24,9 +24,8 @@ Safety at the driver, whoever sends the commands:
   never makes the set-point jump); its first segment's velocity is checked from the measured position, so a
   set-point pressed into an obstacle moves back to the joints fast. Start time: the package's one rule for
   both drivers (``core.trajectory.start_time``: the header stamp, or the receipt when it is zero; a stamp in
-  the future holds until then). A command that ended before it was received is rejected (as JTC). NOTE: a
-  stamp in the past otherwise skips the elapsed part of the command, a set-point jump on the real arm; the
-  graph's senders stamp zero (the arbiter) or now (the expert driver).
+  the future holds until then). A command that ended before it was received is rejected (as JTC); one
+  stamped in the past but not over starts on receipt, whole (JTC skips its elapsed part: a set-point jump).
 - ``cmd_timeout`` [s], per controller (arm, gripper): when a trajectory is still moving and no new
   command for that controller has been received for ``cmd_timeout`` seconds, the driver abandons it and
   holds the set-point it last sent. So a command stream (VLA action chunks, replaced at the control
