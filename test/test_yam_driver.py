@@ -120,6 +120,45 @@ def test_the_robot_profile_starts_the_driver(tmp_path):
         assert graph.stop("yam_driver") == 0
 
 
+def test_a_step_of_ros_time_does_not_move_a_running_trajectory(tmp_path):
+    """The driver on ROS time from /clock (use_sim_time), stepped 5 s ahead mid-trajectory, as NTP steps the
+    system clock: the trajectory runs on (it jumped to its end when the driver sampled it on ROS time)."""
+    import threading
+
+    from rosgraph_msgs.msg import Clock
+
+    with Graph("sim.yaml", domain_id=rosenv.free_domain_id(), log_dir=tmp_path) as graph:
+        with graph.client("test_clock_step") as ros:
+            clock = ros.publisher("/clock", Clock)
+            offset, alive = [1000.0], [True]
+            t0 = time.monotonic()
+
+            def tick():
+                while alive[0]:
+                    clock.publish(Clock(clock=conversions.to_time(offset[0] + time.monotonic() - t0)))
+                    time.sleep(0.005)
+
+            ticker = threading.Thread(target=tick, daemon=True)
+            ticker.start()
+            try:
+                graph.start("yam_driver", params={"sim": True, "cmd_timeout": 0.0, "sim_initial_positions": READY,
+                                                  "use_sim_time": True})
+                connect(ros)
+                start = q_now(ros)[:6]
+                target = towards_middle(start, [0.6, 0, 0, 0, 0, 0])
+                ros.arm.publish(conversions.trajectory_msg(ARM, [3.0], [target]))   # stamp zero: on receipt
+                time.sleep(1.0)
+                offset[0] += 5.0
+                time.sleep(0.3)
+                progress = (q_now(ros)[0] - start[0]) / (target[0] - start[0])
+                assert 0.3 < progress < 0.65, progress      # 1.3 s of 3 on its own clock, not at its end
+                time.sleep(2.5)
+                assert q_now(ros)[0] == pytest.approx(target[0], abs=1e-3)
+            finally:
+                alive[0] = False
+                ticker.join(1.0)
+
+
 def test_the_driver_uses_only_what_the_real_arms_sdk_class_implements():
     """The tests run the SDK's SimRobot; the real arm is a MotorChainRobot, which has no get_joint_state (the
     base Robot's stub returns None: the driver read it, and on the real arm it could not start)."""

@@ -93,9 +93,12 @@ class Trajectory:
         return h00 * q0 + h10 * v0 + h01 * q1 + h11 * v1
 
 
-def start_time(stamp: float, now: float) -> float:
-    """When a command starts, as JTC reads ``header.stamp``: at the stamp, or on receipt when it is zero."""
-    return stamp if stamp > 0.0 else now
+def start_time(stamp: float, ros_now: float, now: float) -> float:
+    """When a command starts, as JTC reads ``header.stamp``: at the stamp, or on receipt when it is zero; on
+    the driver's own clock ``now`` (monotonic) by the offset from ROS time (``ros_now``) at receipt. The
+    drivers run their trajectories on the monotonic clock: a step of the system clock (NTP, a manual set)
+    moves ROS time, and it moved the set-point of a running trajectory by as much."""
+    return stamp - ros_now + now if stamp > 0.0 else now
 
 
 def hold(start_time: float, q: np.ndarray) -> Trajectory:

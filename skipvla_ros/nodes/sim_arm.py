@@ -141,7 +141,8 @@ class SimArm(Node):
             f" cameras {self.p.camera_rate_hz:.1f} Hz")
 
     def _now(self) -> float:
-        return self.get_clock().now().nanoseconds * 1e-9
+        """The trajectories' clock: monotonic (core.trajectory.start_time converts a command's stamp to it)."""
+        return time.monotonic()
 
     # ---- commands (JointTrajectoryController semantics, see core/trajectory.py) ----
     def _command(self, msg: JointTrajectory, limits: traj.JointLimits, which: str) -> None:
@@ -151,7 +152,8 @@ class SimArm(Node):
             arrays = exc
         with self.lock:
             now = self._now()
-            start = traj.start_time(conversions.from_time(msg.header.stamp), now)
+            ros_now = self.get_clock().now().nanoseconds * 1e-9
+            start = traj.start_time(conversions.from_time(msg.header.stamp), ros_now, now)
             # A new command continues from the current set-point (where the controller is commanding now),
             # so that a gripper squeezing a block or an arm lagging its command moves on without a jump.
             active = self.arm_traj if which == "arm" else self.grip_traj

@@ -26,6 +26,8 @@ Safety at the driver, whoever sends the commands:
   both drivers (``core.trajectory.start_time``: the header stamp, or the receipt when it is zero; a stamp in
   the future holds until then). A command that ended before it was received is rejected (as JTC); one
   stamped in the past but not over starts on receipt, whole (JTC skips its elapsed part: a set-point jump).
+  Trajectories run on the monotonic clock (a stamp is converted at receipt): a step of the system clock,
+  which ROS time follows, does not move a running one.
 - ``cmd_timeout`` [s], per controller (arm, gripper): when a trajectory is still moving and no new
   command for that controller has been received for ``cmd_timeout`` seconds, the driver abandons it and
   holds the set-point it last sent. So a command stream (VLA action chunks, replaced at the control
@@ -196,7 +198,8 @@ class YamDriver(Node):
                              gripper_limits_override=None if limits[0] == limits[1] else limits)
 
     def _now(self) -> float:
-        return self.get_clock().now().nanoseconds * 1e-9
+        """The trajectories' clock: monotonic (core.trajectory.start_time converts a command's stamp to it)."""
+        return time.monotonic()
 
     # ---- commands (JointTrajectoryController semantics, see core/trajectory.py) ----
     def _on_command(self, msg: JointTrajectory, which: str) -> None:
@@ -207,7 +210,8 @@ class YamDriver(Node):
             arrays = exc
         with self.lock:
             now = self._now()   # here: a command stamped zero starts now, not when the loop let go of the lock
-            start = traj.start_time(conversions.from_time(msg.header.stamp), now)
+            ros_now = self.get_clock().now().nanoseconds * 1e-9
+            start = traj.start_time(conversions.from_time(msg.header.stamp), ros_now, now)
             current = self.setpoint[ctrl.index].copy()
             # The first segment is checked from where the joints are (see core/trajectory.build).
             measured = self.measured[ctrl.index].copy()
