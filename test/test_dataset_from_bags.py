@@ -87,16 +87,23 @@ def converted(tmp_path_factory):
     shutil.copytree(episodes / "ep1_20261218T000000", failed)
     summary = json.loads((failed / "summary.json").read_text())
     recording.write_json(failed / "summary.json", {**summary, "episode": 2, "result": "timeout"})
+    # Two that cannot be used, skipped with the rest written: a summary cut short, a bag cut short.
+    shutil.copytree(episodes / "ep1_20261218T000000", episodes / "ep3_20261218T000200")
+    (episodes / "ep3_20261218T000200" / "summary.json").write_text('{"episode": 3, "task": "put the')
+    shutil.copytree(episodes / "ep1_20261218T000000", episodes / "ep4_20261218T000300")
+    mcap = next((episodes / "ep4_20261218T000300").glob("*.mcap"))
+    mcap.write_bytes(mcap.read_bytes()[: mcap.stat().st_size // 2])
     out = tmp_path_factory.mktemp("ds") / "ds"
     assert cli.main(["dataset-from-bags", str(episodes), "--out", str(out), "--params", "sim.yaml"]) == 0
     assert cli.main(["label", str(out)]) == 0
-    return out, observations
+    assert not (out.parent / ".ds.partial").exists()
+    return out, observations, episodes
 
 
 def test_bags_become_a_dataset_of_the_schema(converted):
     from skipvla_ros.training.dataset import SIDECAR, DemoDataset
 
-    out, observations = converted
+    out, observations, _ = converted
     ds = DemoDataset(out)
     assert ds.fps == 5 and len(ds.episodes) == 1                      # the timed-out episode is skipped
     assert len(ds) == observations - 2        # without its wrist image, with a bgr8 one; pre- and post-roll cut
@@ -128,5 +135,38 @@ def test_labels_of_the_converted_bags_find_the_grasp_and_the_release(converted):
 def test_no_episode_bag_is_a_clear_error(tmp_path):
     from skipvla_ros.training.from_bags import convert
 
+    (tmp_path / "episodes").mkdir()
     with pytest.raises(FileNotFoundError, match="no episode bags"):
-        convert(tmp_path, tmp_path / "ds", params_file="sim.yaml")
+        convert(tmp_path / "episodes", tmp_path / "ds", params_file="sim.yaml")
+
+
+def test_an_out_folder_over_the_bags_is_refused_and_the_bags_stay(converted, capsys):
+    _, _, episodes = converted
+    before = sorted(p.name for p in episodes.iterdir())
+    for out in (episodes, episodes.parent, episodes / "ep1_20261218T000000"):
+        assert cli.main(["dataset-from-bags", str(episodes), "--out", str(out), "--overwrite"]) == 2
+        assert "overlap" in capsys.readouterr().err
+    assert sorted(p.name for p in episodes.iterdir()) == before
+
+
+def test_a_conversion_stopped_half_way_leaves_no_dataset_and_keeps_the_old_one(converted, tmp_path, monkeypatch):
+    from skipvla_ros.training import from_bags
+
+    out, _, episodes = converted
+    old = tmp_path / "ds"
+    shutil.copytree(out, old)
+    calls = []
+
+    def stopped(*args):   # the second episode read: Ctrl-C
+        calls.append(args)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return read(*args)
+
+    read = from_bags.read_episode
+    monkeypatch.setattr(from_bags, "read_episode", stopped)
+    with pytest.raises(KeyboardInterrupt):
+        from_bags.convert(episodes, old, params_file="sim.yaml", include_failures=True, overwrite=True,
+                          progress=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"], list((tmp_path / ".ds.partial").rglob("*"))
+    assert (old / "meta" / "info.json").read_bytes() == (out / "meta" / "info.json").read_bytes()

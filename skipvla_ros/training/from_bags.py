@@ -17,7 +17,12 @@ recorder is repaired when the recorder starts again):
 - its state is the joint state nearest that stamp (none within ``max_state_gap_s``: the frame is dropped and
   counted), its action the next frame's state (where the arm was at the next frame: the bags hold the arm's
   commands as trajectories, not as targets per frame), its task the episode's (``summary.json``);
-- an episode whose result is not ``success`` is skipped unless ``include_failures``.
+- an episode whose result is not ``success`` is skipped unless ``include_failures``; so is one that cannot be
+  used (its summary or bag unreadable, no camera_info in it before the first episode written, images of
+  another size than the first's), with the reason in the returned summary; the rest are written.
+
+The dataset is written beside ``out`` and moved there once complete (a conversion that stops half way leaves
+none); ``out`` may not overlap the episodes' folder.
 
 The sidecar: the workspace camera's intrinsics from its camera_info, its extrinsics from the
 ``box_detector`` section of a params file (``camera_translation``, ``camera_quaternion``: the calibration
@@ -29,6 +34,8 @@ from __future__ import annotations
 import argparse
 import bisect
 import json
+import shutil
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -152,49 +159,70 @@ def convert(episodes: str | Path, out: str | Path, params_file: str = "yam.yaml"
     from skipvla_ros.nodes.box_detector import BoxDetectorParams
     from skipvla_ros.runner import node_params
 
-    folders = episode_folders(episodes)
+    root, out = Path(episodes).expanduser().resolve(), Path(out).expanduser().resolve()
+    if out == root or root in out.parents or out in root.parents:
+        raise ValueError(f"--out {out} and the episodes {root} overlap: the dataset goes elsewhere (with"
+                         " --overwrite it would delete the bags)")
+    if int(fps) < 1:
+        raise ValueError(f"fps {fps}: at least 1")
+    folders = episode_folders(root)
     if not folders:
         raise FileNotFoundError(f"{episodes}: no episode bags (folders with metadata.yaml) under it")
+    if out.exists() and not overwrite:
+        raise FileExistsError(f"{out} exists (pass --overwrite to replace it)")
+    # Written beside it and moved into place once complete: a conversion that stops half way (an error, Ctrl-C)
+    # leaves no dataset that looks finished, and an --overwrite keeps the old one until then.
+    partial = out.with_name(f".{out.name}.partial")
     extrinsics = {**{k: getattr(BoxDetectorParams(), k) for k in ("camera_translation", "camera_quaternion")},
                   **node_params(params_file, "box_detector")}
     T = transforms.pose_matrix(extrinsics["camera_translation"], extrinsics["camera_quaternion"])
     names = schema.Schema()
     ds, sizes = None, None
-    summary = {"dataset": str(Path(out).expanduser().resolve()), "fps": int(fps), "episodes": 0, "frames": 0,
+    summary = {"dataset": str(out), "fps": int(fps), "episodes": 0, "frames": 0,
                "skipped": {}, "incomplete": 0, "no_state": 0, "outside": 0, "unreadable": 0}
+    skipped = summary["skipped"]
     try:
         for folder in tqdm(folders, desc="convert", unit="episode", disable=not progress):
             summary_file = folder / "summary.json"
-            meta = json.loads(summary_file.read_text()) if summary_file.is_file() else {}
+            try:
+                meta = json.loads(summary_file.read_text()) if summary_file.is_file() else {}
+            except (OSError, ValueError) as exc:   # a summary cut short (a full disk), not JSON
+                skipped[folder.name] = f"summary.json unreadable: {exc}"
+                continue
             if meta.get("result") != "success" and not include_failures:
-                summary["skipped"][folder.name] = f"result {meta.get('result', 'unknown')!r}"
+                skipped[folder.name] = f"result {meta.get('result', 'unknown')!r}"
                 continue
             if not meta.get("task"):
-                summary["skipped"][folder.name] = "no task in summary.json"
+                skipped[folder.name] = "no task in summary.json"
                 continue
-            frames, counts = read_episode(folder, fps, max_state_gap_s)
+            try:
+                frames, counts = read_episode(folder, fps, max_state_gap_s)
+            except Exception as exc:   # a broken bag (rosbags' errors are many): this episode only
+                skipped[folder.name] = f"bag unreadable: {type(exc).__name__}: {exc}"
+                continue
             for key in ("incomplete", "no_state", "outside", "unreadable"):
                 summary[key] += counts[key]
             if len(frames) < 2:
-                summary["skipped"][folder.name] = f"{len(frames)} complete observations"
+                skipped[folder.name] = f"{len(frames)} complete observations"
                 continue
             shape = (frames[0]["workspace"].shape[:2], frames[0]["wrist"].shape[:2])
             if ds is None:
                 info = counts["info"]
                 if info is None:
-                    raise ValueError(f"{folder}: no workspace camera_info in the bag: let the recorder keep it too")
-                ds = schema.create(out, fps, *shape, overwrite=overwrite)
+                    skipped[folder.name] = "no workspace camera_info in the bag (let the recorder keep it too)"
+                    continue
+                ds = schema.create(partial, fps, *shape, overwrite=True)
                 sizes = shape
                 (h, w), (rh, rw) = shape
                 k = np.asarray(info.k, float)
                 schema.write_sidecar(
-                    out, {"width": w, "height": h, "fx": k[0], "fy": k[4], "cx": k[2], "cy": k[5],
-                          "T_base_camera_optical": T},
+                    partial, {"width": w, "height": h, "fx": k[0], "fy": k[4], "cx": k[2], "cy": k[5],
+                              "T_base_camera_optical": T},
                     {"width": rw, "height": rh},
-                    source=f"recorder bags of {Path(episodes).expanduser().resolve()}",
-                    params_file=str(params_file), fps=int(fps))
+                    source=f"recorder bags of {root}", params_file=str(params_file), fps=int(fps))
             elif shape != sizes:
-                raise ValueError(f"{folder}: images {shape} differ from the first episode's {sizes}")
+                skipped[folder.name] = f"images {shape} differ from the first episode's {sizes}"
+                continue
             for k, frame in enumerate(frames):
                 action = frames[min(k + 1, len(frames) - 1)]["state"]
                 ds.add_frame({names.workspace: frame["workspace"], names.wrist: frame["wrist"],
@@ -204,12 +232,20 @@ def convert(episodes: str | Path, out: str | Path, params_file: str = "yam.yaml"
                 ds.save_episode()
             summary["episodes"] += 1
             summary["frames"] += len(frames)
-    finally:
         if ds is not None:
             ds.stop_image_writer()
             ds.finalize()
+    except BaseException:
+        if ds is not None:   # closed first: lerobot writes its buffered metadata when the dataset is collected
+            ds.stop_image_writer()
+            ds.finalize()
+        shutil.rmtree(partial, ignore_errors=True)
+        raise
     if ds is None:
-        raise ValueError(f"{episodes}: no episode to write ({summary['skipped']})")
+        raise ValueError(f"{episodes}: no episode to write ({skipped})")
+    if out.exists():   # --overwrite: the old dataset goes only now
+        shutil.rmtree(out)
+    partial.replace(out)
     return summary
 
 
@@ -226,8 +262,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_cli(args) -> int:
-    summary = convert(args.episodes, args.out, params_file=args.params, fps=args.fps, include_failures=args.all,
-                      max_state_gap_s=args.max_state_gap, overwrite=args.overwrite)
+    try:
+        summary = convert(args.episodes, args.out, params_file=args.params, fps=args.fps,
+                          include_failures=args.all, max_state_gap_s=args.max_state_gap, overwrite=args.overwrite)
+    except (FileNotFoundError, FileExistsError, ValueError) as exc:
+        print(f"skipvla dataset-from-bags: error: {exc}", file=sys.stderr)
+        return 2
     for name, why in summary["skipped"].items():
         print(f"skipped {name}: {why}")
     print(f"{summary['dataset']}: {summary['episodes']} episodes, {summary['frames']} frames at {summary['fps']} fps;"
