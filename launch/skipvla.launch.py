@@ -23,10 +23,13 @@ from launch_ros.actions import Node
 def _nodes(context):
     share = get_package_share_directory("skipvla_ros")
     config = LaunchConfiguration("config").perform(context)
-    path = config if os.path.isabs(config) else os.path.join(share, "config", config)
+    path = config if os.path.isfile(config) else os.path.join(share, "config", config)
     with open(path) as f:
         names = [n.lstrip("/") for n in (yaml.safe_load(f) or {}) if n not in ("/**", "**")]
     wanted = [n for n in LaunchConfiguration("nodes").perform(context).split(",") if n]
+    unknown = sorted(set(wanted) - set(names))
+    if unknown:   # it would run on its defaults alone (yam_driver's: the real arm on can0)
+        raise RuntimeError(f"nodes:={','.join(unknown)} not in {path} (its nodes: {', '.join(names)})")
     return [Node(package="skipvla_ros", executable=name, name=name, parameters=[path], output="screen",
                  emulate_tty=True)
             for name in (wanted or names)]

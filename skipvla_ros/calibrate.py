@@ -236,9 +236,7 @@ def write_board_image(board: handeye.Board, path: str, dpi: int = 300) -> None:
 
 
 def run_cli(args) -> int:
-    import os
-
-    from skipvla_ros import conversions
+    from skipvla_ros import conversions, rosenv
     from skipvla_ros.client import RosClient
 
     board = handeye.Board.parse(args.board) if args.board else handeye.Board()
@@ -248,8 +246,11 @@ def run_cli(args) -> int:
         print(f"{args.board_image}: {board.squares_x} x {board.squares_y} squares, {w * 100:.1f} x {h * 100:.1f} cm"
               f" at 300 dpi; check the printed square is {board.square_m * 1000:.1f} mm")
         return 0
-    start = [float(v) for v in args.start.split(",")] if args.start else None
-    domain_id = args.domain_id if args.domain_id is not None else int(os.environ.get("ROS_DOMAIN_ID", "0"))
+    try:
+        start = [float(v) for v in args.start.split(",")] if args.start else None
+    except ValueError:
+        raise ValueError(f"--start {args.start!r}: seven comma-separated joint positions expected") from None
+    domain_id = rosenv.caller_domain_id(args.domain_id)
     with RosClient(domain_id, name="skipvla_calibrate") as ros:
         try:
             summary = run(ros, args.params, args.poses, args.rotation_deg, args.translation_m, args.velocity_scale,

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import pkgutil
 import sys
 
@@ -95,9 +96,22 @@ def main(argv: list[str] | None = None) -> int:
             module = getattr(module, attr)
         p = argparse.ArgumentParser(prog=f"skipvla {argv[0]}", description=COMMANDS[argv[0]][1])
         module.add_arguments(p)
-        return int(module.run_cli(p.parse_args(argv[1:])) or 0)
+        return _user_errors(p.prog, module.run_cli, p.parse_args(argv[1:]))
     args = parser.parse_args(argv)
-    return int(args.func(args) or 0)
+    return _user_errors(f"skipvla {argv[0] if argv else ''}".strip(), args.func, args)
+
+
+def _user_errors(prog: str, func, args) -> int:
+    """``func(args)``; what the user's input makes fail foreseeably (a file that is not there or not
+    writable, a value out of range, a timeout waiting on the graph) is one line and exit code 2, not a
+    traceback (``SKIPVLA_DEBUG=1``: the traceback too)."""
+    try:
+        return int(func(args) or 0)
+    except (OSError, ValueError) as exc:
+        if os.environ.get("SKIPVLA_DEBUG"):
+            raise
+        print(f"{prog}: error: {exc} ({type(exc).__name__}; SKIPVLA_DEBUG=1 shows the traceback)", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -28,13 +28,14 @@ import array
 import importlib
 import json
 import math
-import os
 import queue
 import re
 import sys
 import threading
 import time
 from types import SimpleNamespace
+
+from skipvla_ros import rosenv
 
 SUMMARY_THRESHOLD = 32  # numeric arrays longer than this are written as <N values> unless full
 REFRESH_S = 0.5
@@ -222,13 +223,6 @@ def format_status(mode: str | None, mode_for_s: float | None, mode_since_start: 
 # ---------------------------------------------------------------------------------------------------------
 # ROS side
 # ---------------------------------------------------------------------------------------------------------
-def _domain_id(args) -> int:
-    if args.domain_id is not None:
-        return args.domain_id
-    value = os.environ.get("ROS_DOMAIN_ID", "").strip()
-    return int(value) if value else 0
-
-
 def message_class(type_name: str):
     """``pkg/msg/Type`` (or ``pkg/Type``, ``pkg.msg.Type``) -> the Python message class."""
     parts = re.split(r"[/.]", type_name.strip())
@@ -281,7 +275,15 @@ def run_echo(args) -> int:
     from skipvla_ros import topics
     from skipvla_ros.client import RosClient
 
+    from rclpy.exceptions import InvalidTopicNameException
+    from rclpy.validate_full_topic_name import validate_full_topic_name
+
     topic = args.topic if args.topic.startswith("/") else "/" + args.topic
+    try:
+        validate_full_topic_name(topic)
+    except InvalidTopicNameException as exc:
+        print(f"skipvla echo: {exc}", file=sys.stderr)
+        return 2
     wanted = 1 if args.once else args.count
     if wanted is not None and wanted < 1:
         print("skipvla echo: --count must be at least 1", file=sys.stderr)
@@ -293,7 +295,7 @@ def run_echo(args) -> int:
         except ValueError as exc:
             print(f"skipvla echo: {exc}", file=sys.stderr)
             return 2
-    domain_id = _domain_id(args)
+    domain_id = rosenv.caller_domain_id(args.domain_id)
     ros = RosClient(domain_id, name="skipvla_echo")
     try:
         deadline = time.monotonic() + args.timeout
@@ -400,7 +402,7 @@ def run_status(args) -> int:
     from skipvla_ros import topics
     from skipvla_ros.client import RosClient
 
-    domain_id = _domain_id(args)
+    domain_id = rosenv.caller_domain_id(args.domain_id)
     view = _StatusView()
     ros = RosClient(domain_id, name="skipvla_status")
     try:

@@ -134,6 +134,20 @@ def release_domain_id(domain_id: int) -> None:
         os.close(fd)
 
 
+def caller_domain_id(explicit: int | None = None) -> int:
+    """The domain of a tool that joins a running graph: ``explicit`` (``--domain-id``), else the caller's
+    ``ROS_DOMAIN_ID``, else 0 (ROS's default). ValueError, with the reason, for one ROS would not take."""
+    if explicit is None:
+        value = os.environ.get("ROS_DOMAIN_ID", "").strip()
+        try:
+            explicit = int(value) if value else 0
+        except ValueError:
+            raise ValueError(f"ROS_DOMAIN_ID {value!r} is not a number") from None
+    if not 0 <= explicit <= 232:
+        raise ValueError(f"ROS domain id {explicit}: 0 to 232 (ROS 2's range on Linux)")
+    return explicit
+
+
 def ros_environment(domain_id: int | None = None, base: dict[str, str] | None = None) -> dict[str, str]:
     """The environment for a process of the graph.
 

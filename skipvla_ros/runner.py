@@ -236,6 +236,10 @@ def run(params_file: str, nodes: list[str] | None = None, domain_id: int | None 
         log_dir: str | None = None, duration: float | None = None) -> int:
     """``skipvla run``: start the nodes of ``params_file`` (or ``nodes``), wait until SIGINT/SIGTERM, the
     given duration, or a node's exit; stop them all. Returns 0, or 1 when a node died on its own."""
+    path = rosenv.config_path(params_file)
+    unknown = sorted(set(nodes or ()) - set(node_names(path)))
+    if unknown:   # it would run on its defaults alone (yam_driver's: the real arm on can0)
+        raise ValueError(f"--nodes {', '.join(unknown)}: not in {path} (its nodes: {', '.join(node_names(path))})")
     stop = {"signal": None}
 
     def on_signal(signum, _frame):

@@ -122,3 +122,21 @@ def test_a_closed_client_leaves_no_latched_message_behind():
                 inbox.wait(timeout=2.0)
     finally:
         rosenv.release_domain_id(domain)
+
+
+@pytest.mark.parametrize("argv, env, says", [
+    (["run", "sim.yaml", "--nodes", "sim_arm,yam_driver"], {}, "yam_driver: not in"),   # it would drive can0
+    (["run", "no_such_profile.yaml"], {}, "no config file"),
+    (["echo", "/1abc"], {}, "topic name"),
+    (["echo", "/skipvla/mode"], {"ROS_DOMAIN_ID": "abc"}, "ROS_DOMAIN_ID 'abc' is not a number"),
+    (["status", "--domain-id", "300"], {}, "0 to 232"),
+    (["calibrate-camera", "--board", "5x4,0.035"], {}, "board"),
+    (["calibrate-camera", "--start", "a,b"], {}, "--start"),
+    (["dataset-from-bags", "/no/such/episodes", "--out", "/tmp/skipvla_no_ds"], {}, "no episode bags"),
+])
+def test_the_clis_answer_bad_input_with_one_line_not_a_traceback(argv, env, says, capsys, monkeypatch):
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    assert cli.main(argv) == 2
+    err = capsys.readouterr().err
+    assert says in err and "Traceback" not in err, err
