@@ -116,10 +116,13 @@ def run(ros, params_file: str = "yam.yaml", poses: int = 15, rotation_deg: float
     """One calibration session (the module docstring) through ``ros`` (a :class:`~skipvla_ros.client.RosClient`
     in the arm's domain). Returns the summary that the JSON line carries; raises RuntimeError when it cannot
     go on (an arbiter up, the board not seen at the start, too few usable poses)."""
+    from skipvla_ros.core import planning
     from skipvla_ros.core.kinematics import Kinematics
     from skipvla_ros.nodes.camera_bridge import CameraBridgeParams
     from skipvla_ros.runner import node_params
 
+    if not 0.0 < velocity_scale <= 1.0:
+        raise ValueError(f"velocity scale {velocity_scale}: a fraction of the joint limits in (0, 1]")
     board = board or handeye.Board()
     bridge = {**vars(CameraBridgeParams()), **node_params(params_file, "camera_bridge")}
     planner = node_params(params_file, "planner")
@@ -166,12 +169,14 @@ def run(ros, params_file: str = "yam.yaml", poses: int = 15, rotation_deg: float
         elif pose[2, 3] < min_height_m:
             why = f"TCP {pose[2, 3]:.3f} m above the table, below {min_height_m} m"
         if why is None:
-            session.move(q)
-            image, k_matrix, dist, q_now = session.capture()
-            try:
+            try:   # a move or a capture that fails loses this pose only, not the pairs collected so far
+                session.move(q)
+                image, k_matrix, dist, q_now = session.capture()
                 view = handeye.board_pose(image, k_matrix, dist, board)
             except handeye.BoardNotFound as exc:
                 why = f"board not seen: {exc}"
+            except (TimeoutError, planning.PlanningError) as exc:
+                why = f"{type(exc).__name__}: {exc}"
         if why is not None:
             skipped.append(k)
             log(f"pose {k}/{poses}: skipped, {why}")

@@ -82,7 +82,18 @@ def test_board_pose_in_a_stand_in_image_and_a_clear_error_without_the_board():
         sim.close()
 
 
-def test_calibrate_camera_on_the_stand_in_finds_its_extrinsics(graph):
+def test_calibrate_camera_on_the_stand_in_finds_its_extrinsics(graph, monkeypatch):
+    """With one move that does not come to rest (a command refused, an obstacle): that pose is skipped, the
+    pairs collected before it are kept."""
+    moves, move = [], calibrate.Session.move
+
+    def third_move_fails(self, q_goal, timeout_s=10.0):
+        moves.append(q_goal)
+        if len(moves) == 3:
+            raise TimeoutError("the arm did not come to rest at the target (off by 0.300 rad)")
+        return move(self, q_goal, timeout_s)
+
+    monkeypatch.setattr(calibrate.Session, "move", third_move_fails)
     graph.start("sim_arm", params={"calibration_board": True, "workspace_width": 1280, "workspace_height": 960,
                                    "wrist_width": 64, "wrist_height": 48, "camera_rate_hz": 2.0})
     truth = node_params("sim.yaml", "sim_arm")
@@ -92,7 +103,8 @@ def test_calibrate_camera_on_the_stand_in_finds_its_extrinsics(graph):
         summary = calibrate.run(ros, "sim.yaml", poses=8, velocity_scale=0.5, start=yam_sim.BOARD_VIEW_Q,
                                 log=lines.append)
     found = transforms.pose_matrix(summary["camera_translation"], summary["camera_quaternion"])
-    assert summary["poses"] >= 8, lines
+    assert summary["poses"] >= 7, lines     # the start and 8 poses, one of them failed on purpose
+    assert 2 in summary["skipped"] and any("pose 2/8: skipped, TimeoutError" in line for line in lines), lines
     assert np.linalg.norm(found[:3, 3] - t_true[:3, 3]) < 0.005, summary
     assert _angle_deg(found, t_true) < 0.5, summary
     assert summary["residual_mm_max"] < 5.0 and summary["residual_deg_max"] < 1.0, summary
