@@ -191,6 +191,9 @@ def test_a_request_stamped_far_ahead_fails_at_once_and_blocks_nothing(vla):
     bad = vla.request(not_before=far)
     status = vla.status_of(bad, timeout=5)
     assert status.level == DiagnosticStatus.ERROR and "ahead of this node's clock" in status.message
+    # On /diagnostics at once too, as every request error is (README's topic contract)
+    vla.diag.wait(lambda a: any(s.hardware_id == bad and s.level == DiagnosticStatus.ERROR for s in a.status),
+                  timeout=2)
     good = vla.request()
     vla.chunks.wait(lambda m: m.header.frame_id == good, timeout=20)
 

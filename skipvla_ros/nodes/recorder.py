@@ -62,7 +62,8 @@ class RecorderParams:
     full_rate_topics: list = params.param(
         [topics.ARM_COMMAND, topics.GRIPPER_COMMAND, topics.MODE, topics.METRICS, topics.TASK, topics.ESTOP,
          topics.SIM_TASK_SUCCESS, topics.PLANNER_REQUEST, topics.PLANNER_TRAJECTORY, topics.PLANNER_STATUS,
-         topics.VLA_REQUEST, topics.VLA_ACTION_CHUNK, topics.VLA_STATUS, topics.DIAGNOSTICS, topics.BOXES],
+         topics.VLA_REQUEST, topics.VLA_FEATURES_REQUEST, topics.VLA_ACTION_CHUNK, topics.VLA_STATUS,
+         topics.DIAGNOSTICS, topics.BOXES],
         "topics recorded at full rate (each one of skipvla_ros.nodes.recorder.KNOWN)")
     downsampled_topics: list = params.param(
         [f"{topics.JOINT_STATES}=20", f"{topics.OBS_WORKSPACE_RGB}=1", f"{topics.OBS_WRIST_RGB}=1"],

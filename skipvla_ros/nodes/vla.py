@@ -253,7 +253,7 @@ class VlaNode(Node):
             reason = (f"{kind} request {msg.frame_id!r} stamped {lead:.1f} s ahead of this node's clock"
                       f" (max_request_lead_s {self.p.max_request_lead_s:.0f}): is the requester's clock synced?")
             self._reject("request", reason)
-            self._status(request, DiagnosticStatus.ERROR, reason, {})
+            self._error(request, reason)
             return
         with self.lock:
             accept = self.pending < self.p.queue_size + 1
