@@ -20,15 +20,15 @@ def node_params(name: str) -> type | None:
 
 
 def add_arguments(parser) -> None:
-    parser.add_argument("nodes", nargs="*", help=f"nodes (default: all of {', '.join(NODES)})")
+    parser.add_argument("nodes", nargs="*", metavar="NODE", help=f"nodes (default: all of {', '.join(NODES)})")
 
 
 def run_cli(args) -> int:
+    unknown = [name for name in args.nodes if name not in NODES]
+    if unknown:
+        raise ValueError(f"no node {', '.join(unknown)}: one of {', '.join(NODES)}")
     for name in args.nodes or NODES:
-        try:
-            cls = node_params(name)
-        except ModuleNotFoundError:
-            continue
+        cls = node_params(name)
         if cls is None:
             continue
         print(f"\n### `{name}`\n\n| parameter | default | meaning |\n|---|---|---|")

@@ -28,7 +28,11 @@ def load(root: str | Path) -> tuple[list[Row], list[str]]:
     groups: dict[tuple[str, str], list[EpisodeRecord]] = {}
     left_out = []
     for path in sorted(Path(root).expanduser().glob("*/summary.json")):
-        summary = json.loads(path.read_text())
+        try:
+            summary = json.loads(path.read_text())
+        except (OSError, ValueError):   # cut short (a full disk): left out, named
+            left_out.append(path.parent.name)
+            continue
         metrics = summary.get("metrics") or {}
         result = summary.get("result") or metrics.get("result") or RUNNING
         if result == RUNNING or "wall_time_s" not in metrics:
@@ -51,8 +55,9 @@ def speedups(rows: list[Row]) -> dict[str, dict[str, float]]:
     out: dict[str, dict[str, float]] = {}
     for base in (r for r in rows if r.mode == "vla_only" and r.wall):
         for row in (r for r in rows if r.task == base.task and r.mode != "vla_only" and r.wall):
-            ratio = statistics.median(base.wall) / statistics.median(row.wall)
-            out.setdefault(base.task, {})[row.mode] = round(ratio, 3)
+            median = statistics.median(row.wall)
+            if median > 0:
+                out.setdefault(base.task, {})[row.mode] = round(statistics.median(base.wall) / median, 3)
     return out
 
 

@@ -133,6 +133,7 @@ def test_a_closed_client_leaves_no_latched_message_behind():
     (["calibrate-camera", "--board", "5x4,0.035"], {}, "board"),
     (["calibrate-camera", "--start", "a,b"], {}, "--start"),
     (["dataset-from-bags", "/no/such/episodes", "--out", "/tmp/skipvla_no_ds"], {}, "no episode bags"),
+    (["params", "arbitr"], {}, "no node arbitr"),
 ])
 def test_the_clis_answer_bad_input_with_one_line_not_a_traceback(argv, env, says, capsys, monkeypatch):
     for key, value in env.items():

@@ -25,6 +25,8 @@ def episodes(tmp_path):
     summary(tmp_path / "ep0006_x", "put the cup on the plate", "skipvla", "success", 7.0)
     (tmp_path / "ep0007_x").mkdir()         # killed mid-episode: no final result yet
     recording.write_json(tmp_path / "ep0007_x" / "summary.json", {"task": red, "result": "running", "metrics": {}})
+    (tmp_path / "ep0008_x").mkdir()         # a summary cut short (a full disk)
+    (tmp_path / "ep0008_x" / "summary.json").write_text('{"task": "put the red')
     return tmp_path
 
 
@@ -38,7 +40,7 @@ def test_report_tabulates_per_task_and_mode_with_the_speedup(episodes, tmp_path_
     assert single["vla_only"]["sr"] == 1.0 and single["vla_only"]["wall_s_median"] == 21.0
     assert result["speedup"] == {"single": {"skipvla": pytest.approx(21 / 11, abs=1e-3)}}
     assert result["rows"]["put the cup on the plate"]["skipvla"]["n"] == 1      # a task of the lab's own
-    assert result["left_out"] == 1 and "left out (no final result): ep0007_x" in printed
+    assert result["left_out"] == 2 and "left out (no final result): ep0007_x, ep0008_x" in printed
     assert "single: speedup over vla_only (median wall time) skipvla 1.91x" in printed
     assert (out / "cdf.png").stat().st_size > 1000
 
