@@ -68,12 +68,13 @@ def _string(s: str) -> str:
     if any(ord(c) < 0x20 or ord(c) == 0x7F for c in s):
         return json.dumps(s)  # a double-quoted YAML scalar with escapes
     plain = bool(_PLAIN.match(s)) and s == s.strip() and s.lower() not in _YAML_WORDS and not s.startswith("-")
-    for number in (float, lambda text: int(text, 0)):  # a number would be read back as a number
+    if plain:   # a number, .inf / .nan, a date would be read back as one
+        import yaml
+
         try:
-            number(s)
+            plain = yaml.safe_load(s) == s
+        except yaml.YAMLError:
             plain = False
-        except ValueError:
-            pass
     return s if plain else "'" + s.replace("'", "''") + "'"
 
 
@@ -297,6 +298,7 @@ def run_echo(args) -> int:
             return 2
     domain_id = rosenv.caller_domain_id(args.domain_id)
     ros = RosClient(domain_id, name="skipvla_echo")
+    dropped = [0]
     try:
         deadline = time.monotonic() + args.timeout
         # The type from the graph and the publishers (for the QoS): wait until the topic has a publisher.
@@ -314,6 +316,10 @@ def run_echo(args) -> int:
                     return 1
                 break  # no publisher yet: subscribe anyway (best effort, volatile: matches any publisher)
             time.sleep(0.05)
+        given = args.type and f"{msg_type.__module__.split('.')[0]}/msg/{msg_type.__name__}"
+        if given and types and given not in types:
+            print(f"skipvla echo: {topic} is {', '.join(types)} in the graph, not --type {args.type}", file=sys.stderr)
+            return 2
         if msg_type is None:
             if len(types) > 1:
                 print(f"skipvla echo: {topic} has several types {types}: pick one with --type", file=sys.stderr)
@@ -324,8 +330,17 @@ def run_echo(args) -> int:
                 print(f"skipvla echo: {exc}", file=sys.stderr)
                 return 1
         qos = topics.qos(args.qos) if args.qos else compatible_qos([p.qos_profile for p in publishers])
-        received: queue.Queue = queue.Queue()
-        ros.node.create_subscription(msg_type, topic, received.put, qos)
+        # Bounded: a terminal slower than the topic (--full on images) drops messages, counted, as a DDS queue
+        # would, instead of growing without end.
+        received: queue.Queue = queue.Queue(maxsize=100)
+
+        def keep(msg) -> None:
+            try:
+                received.put_nowait(msg)
+            except queue.Full:
+                dropped[0] += 1
+
+        ros.node.create_subscription(msg_type, topic, keep, qos)
         printed = 0
         while wanted is None or printed < wanted:
             try:
@@ -345,6 +360,9 @@ def run_echo(args) -> int:
         return 0
     finally:
         ros.close()
+        if dropped[0]:
+            print(f"skipvla echo: {dropped[0]} message(s) dropped: the terminal was slower than {topic}",
+                  file=sys.stderr)
 
 
 def add_status_arguments(parser) -> None:

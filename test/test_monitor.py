@@ -88,7 +88,8 @@ def test_large_numeric_arrays_are_summarised_unless_full():
 
 def test_strings_are_quoted_where_yaml_would_misread_them():
     for value, shown in (("idle", "idle"), ("", "''"), ("1.0", "'1.0'"), ("true", "'true'"), ("a: b", "'a: b'"),
-                         ("it's", "it's"), ("two\nlines", '"two\\nlines"')):
+                         ("it's", "it's"), ("two\nlines", '"two\\nlines"'), (".inf", "'.inf'"), (".NaN", "'.NaN'"),
+                         ("2026-12-23", "'2026-12-23'"), ("0x1F", "'0x1F'"), ("1_000", "'1_000'")):
         assert monitor.format_message(String(data=value)) == f"data: {shown}"
 
 
@@ -164,10 +165,12 @@ def test_echo_and_status_of_an_idle_arbiter(graph):
     env = rosenv.ros_environment(graph.domain_id)
     procs = [start(env, "echo", "/skipvla/mode", "--once", "--timeout", "30"),
              start(env, "echo", "skipvla/mode", "--type", "std_msgs/msg/String", "--once", "--timeout", "30"),
-             start(env, "status", "--once", "--timeout", "8")]
-    (rc1, echo1, err1), (rc2, echo2, err2), (rc3, status, err3) = [finish(p) for p in procs]
+             start(env, "status", "--once", "--timeout", "8"),
+             start(env, "echo", "/skipvla/mode", "--type", "std_msgs/Bool", "--once", "--timeout", "30")]
+    (rc1, echo1, err1), (rc2, echo2, err2), (rc3, status, err3), (rc4, _, err4) = [finish(p) for p in procs]
     assert (rc1, echo1) == (0, "data: idle\n---\n"), err1
     assert (rc2, echo2) == (0, "data: idle\n---\n"), err2
+    assert rc4 == 2 and "is std_msgs/msg/String in the graph, not --type std_msgs/Bool" in err4, err4
     assert rc3 == 0, err3
     assert f"ROS_DOMAIN_ID={graph.domain_id}" in status
     assert mode_line(status).split()[1] == "idle"
