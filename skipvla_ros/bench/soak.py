@@ -140,17 +140,18 @@ def main(argv: list[str] | None = None) -> int:
             timeout = experiment.TIMEOUTS[args.task] + 30.0
             first = runner.run(experiment.TASKS[args.task], timeout_s=timeout)  # warm-up: caches, allocators
             log(f"warm-up episode: {first.result} in {first.wall_s:.1f} s")
-            sampler.sample()
             since = time.monotonic()
+            sampler.sample()          # the start sample: at or after ``since``, so growth() counts it
             counts0 = snapshot()
             sampler.start()
             deadline = since + minutes * 60.0
+            unended = 0
             while time.monotonic() < deadline:
                 try:
                     record = runner.run(experiment.TASKS[args.task], timeout_s=timeout)
                 except TimeoutError as exc:
                     log(f"episode did not end: {exc}")
-                    record = None
+                    record, unended = None, unended + 1
                 if record is not None:
                     episodes.append(record)
                     log(f"episode {len(episodes)}: {record.result} in {record.wall_s:.1f} s,"
@@ -173,13 +174,15 @@ def main(argv: list[str] | None = None) -> int:
     folders = sorted(p for p in records.iterdir() if p.is_dir() and p.name.startswith("ep")) if records.is_dir() else []
     complete = [p for p in folders if recording.is_complete(p) and (p / "summary.json").is_file()]
     results = [r.result for r in episodes]
+    successes = [r.wall_s for r in episodes if r.success]
     result.update({
         "minutes": round(elapsed / 60.0, 2),
         "rss_growth_max": max((g["growth"] for g in growth.values()), default=None),
         "crashes": sum(crashes.values()), "episodes": len(episodes),
         "successes": results.count("success"), "results": {r: results.count(r) for r in sorted(set(results))},
         "faults": sum(int(r.metrics.get("faults", 0)) for r in episodes),
-        "wall_s_median": round(statistics.median([r.wall_s for r in episodes]), 2) if episodes else None,
+        # over the successes, as the e2e table and report have it
+        "wall_s_median": round(statistics.median(successes), 2) if successes else None,
         "camera_frames": frames, "dropped_frames": max(frames - sets, 0),
         "dropped_frame_rate": round(max(frames - sets, 0) / frames, 4) if frames else None,
         "camera_bridge_rejected": counts1["rejected"] - counts0["rejected"],
@@ -187,7 +190,9 @@ def main(argv: list[str] | None = None) -> int:
         # the driver and was rejected there
         "arbiter_rejected": counts1["arbiter_rejected"] - counts0["arbiter_rejected"],
         "driver_rejected": counts1["driver_rejected"] - counts0["driver_rejected"],
-        "records": len(folders), "records_expected": len(episodes) + 1, "records_complete": len(complete),
+        # every episode the arbiter began, the warm-up and those that did not end in time included (the recorder
+        # writes a folder for each)
+        "records": len(folders), "records_expected": len(episodes) + unended + 1, "records_complete": len(complete),
         "crashed_nodes": crashes, "rss": growth,
         "task": args.task, "mode": args.mode, "latency_s": args.latency, "load_avg_1m": round(os.getloadavg()[0], 2),
         "note": "PyBullet arm and scripted-expert VLA are stand-ins",
