@@ -169,14 +169,16 @@ def run(ros, params_file: str = "yam.yaml", poses: int = 15, rotation_deg: float
         elif pose[2, 3] < min_height_m:
             why = f"TCP {pose[2, 3]:.3f} m above the table, below {min_height_m} m"
         if why is None:
-            try:   # a move or a capture that fails loses this pose only, not the pairs collected so far
+            try:   # a move that fails loses this pose only, not the pairs collected so far
                 session.move(q)
-                image, k_matrix, dist, q_now = session.capture()
+            except (TimeoutError, planning.PlanningError) as exc:
+                why = f"{type(exc).__name__}: {exc}"
+        if why is None:
+            image, k_matrix, dist, q_now = session.capture()   # no image: the camera is gone, the session ends
+            try:
                 view = handeye.board_pose(image, k_matrix, dist, board)
             except handeye.BoardNotFound as exc:
                 why = f"board not seen: {exc}"
-            except (TimeoutError, planning.PlanningError) as exc:
-                why = f"{type(exc).__name__}: {exc}"
         if why is not None:
             skipped.append(k)
             log(f"pose {k}/{poses}: skipped, {why}")

@@ -106,7 +106,8 @@ def run_full(args) -> int:
     print(experiment.table(rows))
     plot = experiment.cdf_plot(rows, out / f"cdf_{args.task}.png",
                                f"PyBullet YAM stand-in, scripted-expert VLA stand-in, latency {args.latency:.2f} s")
-    print(f"\nCDF of success against wall-clock budget: {plot}")
+    if plot is not None:
+        print(f"\nCDF of success against wall-clock budget: {plot}")
     if aborted is not None:
         print(f"\nskipvla demo: ABORTED {aborted}", flush=True)
         return 1

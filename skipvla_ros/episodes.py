@@ -18,6 +18,10 @@ from skipvla_ros.client import RosClient
 from skipvla_ros.core.episode import PLANNER, RUNNING, VLA
 
 
+class EpisodeTimeout(TimeoutError):
+    """An episode that began (the arbiter had its task) and gave no result in time."""
+
+
 @dataclass
 class EpisodeRecord:
     success: bool
@@ -77,7 +81,7 @@ class EpisodeRunner:
                 first = next((k for k, m in enumerate(modes) if m in (PLANNER, VLA)), len(modes))
                 modes = modes[first:]
                 return EpisodeRecord(values["result"] == "success", values["result"], values, modes, layout)
-        raise TimeoutError(f"episode of {task!r} not finished within {timeout_s:.0f} s")
+        raise EpisodeTimeout(f"episode of {task!r} not finished within {timeout_s:.0f} s")
 
 
 def task_readers(graph) -> list[str]:

@@ -199,8 +199,11 @@ def table(rows: list[Row]) -> str:
     return "\n".join(lines)
 
 
-def cdf_plot(rows: list[Row], path: str | Path, title: str) -> Path:
-    """Success rate against wall-clock budget, one panel per task, one line per mode."""
+def cdf_plot(rows: list[Row], path: str | Path, title: str) -> Path | None:
+    """Success rate against wall-clock budget, one panel per task, one line per mode; None without rows (a
+    run aborted before its first mode ran)."""
+    if not rows:
+        return None
     import matplotlib
 
     matplotlib.use("Agg")

@@ -73,7 +73,7 @@ def _string(s: str) -> str:
 
         try:
             plain = yaml.safe_load(s) == s
-        except yaml.YAMLError:
+        except Exception:   # YAMLError, or ValueError for a date that is none (2026-13-45)
             plain = False
     return s if plain else "'" + s.replace("'", "''") + "'"
 

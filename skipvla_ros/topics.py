@@ -57,7 +57,7 @@ MODE = "/skipvla/mode"
 METRICS = "/skipvla/metrics"
 EPISODE_START = "/skipvla/episode/start"
 EPISODE_END = "/skipvla/episode/end"
-ESTOP = "/skipvla/estop"                 # std_msgs/Bool: true stops; only ESTOP_RESET clears it
+ESTOP = "/skipvla/estop"                 # std_msgs/Bool: true stops; the arbiter: only ESTOP_RESET clears it
 ESTOP_RESET = "/skipvla/estop/reset"     # std_srvs/Trigger
 
 

@@ -123,4 +123,5 @@ def check_estop(ros, name_prefix: str) -> None:
     move_arm(ros, goal, duration=1.0, settle=0.5)
     assert abs(q_now(ros)[0] - goal[0]) < 2e-3
     diagnostic_values(ros, name_prefix, lambda kv: kv["estop"] == "off")
-    move_arm(ros, start, duration=1.5, settle=0.5)   # back where it was, for the module's next test
+    move_arm(ros, start, duration=0.9, settle=0.5)   # back where it was, for the module's next test (within
+    assert np.abs(q_now(ros)[:6] - start).max() < 2e-3   # yam_driver's cmd_timeout of its tests, 1 s)

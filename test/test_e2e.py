@@ -100,6 +100,7 @@ class FakeGraph:
         (tmp_path / "vla.log").write_text("loading the policy\nSegmentation fault\n")
         self.nodes = {"vla": type("Node", (), {"log_path": tmp_path / "vla.log"})()}
         self.calls: list[str] = []
+        self.arbiter_fails = False
 
     def stop(self, name):
         self.calls.append(f"stop {name}")
@@ -107,6 +108,8 @@ class FakeGraph:
     def start(self, name):
         self.calls.append(f"start {name}")
         if name == "arbiter":
+            if self.arbiter_fails:
+                raise RuntimeError("arbiter exited with code 1 while starting")
             self.started.append(dict(self.overrides["arbiter"]))
 
     def crashed(self):
@@ -204,3 +207,12 @@ def test_an_episode_wait_ends_when_the_check_raises():
     with pytest.raises(RuntimeError, match="arbiter"):
         runner.run("a task", timeout_s=60.0)
     assert time.monotonic() - tic < 5.0
+
+
+def test_an_abort_before_the_first_episode_leaves_no_rows_and_no_plot(fake_graph, tmp_path):
+    fake_graph.arbiter_fails = True
+    with pytest.raises(experiment.ExperimentAborted, match="while starting") as aborted:
+        experiment.run_modes(fake_graph, "single", ["skipvla", "vla_only"], 2, 0.25, log=lambda _: None)
+    assert aborted.value.rows == []
+    assert experiment.cdf_plot(aborted.value.rows, tmp_path / "cdf.png", "t") is None
+    assert experiment.table([]).count("\n") == 1     # the header alone

@@ -89,7 +89,7 @@ def test_large_numeric_arrays_are_summarised_unless_full():
 def test_strings_are_quoted_where_yaml_would_misread_them():
     for value, shown in (("idle", "idle"), ("", "''"), ("1.0", "'1.0'"), ("true", "'true'"), ("a: b", "'a: b'"),
                          ("it's", "it's"), ("two\nlines", '"two\\nlines"'), (".inf", "'.inf'"), (".NaN", "'.NaN'"),
-                         ("2026-12-23", "'2026-12-23'"), ("0x1F", "'0x1F'"), ("1_000", "'1_000'")):
+                         ("2026-12-23", "'2026-12-23'"), ("2026-13-45", "'2026-13-45'"), ("0x1F", "'0x1F'"), ("1_000", "'1_000'")):
         assert monitor.format_message(String(data=value)) == f"data: {shown}"
 
 

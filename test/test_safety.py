@@ -244,6 +244,7 @@ def test_estop_holds_within_a_period_refuses_tasks_until_reset(graph):
     graph.start("arbiter", params={"mode": "skipvla", "timeout_s": 60.0})
     with graph.client("test_estop") as ros:
         js = ros.subscribe(topics.JOINT_STATES, JointState, maxlen=500)
+        released = ros.subscribe(topics.ESTOP, Bool, qos="events")
         _wire(ros)
         js.wait(timeout=10)
         ros.task_pub.publish(String(data=TASK))
@@ -275,12 +276,13 @@ def test_estop_holds_within_a_period_refuses_tasks_until_reset(graph):
         later = js.wait(timeout=2, new=True)
         q_later = conversions.joint_positions(later, ALL)
         # At rest (JTC's stopped_velocity_tolerance 0.01) at the held position (the measured one at the stop:
-        # back by the tracking lag, as JTC holds), far from the trajectory's goal. The episode's end sends the
-        # hold again from the freshest joint state: the arm rests at the last one.
+        # back by the tracking lag, as JTC holds), far from the trajectory's goal. sim_arm holds on the e-stop
+        # itself, where it measures the arm, and refuses the arbiter's holds (of a joint state a few ms older:
+        # at 0.5 rad/s a few mrad apart).
         holds = [m for _, m in ros.arm_commands.items if len(m.points) == 1]
         assert all(np.allclose(m.points[0].velocities, 0.0) for m in holds)
         assert np.all(np.abs(later.velocity[:6]) < 0.01), later.velocity
-        assert np.allclose(q_later[:6], holds[-1].points[0].positions, atol=0.005)
+        assert np.allclose(q_later[:6], holds[-1].points[0].positions, atol=0.02)
         assert q_later[0] < goal[0] - 0.3
         # No requests while e-stopped; a task is refused; `false` does not clear it.
         n_plans, n_chunks = ros.plan_requests.count, ros.vla_requests.count
@@ -289,8 +291,10 @@ def test_estop_holds_within_a_period_refuses_tasks_until_reset(graph):
         time.sleep(0.5)
         assert ros.modes.last().data == "estop"
         assert (ros.plan_requests.count, ros.vla_requests.count) == (n_plans, n_chunks)
-        # Only the reset clears it; then an episode runs again.
+        # Only the reset clears it, and it releases the drivers' e-stops (false); then an episode runs again.
+        released.clear()
         assert ros.call(topics.ESTOP_RESET, Trigger).success
+        released.wait(lambda m: not m.data, timeout=2)
         wait_until(lambda: ros.modes.last().data == "idle")
         assert not ros.call(topics.ESTOP_RESET, Trigger).success
         ros.task_pub.publish(String(data=TASK))

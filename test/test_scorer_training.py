@@ -167,5 +167,5 @@ def test_train_scorer_feeds_the_policy_as_the_vla_node_does(recorded, trained, t
     assert "VL tokens: 0 computed" not in capsys.readouterr().out      # not the default feeding's cache
     assert TargetScorer.load(out).meta["train"]["config"]["feature_map"] == swapped
     assert evaluate_dataset(out, recorded, tiny_policy, progress=False)["frames"] > 0
-    with pytest.raises(ValueError, match="has no observation in the feature map"):
-        cli.main(base + ["observation.images.workspace=workspace"])
+    assert cli.main(base + ["observation.images.workspace=workspace"]) == 2
+    assert "has no observation in the feature map" in capsys.readouterr().err

@@ -98,7 +98,7 @@ def main(argv: list[str] | None = None) -> int:
     from diagnostic_msgs.msg import DiagnosticArray
 
     from skipvla_ros import experiment, recording, topics
-    from skipvla_ros.episodes import EpisodeRunner, task_readers
+    from skipvla_ros.episodes import EpisodeRunner, EpisodeTimeout, task_readers
     from skipvla_ros.runner import Graph, node_names
 
     if bool(args.policy) != bool(args.scorer):
@@ -149,9 +149,12 @@ def main(argv: list[str] | None = None) -> int:
             while time.monotonic() < deadline:
                 try:
                     record = runner.run(experiment.TASKS[args.task], timeout_s=timeout)
-                except TimeoutError as exc:
+                except EpisodeTimeout as exc:   # begun, so recorded (not a task no node took)
                     log(f"episode did not end: {exc}")
                     record, unended = None, unended + 1
+                except TimeoutError as exc:
+                    log(f"episode did not begin: {exc}")
+                    record = None
                 if record is not None:
                     episodes.append(record)
                     log(f"episode {len(episodes)}: {record.result} in {record.wall_s:.1f} s,"

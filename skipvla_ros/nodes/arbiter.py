@@ -16,7 +16,7 @@ E-stop: ``/skipvla/estop`` (std_msgs/Bool) ``true`` holds the arm at once (first
 own executor thread, before any lock; the time from the e-stop's publication to the hold is logged and on
 ``/diagnostics`` as ``estop_hold_ms``), then ends a running episode (result ``estop``); tasks are refused while
 it lasts. ``false`` does not clear it: only the ``/skipvla/estop/reset`` service (std_srvs/Trigger) does, back
-to ``idle``. Bad input (malformed joint states, plans, chunks, statuses, tasks) is logged with the reason and
+to ``idle``, and it publishes ``false`` on ``/skipvla/estop`` then, which releases the drivers' own e-stops. Bad input (malformed joint states, plans, chunks, statuses, tasks) is logged with the reason and
 counted per reason on ``/diagnostics``; it never moves the arm.
 """
 
@@ -140,6 +140,8 @@ class Arbiter(Node):
         self.plan_req_pub = self.create_publisher(Header, topics.PLANNER_REQUEST, topics.qos("events"))
         self.vla_req_pub = self.create_publisher(Header, topics.VLA_REQUEST, topics.qos("events"))
         self.diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.qos("events"))
+        # The reset releases the drivers' own e-stops too (they hold from `true` until `false`).
+        self.estop_pub = self.create_publisher(Bool, topics.ESTOP, topics.qos("events"))
         self.core = arb.Arbitration(self.p, self, self._now)
         self.create_subscription(JointState, topics.JOINT_STATES, self._on_joint_state, topics.qos("state"))
         self.create_subscription(JointTrajectory, topics.PLANNER_TRAJECTORY, self._on_plan, topics.qos("events"))
@@ -312,6 +314,8 @@ class Arbiter(Node):
     def _on_estop_reset(self, _request, response):
         with self.lock:
             cleared = self.core.estop_reset()
+        if cleared:
+            self.estop_pub.publish(Bool(data=False))
         response.success, response.message = (True, "e-stop cleared; idle") if cleared else (False, "not e-stopped")
         return response
 

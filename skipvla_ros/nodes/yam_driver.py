@@ -38,8 +38,8 @@ Safety at the driver, whoever sends the commands:
   cut short unless its sender re-sends it (the remaining part) before the timeout.
 - E-stop, the driver's own (whatever the arbiter does): ``/skipvla/estop`` ``true`` holds the arm where it
   is measured (as JTC holds) and the gripper at its set-point (a squeezed block stays held), and every
-  command is refused (counted as ``rejected_<arm|gripper>_estop``) until ``false``. The arbiter stays
-  stopped until its ``/skipvla/estop/reset``; the driver needs only the release.
+  command is refused (counted as ``rejected_<arm|gripper>_estop``) until ``false``, which the arbiter's
+  ``/skipvla/estop/reset`` publishes (the arbiter itself stays stopped until then).
 - When the SDK fails (an exception, or its motor thread is gone), the error is logged and counted, and
   /joint_states stops (no stale state is published) while /diagnostics reports ERROR.
 - On shutdown (SIGINT, SIGTERM): the control loop stops, the last set-point is held for
