@@ -80,6 +80,9 @@ def test_joint_limits():
                                 "gripper": {"velocity": 0.1}})
     assert np.allclose(narrowed.velocity, [2, 2, 2, 2, 2, 3, 0.1])
     assert narrowed.lower[5] == -1.0 and narrowed.upper[5] == pytest.approx(2.0944)   # only narrows
+    # The joint's entry wins over its group's whatever their order (a params file's order is the user's)
+    joint_first = rm.joint_limits({"joint1": {"velocity": 1.0}, "arm": {"velocity": 2.0}})
+    assert np.allclose(joint_first.velocity[:6], [1, 2, 2, 2, 2, 2])
     with pytest.raises(ValueError):
         rm.joint_limits({"joint9": {"velocity": 1.0}})
     with pytest.raises(ValueError):

@@ -46,6 +46,10 @@ def test_out_of_order_is_rejected_with_a_reason():
         sync.add("rgb", 1.9, 0)
     with pytest.raises(OutOfOrder, match="not after the previous"):
         sync.add("rgb", 2.0, 0)                           # a duplicate
+    with pytest.raises(OutOfOrder, match="not a time"):
+        sync.add("rgb", float("nan"), 0)                  # would pass the order check and switch it off
+    with pytest.raises(OutOfOrder, match="not after the previous"):
+        sync.add("rgb", 1.95, 0)                          # it still holds after the NaN
     assert sync.add("depth", 2.0, 0) is not None
     with pytest.raises(OutOfOrder):
         sync.add("depth", 1.5, 0)

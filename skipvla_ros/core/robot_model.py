@@ -285,7 +285,8 @@ def _per_joint(defaults: dict[str, float], overrides: dict | None, key: str) -> 
     """One value per joint of ALL_JOINTS: group defaults ("arm", "gripper"), then overrides given per
     group or per joint name, each a dict of {key: value}."""
     values = np.array([defaults["arm"]] * len(ARM_JOINTS) + [defaults["gripper"]], dtype=float)
-    for name, fields in (overrides or {}).items():
+    # Groups first, then joints: a per-joint entry wins over its group whatever their order in the file.
+    for name, fields in sorted((overrides or {}).items(), key=lambda item: item[0] not in ("arm", "gripper")):
         if name not in ALL_JOINTS + ("arm", "gripper"):
             raise ValueError(f"joint limit overrides: unknown joint or group {name!r}")
         unknown = set(fields) - {"lower", "upper", "velocity", "acceleration", "jerk"}

@@ -10,6 +10,7 @@ message is used once). A message whose stamp is not after the last one of its st
 
 from __future__ import annotations
 
+import math
 from collections import deque
 from typing import Any, Sequence
 
@@ -40,6 +41,8 @@ class ApproximateSync:
         if this message completes one, else None. OutOfOrder for a message that goes back in time."""
         if name not in self.queues:
             raise KeyError(f"unknown stream {name!r}; streams are {list(self.names)}")
+        if not math.isfinite(stamp):   # NaN compares false both ways: it passed the order check and disabled it
+            raise OutOfOrder(f"{name}: stamp {stamp} is not a time")
         if stamp <= self.last_stamp[name]:
             raise OutOfOrder(f"{name}: stamp {stamp:.6f} s is not after the previous one on this stream"
                              f" ({self.last_stamp[name]:.6f} s)")
