@@ -24,6 +24,8 @@ import time
 
 import numpy as np
 
+from skipvla_ros.bench import positive
+
 READY = [0.0, 1.0, 1.0, -1.5, 0.0, -1.5, 0.05]   # joint1..joint6 [rad], gripper [m]
 STEP = 0.01          # [rad] joint1 per latency trial
 STEP_TIME = 0.02     # [s] (0.5 rad/s)
@@ -56,6 +58,8 @@ def measure(seconds: float, trials: int, rate_hz: float, log_dir: str, realtime_
             js.clear()
             time.sleep(seconds)
             stamps = np.array([conversions.from_time(m.header.stamp) for m in js.messages])
+            if stamps.size < 2:
+                raise TimeoutError(f"{stamps.size} joint state(s) from yam_driver in {seconds:g} s; see {log_dir}")
             periods = np.diff(stamps)
             jitter = np.abs(periods - 1.0 / rate_hz) * 1e3
 
@@ -97,9 +101,9 @@ def measure(seconds: float, trials: int, rate_hz: float, log_dir: str, realtime_
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="skipvla bench driver", description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="5 s and 20 latency trials instead of 30 s and 200")
-    parser.add_argument("--seconds", type=float, default=None, help="joint states to collect for rate and jitter")
-    parser.add_argument("--trials", type=int, default=None, help="command-to-motion latency trials")
-    parser.add_argument("--rate", type=float, default=100.0, help="the driver's rate_hz")
+    parser.add_argument("--seconds", type=positive(float), default=None, help="joint states to collect for rate and jitter")
+    parser.add_argument("--trials", type=positive(int), default=None, help="command-to-motion latency trials")
+    parser.add_argument("--rate", type=positive(float), default=100.0, help="the driver's rate_hz")
     parser.add_argument("--realtime-priority", type=int, default=0,
                         help="the driver's realtime_priority (SCHED_FIFO of its control loop; 0: off)")
     args = parser.parse_args(argv)

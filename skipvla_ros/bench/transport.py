@@ -18,6 +18,7 @@ import time
 import numpy as np
 
 from skipvla_ros import rosenv
+from skipvla_ros.bench import positive
 
 IMAGE_TOPIC = "/skipvla/bench/image"
 LATENT_TOPIC = "/skipvla/bench/latent"
@@ -116,13 +117,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="skipvla bench transport", description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="300 frames instead of 1800")
     parser.add_argument("--role", choices=("measure", "publisher"), default="measure", help=argparse.SUPPRESS)
-    parser.add_argument("--frames", type=int, default=None)
-    parser.add_argument("--rate", type=float, default=30.0, help="image rate [Hz]")
-    parser.add_argument("--width", type=int, default=640)
-    parser.add_argument("--height", type=int, default=480)
-    parser.add_argument("--tokens", type=int, default=177, help="latent tokens T (SmolVLA-500M: 2x64 image + 48 + 1)")
-    parser.add_argument("--dim", type=int, default=960, help="latent width d (SmolVLA-500M: 960)")
-    parser.add_argument("--latent-rate", type=float, default=5.0, help="latent rate [Hz]")
+    parser.add_argument("--frames", type=positive(int), default=None)
+    parser.add_argument("--rate", type=positive(float), default=30.0, help="image rate [Hz]")
+    parser.add_argument("--width", type=positive(int), default=640)
+    parser.add_argument("--height", type=positive(int), default=480)
+    parser.add_argument("--tokens", type=positive(int), default=177, help="latent tokens T (SmolVLA-500M: 2x64 image + 48 + 1)")
+    parser.add_argument("--dim", type=positive(int), default=960, help="latent width d (SmolVLA-500M: 960)")
+    parser.add_argument("--latent-rate", type=positive(float), default=5.0, help="latent rate [Hz]")
     args = parser.parse_args(argv)
     if args.frames is None:
         args.frames = 300 if args.quick else 1800
