@@ -239,9 +239,16 @@ def test_stopped_and_killed_recorders_leave_readable_records(live):
     # (seen in CI; eProsima/Fast-DDS#5053), which is not what this test is about.
     graph.start("recorder", params={"output_dir": str(out)})
     wait_for(lambda: len(episode_folders(out)) == 2, timeout=40, describe=lambda: summaries(out))
-    publish_images(ros, 4.0)                     # three flushes or more (flush_period_s 1): a CI run on a loaded
-    graph.kill("recorder")                       # machine kept 0.5 s of 2.5; SIGKILL mid-episode
+    # Until the bag has taken in two seconds of joint states (the restarted recorder can match sim_arm's
+    # publisher seconds after the arbiter's on a loaded machine: a CI run kept 19 of 4 s), then two flushes
+    # more (flush_period_s 1); SIGKILL mid-episode.
     killed = episode_folders(out)[1]
+    deadline = time.monotonic() + 30.0
+    while json.loads((killed / "summary.json").read_text())["messages"].get(topics.JOINT_STATES, 0) < 40:
+        assert time.monotonic() < deadline, summaries(out)
+        publish_images(ros, 0.5)
+    publish_images(ros, 2.2)
+    graph.kill("recorder")
     assert not recording.is_complete(killed)
     graph.start("recorder", params={"output_dir": str(out)})   # repairs what it finds on start
     # The bag is repaired first, then its summary marked.
