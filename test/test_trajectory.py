@@ -128,3 +128,15 @@ def test_rate_limit_turns_a_step_into_a_ramp_and_keeps_nan():
     assert np.isnan(traj.rate_limit(np.zeros(1), np.array([[np.nan], [0.0]]), np.array([0.1]))).all()
     out = traj.rate_limit(np.array([0.05]), np.zeros((3, 1)), np.array([0.02]), first_step=np.array([0.01]))
     assert np.allclose(out[:, 0], [0.04, 0.02, 0.0])   # a smaller first step from a start read a while ago
+
+
+def test_the_drivers_estop_refuses_commands_while_on_and_counts_each_time_it_goes_on():
+    estop = traj.Estop()
+    estop.check()
+    assert estop.set(True) is True and estop.set(True) is None       # a repeated true: no new hold
+    with pytest.raises(traj.TrajectoryRejected, match="e-stop is on") as refused:
+        estop.check()
+    assert refused.value.kind == "estop" and estop.values() == {"estop": "on", "estops": 1}
+    assert estop.set(False) is False and estop.set(False) is None
+    estop.check()
+    assert estop.values() == {"estop": "off", "estops": 1}

@@ -25,7 +25,33 @@ class TrajectoryRejected(ValueError):
         self.kind = kind
 
 
-ESTOP_REFUSAL = "the e-stop is on (/skipvla/estop true): commands are refused until it is false"
+class Estop:
+    """A driver's own e-stop, from ``/skipvla/estop``: while it is on, :meth:`check` refuses every command.
+    ``count``: how often it went on."""
+
+    REFUSAL = "the e-stop is on (/skipvla/estop true): commands are refused until it is false"
+    ON = "e-stop: holding the arm where it is; commands refused until /skipvla/estop is false"
+    OFF = "e-stop released: commands accepted again"
+
+    def __init__(self):
+        self.on, self.count = False, 0
+
+    def set(self, on: bool) -> bool | None:
+        """Take a message: True when it went on now (the caller holds the arm), False when it went off, None
+        when nothing changed."""
+        on = bool(on)
+        change = None if on == self.on else on
+        self.on = on
+        self.count += change is True
+        return change
+
+    def check(self) -> None:
+        if self.on:
+            raise TrajectoryRejected(self.REFUSAL, "estop")
+
+    def values(self) -> dict:
+        """Its /diagnostics keys."""
+        return {"estop": "on" if self.on else "off", "estops": self.count}
 
 
 @dataclass(frozen=True)

@@ -100,8 +100,7 @@ class SimArm(Node):
         self.rejected = 0
         self.rejected_kinds: Counter = Counter()   # "<arm|gripper>_<TrajectoryRejected.kind>"
         self.last_rejection = ""
-        self.estopped = False   # the drivers' own e-stop (yam_driver): hold, refuse commands until it is false
-        self.estops = 0
+        self.estop = traj.Estop()   # the drivers' own e-stop (yam_driver): hold, refuse commands until it is false
         self.rtf = 1.0
         self.step_ms = 0.0
         self.frames = 0
@@ -161,8 +160,7 @@ class SimArm(Node):
             q = self.sim.joint_positions()          # the first segment is checked from here (core/trajectory.build)
             measured = q[6:] if which == "gripper" else q[:6]
             try:
-                if self.estopped:
-                    raise traj.TrajectoryRejected(traj.ESTOP_REFUSAL, kind="estop")
+                self.estop.check()
                 if isinstance(arrays, Exception):
                     raise arrays
                 times, positions, velocities = arrays
@@ -188,16 +186,14 @@ class SimArm(Node):
 
     def _on_estop(self, msg: Bool) -> None:
         with self.lock:
-            if msg.data and not self.estopped:
+            change = self.estop.set(msg.data)
+            if change:
                 now = self._now()
                 self.arm_traj = traj.hold(now, self.sim.joint_positions()[:6])   # where the arm is, as JTC holds
                 self.grip_traj = traj.hold(now, self.grip_traj.sample(now))    # a squeezed block stays held
-                self.estops += 1
-                self.get_logger().error("e-stop: holding the arm where it is; commands refused until"
-                                        f" {topics.ESTOP} is false")
-            elif not msg.data and self.estopped:
-                self.get_logger().info("e-stop released: commands accepted again")
-            self.estopped = bool(msg.data)
+                self.get_logger().error(traj.Estop.ON)
+            elif change is False:
+                self.get_logger().info(traj.Estop.OFF)
 
     # ---- physics against the wall clock ----
     def _physics_loop(self) -> None:
@@ -309,7 +305,7 @@ class SimArm(Node):
     def _publish_diagnostics(self) -> None:
         level = DiagnosticStatus.OK
         message = "running"
-        if self.estopped:
+        if self.estop.on:
             level, message = DiagnosticStatus.ERROR, "e-stop on: holding, commands refused"
         elif self.rtf < self.p.rtf_warn_below:
             level, message = DiagnosticStatus.WARN, f"physics behind the wall clock: real-time factor {self.rtf:.2f}"
@@ -318,8 +314,8 @@ class SimArm(Node):
                   "camera_frames": self.frames, "render_ms": f"{self.render_ms:.1f}",
                   "rejected_commands": self.rejected,
                   **{f"rejected_{k}": v for k, v in sorted(self.rejected_kinds.items())},
-                  "last_rejection": self.last_rejection, "estop": "on" if self.estopped else "off",
-                  "estops": self.estops, "seed": self.seed,
+                  "last_rejection": self.last_rejection, **self.estop.values(),
+                  "seed": self.seed,
                   "task": self.sim.task_text()}
         status = _status("sim_arm: PyBullet YAM stand-in", level, message, values)
         array = conversions.diagnostic_array(self.get_clock().now().to_msg(), status)

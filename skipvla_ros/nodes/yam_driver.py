@@ -161,8 +161,7 @@ class YamDriver(Node):
         self.rejected_kinds: collections.Counter = collections.Counter()   # "<arm|gripper>_<kind>"
         self.last_rejection = ""
         self.timeouts = 0
-        self.estopped = False
-        self.estops = 0
+        self.estop = traj.Estop()
         self.sdk_errors = 0
         self.last_sdk_error = ""
         self.sdk_alive = True
@@ -216,8 +215,7 @@ class YamDriver(Node):
             # The first segment is checked from where the joints are (see core/trajectory.build).
             measured = self.measured[ctrl.index].copy()
             try:
-                if self.estopped:
-                    raise traj.TrajectoryRejected(traj.ESTOP_REFUSAL, kind="estop")
+                self.estop.check()
                 if isinstance(arrays, Exception):
                     raise arrays
                 times, positions, velocities = arrays
@@ -234,17 +232,15 @@ class YamDriver(Node):
 
     def _on_estop(self, msg: Bool) -> None:
         with self.lock:
-            if msg.data and not self.estopped:
+            change = self.estop.set(msg.data)
+            if change:
                 now = self._now()
                 hold = {"arm": self.measured, "gripper": self.setpoint}
                 for ctrl in self.controllers.values():
                     ctrl.trajectory = traj.hold(now, hold[ctrl.name][ctrl.index])
-                self.estops += 1
-                self.get_logger().error("e-stop: holding the arm where it is; commands refused until"
-                                        f" {topics.ESTOP} is false")
-            elif not msg.data and self.estopped:
-                self.get_logger().info("e-stop released: commands accepted again")
-            self.estopped = bool(msg.data)
+                self.get_logger().error(traj.Estop.ON)
+            elif change is False:
+                self.get_logger().info(traj.Estop.OFF)
 
     # ---- the control loop ----
     def _tick(self, now: float) -> np.ndarray:
@@ -359,7 +355,7 @@ class YamDriver(Node):
         level, message = DiagnosticStatus.OK, "running"
         if not self.sdk_alive:
             level, message = DiagnosticStatus.ERROR, f"SDK failing: {self.last_sdk_error}"
-        elif self.estopped:
+        elif self.estop.on:
             level, message = DiagnosticStatus.ERROR, "e-stop on: holding, commands refused"
         elif stats["rate_hz"] < self.p.rate_warn_below * self.p.rate_hz:
             level, message = DiagnosticStatus.WARN, f"control loop at {stats['rate_hz']:.1f} Hz of {self.p.rate_hz:g}"
@@ -373,7 +369,7 @@ class YamDriver(Node):
                   "overruns": self.overruns, "rejected_commands": self.rejected,
                   **{f"rejected_{k}": v for k, v in sorted(self.rejected_kinds.items())},
                   "last_rejection": self.last_rejection,
-                  "cmd_timeouts": self.timeouts, "estop": "on" if self.estopped else "off", "estops": self.estops,
+                  "cmd_timeouts": self.timeouts, **self.estop.values(),
                   "sdk_errors": self.sdk_errors, "last_sdk_error": self.last_sdk_error}
         status = DiagnosticStatus(level=level, name="yam_driver: I2RT YAM", message=message,
                                   hardware_id=self.hardware_id,
