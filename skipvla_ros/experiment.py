@@ -100,9 +100,7 @@ def wait_ready(graph: Graph, nodes=("vla", "box_detector", "planner"), timeout: 
         while waiting:
             if time.monotonic() > deadline:
                 raise TimeoutError(f"no /diagnostics from {sorted(waiting)} within {timeout:.0f} s; see {graph.log_dir}")
-            crashed = graph.crashed()
-            if crashed:
-                raise RuntimeError(f"node(s) exited: {crashed}; see {graph.log_dir}")
+            check_alive(graph)
             try:
                 msg = diagnostics.wait(timeout=1.0, new=True)
             except TimeoutError:
