@@ -36,6 +36,14 @@ def test_a_toggle_in_planner_mode_does_not_switch():
     assert i.source == Source.PLANNER
 
 
+def test_eq10_a_toggle_on_the_arrival_step_keeps_the_planner_until_the_next_step():
+    i = Indicator("skipvla", eps_d=0.02)
+    i.update([0, 0, 0.3], [0.3, 0, 0.15], OPEN)
+    assert i.update([0.3, 0, 0.15], [0.3, 0, 0.15], CLOSED) is None       # the first rule wins: I_s = 1
+    assert i.source == Source.PLANNER
+    assert i.update([0.3, 0, 0.15], [0.3, 0, 0.15], CLOSED).source == Source.VLA
+
+
 def test_vla_only_never_switches():
     i = Indicator("vla_only")
     assert i.source == Source.VLA

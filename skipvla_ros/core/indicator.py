@@ -7,6 +7,9 @@ contact-rich skill. Starting from ``I_0 = 1``:
     I_s = 0        if I_{s-1} = 1 and d(p_s^ee, p_s^tgt) < eps_d  (the end-effector reached the target)
     I_s = I_{s-1}  otherwise
 
+The rules apply in this order: a toggle on the step the end-effector arrives keeps I = 1 (that step's
+arrival is taken at the next step).
+
 g_s is the binary gripper state read from the opening with hysteresis (closed below
 ``close_below``, open above ``open_above``, unchanged between), so that noise around one threshold
 does not toggle it. Kinds (the arbiter's ``mode`` parameter):
@@ -108,7 +111,7 @@ class Indicator:
             if self.kind == "height" and objects:
                 return self._height_rule(np.asarray(ee_position, float), objects)
             return None
-        if target_position is None:
+        if target_position is None or (self.kind == "skipvla" and toggled):   # Eq. 10: a toggle keeps I = 1
             return None
         distance = float(np.linalg.norm(np.asarray(ee_position, float) - np.asarray(target_position, float)))
         if distance < self.eps_d:
