@@ -47,6 +47,16 @@ def test_solve_refuses_too_few_poses_and_rotations_that_do_not_differ():
         handeye.solve(shifted, shifted)
     spread = handeye.rotation_spread_deg(handeye.perturbed_poses(start, 6, rotation_deg=20.0))
     assert 25.0 < spread <= 40.0 + 1e-9      # two poses turned 20 deg about different axes
+    assert handeye.off_axis_rotation_deg(handeye.perturbed_poses(start, 3)) > 10.0
+
+
+def test_solve_refuses_rotations_about_one_axis_only():
+    start = _pose([3.0, 0.2, 0.1], [0.33, -0.05, 0.25])
+    turned = [start @ _pose([0, 0, np.radians(15 * k)], [0.02 * k, 0.01 * k, 0]) for k in range(6)]
+    assert handeye.rotation_spread_deg(turned) == pytest.approx(75.0)
+    assert handeye.off_axis_rotation_deg(turned) < 1e-6
+    with pytest.raises(ValueError, match="about one axis"):
+        handeye.solve(turned, turned)
 
 
 def test_board_image_prints_at_its_true_size(tmp_path):

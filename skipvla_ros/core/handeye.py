@@ -125,10 +125,22 @@ def rotation_spread_deg(poses) -> float:
                 for j in range(i + 1, len(rots))), default=0.0)
 
 
+def off_axis_rotation_deg(poses) -> float:
+    """How far [deg] the rotations of ``poses`` [N, 4, 4] from the first turn about any axis but their main
+    one: 0 when all turn about one axis, the case where hand-eye calibration has no unique answer."""
+    rots = Rotation.from_matrix(np.asarray([t[:3, :3] for t in poses]))
+    rotvecs = np.degrees((rots[0].inv() * rots[1:]).as_rotvec()).reshape(-1, 3)
+    if not np.any(rotvecs):
+        return 0.0
+    main = np.linalg.svd(rotvecs)[2][0]
+    return float(np.linalg.norm(rotvecs - np.outer(rotvecs @ main, main), axis=1).max())
+
+
 def solve(t_base_tcp, t_camera_board, method: str = "park", min_rotation_deg: float = 10.0) -> Calibration:
     """T_base_camera_optical from N >= 3 pairs of TCP poses in the base frame and board poses in the camera
     frame [4, 4] each, taken at the same instants. The TCP rotations must differ by ``min_rotation_deg``
-    at least (about more than one axis: :func:`perturbed_poses`), or the problem has no unique answer."""
+    at least, about more than one axis (:func:`off_axis_rotation_deg`, :func:`perturbed_poses`), or the problem
+    has no unique answer."""
     t_base_tcp = [np.asarray(t, float) for t in t_base_tcp]
     t_camera_board = [np.asarray(t, float) for t in t_camera_board]
     if len(t_base_tcp) != len(t_camera_board):
@@ -140,6 +152,10 @@ def solve(t_base_tcp, t_camera_board, method: str = "park", min_rotation_deg: fl
     spread = rotation_spread_deg(t_base_tcp)
     if spread < min_rotation_deg:
         raise ValueError(f"the TCP rotations differ by {spread:.1f} deg at most, {min_rotation_deg:.0f} needed")
+    off_axis = off_axis_rotation_deg(t_base_tcp)
+    if off_axis < min_rotation_deg:
+        raise ValueError(f"the TCP rotations turn about one axis: {off_axis:.1f} deg about any other at most,"
+                         f" {min_rotation_deg:.0f} needed")
     t_tcp_base = [np.linalg.inv(t) for t in t_base_tcp]
     r, t = cv2.calibrateHandEye([x[:3, :3] for x in t_tcp_base], [x[:3, 3] for x in t_tcp_base],
                                 [x[:3, :3] for x in t_camera_board], [x[:3, 3] for x in t_camera_board],
