@@ -186,6 +186,7 @@ def test_malformed_observation_gives_an_error_and_no_chunk(vla, bad, reason):
 
 def test_a_request_stamped_far_ahead_fails_at_once_and_blocks_nothing(vla):
     """A requester whose clock is minutes ahead: waiting for its stamp would hold every request after it."""
+    before = vla.diagnostics()
     vla.publish_obs()
     far = conversions.to_time(conversions.from_time(vla.ros.now().to_msg()) + 600.0)
     bad = vla.request(not_before=far)
@@ -196,6 +197,9 @@ def test_a_request_stamped_far_ahead_fails_at_once_and_blocks_nothing(vla):
                   timeout=2)
     good = vla.request()
     vla.chunks.wait(lambda m: m.header.frame_id == good, timeout=20)
+    after = vla.diagnostics()                 # counted once: an error, not also a rejected message
+    assert int(after["errors"]) == int(before["errors"]) + 1
+    assert after["rejected_total"] == before["rejected_total"]
 
 
 def test_requests_beyond_the_queue_are_refused_explicitly(vla):

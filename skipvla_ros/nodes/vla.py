@@ -252,8 +252,7 @@ class VlaNode(Node):
         if lead > self.p.max_request_lead_s:
             reason = (f"{kind} request {msg.frame_id!r} stamped {lead:.1f} s ahead of this node's clock"
                       f" (max_request_lead_s {self.p.max_request_lead_s:.0f}): is the requester's clock synced?")
-            self._reject("request", reason)
-            self._error(request, reason)
+            self._error(request, reason)     # answered: an error of that request, not an ignored message
             return
         with self.lock:
             accept = self.pending < self.p.queue_size + 1
