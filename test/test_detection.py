@@ -125,6 +125,22 @@ def test_touching_blocks_give_one_box_around_both():
     assert len(boxes) == 1 and all(boxes[0].contains(c) for c in sc.centers())
 
 
+def test_a_neighbour_inside_an_objects_bounds_is_not_part_of_its_box():
+    """A tall block in the empty corner of an L-shaped object, clear of it: the L's box is its own points'
+    (its bounds, a voxel wider, once took in the block's points up to a voxel above the L's top)."""
+    sc = SyntheticScene().add_block((0.48, 0.025, 0.035), (0.04, 0.04, 0.07))
+    sc.objects.append((np.array([0.40, -0.06, 0.0]), np.array([0.52, 0.06, 0.03])))
+    sc.parts += [(np.array([0.40, -0.06, 0.0]), np.array([0.52, -0.03, 0.03])),    # the L's two bars
+                 (np.array([0.40, -0.06, 0.0]), np.array([0.43, 0.06, 0.03]))]
+    depth, _ = sc.render(CAM)
+    boxes = Detector().detect(depth, CAM, CAMERA_POSE)
+    assert len(boxes) == 2
+    block, ell = sorted(boxes, key=lambda b: -b.extents[2])
+    assert block.extents[2] == pytest.approx(0.07, abs=0.003)
+    assert ell.extents[2] == pytest.approx(0.03, abs=3e-4)       # exact surfaces: no point of the block
+    assert np.allclose(ell.extents[:2], [0.12, 0.12], atol=0.008), ell.extents
+
+
 def test_arm_points_are_removed_by_boxes_or_a_mask():
     sc = standard_scene()
     arm = (np.array([0.38, 0.24, 0.0]), np.array([0.44, 0.30, 0.30]))  # a link reaching down to the table

@@ -14,7 +14,8 @@ The pipeline, one function per stage, in order:
 5. A mask source (``MASK_SOURCES``, chosen by name) turns the remaining points into segments:
    ``geometric`` takes them all as one segment and keeps every DBSCAN cluster as an object;
    ``fastsam`` takes one segment per FastSAM mask and keeps its main DBSCAN cluster.
-6. ``cluster_boxes``: voxel-downsample, Open3D DBSCAN, then an axis-aligned box per cluster, with the yaw
+6. ``cluster_boxes``: voxel-downsample, Open3D DBSCAN on the voxels, then an axis-aligned box around the
+   points in each cluster's bounds but those of another cluster (a neighbour inside them), with the yaw
    of the cluster's footprint (``cv2.minAreaRect`` of its points' xy): where a top-down grasp lines up
    with the object's faces (the planner's hover yaw).
 
@@ -324,26 +325,41 @@ def footprint_yaw(points: np.ndarray) -> float:
     return float((np.radians(angle) + np.pi / 4) % (np.pi / 2) - np.pi / 4)
 
 
+def voxel_centroids(points: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray]:
+    """The centroids of the occupied cells of a ``size`` grid [V, 3], and each point's cell [N]. The grid
+    is Open3D ``voxel_down_sample``'s (its origin half a cell below the points' minimum), so are the centroids."""
+    origin = points.min(axis=0) - size / 2
+    cells, voxel_of, counts = np.unique(np.floor((points - origin) / size).astype(np.int64), axis=0,
+                                        return_inverse=True, return_counts=True)
+    voxel_of = voxel_of.ravel()
+    sums = np.stack([np.bincount(voxel_of, points[:, d], len(cells)) for d in range(3)], axis=1)
+    return sums / counts[:, None], voxel_of
+
+
 def cluster_boxes(points: np.ndarray, plane: np.ndarray, config: DetectorConfig, main_only: bool) -> list[Box]:
     """Voxel-downsample, DBSCAN, a box per cluster (only the largest where ``main_only``)."""
     if len(points) < config.dbscan_min_points:
         return []
-    voxels = np.asarray(_cloud(points).voxel_down_sample(config.voxel_size).points)
+    voxels, voxel_of = voxel_centroids(points, config.voxel_size)
     if len(voxels) < config.min_cluster_points:
         return []
     labels = np.asarray(_cloud(voxels).cluster_dbscan(config.dbscan_eps, config.dbscan_min_points))
     counts = np.bincount(labels[labels >= 0]) if np.any(labels >= 0) else np.zeros(0, dtype=int)
+    real = np.append(counts >= config.min_cluster_points, False)       # index -1: DBSCAN's noise
+    point_cluster = np.where(real[labels], labels, -1)[voxel_of]        # each point's real cluster, or -1
     keep = [int(np.argmax(counts))] if main_only and counts.size else range(counts.size)
     boxes = []
     for k in keep:
         if counts[k] < config.min_cluster_points:
             continue
+        # Voxel centroids sit up to one voxel inside the object's faces: fit the box to the raw points of the
+        # cluster's (one voxel wider) bounds, so that extents are not shrunk by the grid, and the sparse
+        # voxels at its edges that DBSCAN left as noise or a fragment count; those of another cluster do
+        # not (a neighbour within the bounds: a block in the open box).
         cluster = voxels[labels == k]
-        # Voxel centroids sit up to one voxel inside the object's faces: fit the box to the raw points
-        # of the cluster's (one voxel wider) bounds, so that extents are not shrunk by the grid.
         lo, hi = cluster.min(axis=0) - config.voxel_size, cluster.max(axis=0) + config.voxel_size
-        raw = points[np.all((points >= lo) & (points <= hi), axis=1)]
-        box = _box(raw, plane, config)
+        inside = np.all((points >= lo) & (points <= hi), axis=1) & ((point_cluster == k) | (point_cluster < 0))
+        box = _box(points[inside], plane, config)
         if box is not None:
             boxes.append(box)
     return boxes
