@@ -385,6 +385,57 @@ def test_a_grasp_a_chunk_left_short_of_the_block_is_closed_at_the_hand_over(rig)
     assert rig.out.gripper[-1][1][-1, 0] == pytest.approx(rig.core.grip_limits.lower[0])
 
 
+def follow_the_gripper(rig, ticks: int, stop_at: float = 0.0, lag_s: float = 0.0) -> None:
+    """``ticks`` control periods in which the fingers follow the last gripper command ``lag_s`` late, stopped
+    by an object at ``stop_at`` (opening) on their way in."""
+    for _ in range(ticks):
+        start, times, openings = rig.core.grip_command
+        t = rig.t + 1 / 30 - lag_s - start
+        if t >= times[0] - 1 / 30:        # before it: where the fingers were
+            rig.q[6] = max(stop_at, float(np.interp(t, times, openings)))
+        rig.step()
+
+
+def test_a_grasp_of_an_object_wider_than_close_below_toggles_once_the_fingers_squeeze_it():
+    """A 70 mm object (or a block turned onto an edge) stops the fingers above gripper_close_below: they read
+    closed once they rest short of the set-point (0.2 s), and open again once they open by gripper_squeeze_m."""
+    rig = ready_rig()
+    chunk_at_the_hover(rig, 0.0)
+    follow_the_gripper(rig, 9, stop_at=0.07)         # 0.3 s: at 70 mm after 3 ticks, at rest 0.2 s
+    assert rig.core.mode == VLA
+    follow_the_gripper(rig, 3, stop_at=0.07)
+    assert rig.core.mode == PLANNER
+    assert any("gripper closed (opening 70 mm, squeezing)" in text for _, text in rig.out.logs), rig.out.logs
+    assert rig.out.gripper[-1][1][-1, 0] == pytest.approx(rig.core.grip_limits.lower[0])   # a grasp: held closed
+    rig.plan()
+    rig.t = rig.core.plan_end
+    follow_the_gripper(rig, 1, stop_at=0.07)         # the transit: squeezing on, still closed
+    assert rig.core.mode == VLA
+    rig.settle_and_request()
+    rig.chunk(grip_to=0.09)                          # the place: the fingers let go
+    follow_the_gripper(rig, 10, stop_at=0.07)
+    assert rig.core.mode == PLANNER
+    assert any("gripper opened" in text for _, text in rig.out.logs)
+
+
+@pytest.mark.parametrize("lag_s", [0.0, 0.15])
+def test_fingers_that_follow_a_close_late_are_no_squeeze(lag_s):
+    """Fingers that follow a close late (a gripper's response) rest short of its set-point at first."""
+    rig = ready_rig()
+    chunk_at_the_hover(rig, 0.0)
+    follow_the_gripper(rig, 30, stop_at=0.04, lag_s=lag_s)
+    assert rig.core.mode == PLANNER
+    closed = [text for _, text in rig.out.logs if "gripper closed" in text]
+    assert len(closed) == 1 and "opening 4" in closed[0] and "squeezing" not in closed[0], closed
+
+
+def test_without_the_squeeze_rule_a_wide_object_is_no_grasp():
+    rig = ready_rig(gripper_squeeze_m=0.0)
+    chunk_at_the_hover(rig, 0.0)
+    follow_the_gripper(rig, 30, stop_at=0.07)
+    assert rig.core.mode == VLA
+
+
 def test_height_mode_a_place_ended_while_the_fingers_open_leaves_them_open():
     """The height rule ends a place once the end-effector is above the block put down, while the fingers
     open: under gripper_open_above they still read closed, and closing them at the hand-over took the block

@@ -16,6 +16,16 @@ def test_gripper_state_has_hysteresis():
     assert g.update(OPEN) is False
 
 
+def test_gripper_state_reads_a_squeeze_above_close_below_as_closed():
+    g = GripperState(close_below=0.05, open_above=0.06)
+    assert g.update(OPEN) is False
+    assert g.update(0.068) is False                       # a wide object: above both thresholds
+    assert g.update(0.068, squeezing=True) is True        # the fingers squeeze it
+    assert g.update(0.075, squeezing=True) is True        # above open_above, still squeezing
+    assert g.update(0.075) is False                       # let go
+    assert GripperState(0.05, 0.06).update(0.07, squeezing=True) is True   # the first reading too
+
+
 def test_eq10_planner_until_arrival_then_vla_until_a_toggle():
     i = Indicator("skipvla", eps_d=0.02)
     assert i.source == Source.PLANNER                                     # I_0 = 1

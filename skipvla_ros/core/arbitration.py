@@ -71,6 +71,9 @@ GRIPPER_RATE_MARGIN = 0.95  # gripper commands move at most this fraction of its
 GRIPPER_FIRST_STEP = 0.5
 GRIPPER_STILL_M = 0.001  # the fingers rest (release_still_s) while the opening stays within this of one value [m]
 RELEASE_STILL_S, RELEASE_WAIT_S = 0.1, 1.0   # the defaults of release_still_s and release_wait_s [s]
+# The gripper squeezes (the indicator reads it closed) once its fingers rested this long with the set-point
+# gripper_squeeze_m below them all the while [s]: longer than a gripper's response to a new set-point.
+GRIPPER_SQUEEZE_S = 0.2
 
 
 @dataclass
@@ -173,6 +176,8 @@ class Arbitration:
         self.js_order = 0.0         # ... at most its receipt: a later state must not be older (one from ahead of
                                     # this clock would otherwise reject the good ones after it)
         self.grip_command: tuple[float, np.ndarray, np.ndarray] | None = None  # last sent: (start, times, openings)
+        self.squeeze_at: float | None = None
+        self.squeeze_since: float | None = None
         self.speed = 0.0            # fastest arm joint [rad/s], from the last joint state
         self.settle_since: float | None = None   # VLA mode: waiting for the arm to settle before a request
         self.fingers = FingerRest()   # from /joint_states
@@ -282,6 +287,7 @@ class Arbitration:
         # still held) may have left it squeezing; the scene has been reset since (the sim's /sim/reset opens
         # the fingers). A hold must not close an open gripper to it: that reads as a grasp (seen in the graph).
         self.grip_command = None
+        self.squeeze_at, self.squeeze_since = None, None   # the opening where the fingers squeeze; since when
         self.indicator = ind.Indicator(self.p.mode, self.p.eps_d, self.p.gripper_close_below,
                                        self.p.gripper_open_above, self.p.height_threshold)
         self.out.log("info", f"episode {self.episodes}: {task!r} in {self.p.mode} mode")
@@ -538,11 +544,29 @@ class Arbitration:
             return
         ee = self.kinematics.fk(self.q[:6])[0]
         switch = self.indicator.update(ee, self.target if self.mode == PLANNER else None, float(self.q[6]),
-                                       self.objects if self.p.mode == "height" else None)
+                                       self.objects if self.p.mode == "height" else None, self._squeezing(now))
         if self.mode == PLANNER:
             self._tick_planner(now, switch)
         elif self.mode == VLA:
             self._tick_vla(now, switch)
+
+    def _squeezing(self, now: float) -> bool:
+        """Whether the gripper squeezes an object: from when the set-point commanded has stayed
+        ``gripper_squeeze_m`` below the fingers at every tick for GRIPPER_SQUEEZE_S, the fingers at rest (not
+        the first steps of a close, which they have not followed yet), until they open by that much again."""
+        margin, opening = self.p.gripper_squeeze_m, float(self.q[6])
+        if self.squeeze_at is not None and opening > self.squeeze_at + margin:
+            self.squeeze_at = None
+        if self.squeeze_at is not None or margin <= 0 or self.grip_command is None:
+            return self.squeeze_at is not None
+        start, times, openings = self.grip_command
+        if float(np.interp(now - start, times, openings)) >= opening - margin:
+            self.squeeze_since = None
+        elif self.squeeze_since is None:
+            self.squeeze_since = now
+        elif now - self.squeeze_since >= GRIPPER_SQUEEZE_S and self.fingers.at_rest(now, GRIPPER_SQUEEZE_S):
+            self.squeeze_at = opening
+        return self.squeeze_at is not None
 
     def _stale_reason(self, age: float, received_age: float) -> str:
         reason = (f"/joint_states stale: the newest measured {age * 1000:.0f} ms ago (joint_state_timeout_s"

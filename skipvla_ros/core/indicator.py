@@ -12,7 +12,9 @@ arrival is taken at the next step).
 
 g_s is the binary gripper state read from the opening with hysteresis (closed below
 ``close_below``, open above ``open_above``, unchanged between), so that noise around one threshold
-does not toggle it. Kinds (the arbiter's ``mode`` parameter):
+does not toggle it; and closed while the gripper squeezes (the caller's reading: fingers stopped short of
+their set-point, on an object wider than ``close_below`` or one turned onto an edge in the grasp), open
+above ``open_above`` only once it no longer does. Kinds (the arbiter's ``mode`` parameter):
 
 - ``skipvla``: Eq. 10 as above.
 - ``vla_only``: the baseline, I = 0 throughout.
@@ -64,13 +66,14 @@ class GripperState:
         self.close_below, self.open_above = close_below, open_above
         self.closed: bool | None = None
 
-    def update(self, opening: float) -> bool:
-        """The state after this reading; the first reading sets it (closed unless above the midpoint)."""
+    def update(self, opening: float, squeezing: bool = False) -> bool:
+        """The state after this reading; the first reading sets it (closed unless above the midpoint and
+        not squeezing)."""
         if self.closed is None:
-            self.closed = opening < (self.close_below + self.open_above) / 2
-        elif self.closed and opening > self.open_above:
+            self.closed = squeezing or opening < (self.close_below + self.open_above) / 2
+        elif self.closed and opening > self.open_above and not squeezing:
             self.closed = False
-        elif not self.closed and opening < self.close_below:
+        elif not self.closed and (opening < self.close_below or squeezing):
             self.closed = True
         return self.closed
 
@@ -95,19 +98,20 @@ class Indicator:
         self.gripper.closed = None
 
     def update(self, ee_position, target_position, gripper_opening: float,
-               objects: Mapping[str, Sequence[float]] | None = None) -> Switch | None:
+               objects: Mapping[str, Sequence[float]] | None = None, squeezing: bool = False) -> Switch | None:
         """One step s of Eq. 10. ``target_position`` is p^tgt (None while no target is set);
-        ``objects``: positions of the objects by name (``height`` kind only). Returns the switch taken at
-        this step, with its reason, or None."""
+        ``objects``: positions of the objects by name (``height`` kind only); ``squeezing``: the gripper
+        squeezes (:class:`GripperState`). Returns the switch taken at this step, with its reason, or None."""
         was_closed = self.gripper.closed
-        closed = self.gripper.update(gripper_opening)
+        closed = self.gripper.update(gripper_opening, squeezing)
         toggled = was_closed is not None and closed != was_closed
         if self.kind == "vla_only":
             return None
         if self.source == Source.VLA:
             if self.kind == "skipvla" and toggled:
+                held = ", squeezing" if closed and squeezing and gripper_opening >= self.gripper.close_below else ""
                 return self._switch(Source.PLANNER, f"gripper {'closed' if closed else 'opened'}"
-                                                    f" (opening {gripper_opening * 1000:.0f} mm)", grasped=closed)
+                                                    f" (opening {gripper_opening * 1000:.0f} mm{held})", grasped=closed)
             if self.kind == "height" and objects:
                 return self._height_rule(np.asarray(ee_position, float), objects)
             return None
