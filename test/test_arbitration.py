@@ -175,14 +175,33 @@ def test_stale_joint_states_hold_and_fault_then_fresh_ones_resume_the_activity(r
     rig.t += 2 * rig.p.joint_state_timeout_s        # no joint states meanwhile
     rig.core.tick()                                  # a late tick defers once (a starved process) ...
     rig.t += 1 / 30
+    on_plan = rig.core._arm_setpoint(rig.t)
     rig.core.tick()                                  # ... the next one decides
     assert rig.core.mode == FAULT and "stale" in rig.core.episode.last_fault
     _, _, positions = rig.out.arm[-1]
-    assert np.allclose(positions, [Q0[:6]])          # held where the arm is
+    assert np.allclose(positions, [on_plan])         # held where the plan has the arm now
     plans = len(rig.out.plans)
     rig.step()
     assert rig.core.mode == PLANNER and len(rig.out.plans) == plans + 1   # a new plan from where the arm is
     assert rig.core.episode.faults == 1 and rig.core.episode.recoveries == 1
+
+
+def test_a_fault_on_stale_joint_states_holds_where_the_command_has_the_arm_not_where_it_was_measured(rig):
+    rig.core.start_episode("task")
+    rig.plan(duration=2.0)
+    for _ in range(15):                              # 0.5 s of the transit, the arm on it
+        rig.q[:6] = rig.core._arm_setpoint(rig.t + 1 / 30)
+        rig.step()
+    measured = rig.q[:6].copy()
+    rig.t += rig.p.joint_state_timeout_s + 0.05      # no states since
+    rig.core.tick()                                  # a late tick defers once (a starved process)
+    rig.t += 1 / 30
+    setpoint = rig.core._arm_setpoint(rig.t)
+    rig.core.tick()
+    assert rig.core.mode == FAULT
+    _, times, positions = rig.out.arm[-1]
+    assert np.allclose(positions[-1], setpoint) and not np.allclose(positions[-1], measured, atol=1e-3)
+    traj.build(rig.core.arm_limits, setpoint, 0.0, ARM_JOINTS, times, positions)   # the drivers accept it
 
 
 def test_states_measured_long_ago_are_stale_though_just_received():
@@ -345,6 +364,50 @@ def test_a_chunk_that_starts_where_the_arm_no_longer_is_is_asked_for_again():
     rig.core.chunk(rig.core.chunk_id, arb.Trajectory(list(ALL_JOINTS), np.arange(1, 26) / 30.0, rows))
     assert rig.core.episode.chunks_out_of_reach == 1 and rig.core.chunk_retry == 0
     rig.settle_and_request()                         # a new request, no failure counted
+
+
+def test_a_gripper_target_beyond_its_travel_is_its_end_not_a_rejected_chunk():
+    rig = ready_rig(mode="vla_only")
+    rig.core.start_episode("task")
+    for grip_to in (-0.005, 0.2):                    # a policy's "closed" below 0, "open" beyond the travel
+        rig.settle_and_request()
+        rig.chunk(grip_to=grip_to)
+        _, openings = rig.out.gripper[-1]
+        assert rig.core.rejected.get("chunk", 0) == 0 and rig.core.mode == VLA
+        assert rig.core.grip_limits.lower[0] <= openings.min() and openings.max() <= rig.core.grip_limits.upper[0]
+        rig.t += 2.0
+
+
+def test_a_settle_wait_left_from_before_does_not_skip_the_next_one():
+    rig = ready_rig(mode="vla_only")
+    rig.core.settle_since = rig.t - 10.0             # left by an episode that ended while the arm settled
+    rig.core.start_episode("task")
+    sent = len(rig.out.chunks)
+    for _ in range(5):
+        rig.step(moving=1.0)                         # the arm still moving: no observation of it asked for
+    assert len(rig.out.chunks) == sent
+
+
+def test_a_short_trajectory_is_overdue_only_some_time_after_its_end(rig):
+    rig.core.start_episode("task")
+    rig.plan(duration=0.15)
+    for _ in range(9):                               # 0.3 s: 1.2x its duration long past, the arm lagging
+        rig.step()
+    assert rig.core.mode == PLANNER
+    for _ in range(6):
+        rig.step()
+    assert rig.core.mode == VLA and rig.core.episode.planner_fallbacks == 1
+
+
+def test_planner_times_count_for_this_episode_s_own_requests_only(rig):
+    rig.core.start_episode("task")
+    rig.core.plan_status("plan-7-3-beef", {"total_ms": "12.5"}, False, "")     # another arbiter's
+    rig.core.plan_status(rig.core.plan_id, {"total_ms": "4.0"}, False, "")
+    rig.core.set_success(True)
+    while rig.core.mode != DONE:
+        rig.step()
+    rig.core.plan_status(rig.core.plan_id or "plan-1-1-" + rig.core.tag, {"total_ms": "9.0"}, False, "")  # late
+    assert rig.core.episode.planner_compute_ms == pytest.approx(4.0)
 
 
 def chunk_at_the_hover(rig, grip_to: float) -> None:

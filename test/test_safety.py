@@ -142,7 +142,14 @@ def test_stale_joint_states_hold_fault_then_resume(fake_arm_graph):
     ros.arm_commands.wait(lambda m: len(m.points) == 15, timeout=5)
     time.sleep(0.3)
     t_stall = arm.stall()
-    hold = ros.arm_commands.wait(lambda m: is_hold(m, Q0), timeout=2, new=True)
+    # Held where the plan has the arm then (its states are stale): on the plan's line, some way along it
+    # (this fake arm does not follow it; a driver's arm does)
+    def on_the_plan(m):                              # every joint moved alike from Q0, as the plan moves them
+        offset = np.asarray(m.points[0].positions) - Q0[:6] if len(m.points) == 1 else None
+        return offset is not None and np.allclose(offset, offset[0], atol=1e-6) and is_hold(m, Q0 + offset[0])
+
+    hold = ros.arm_commands.wait(on_the_plan, timeout=2, new=True)
+    assert 0.0 < hold.points[0].positions[0] - Q0[0] < 0.3, hold.points[0].positions
     fault = ros.modes.wait(lambda m: m.data == "fault", timeout=2)
     held_after = [t for t, m in ros.arm_commands.items if m is hold][0] - t_stall
     # Within the timeout plus one control period; the rest is the wire and this test's own publisher thread (on

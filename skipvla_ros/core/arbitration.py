@@ -33,11 +33,12 @@ Safety (JTC- and MoveIt-style execution monitoring; nothing here stops a healthy
   resumes the activity it was in (a new plan, or the chunk), from where the arm is, with the gripper state
   read afresh. A fault that has not cleared after ``fault_timeout_s`` ends the episode (result ``fault``). A
   planner that does not answer within ``planner_timeout_s`` hands the transit to the VLA (no fault). A
-  planner trajectory still short of its target after its duration times ``duration_scale`` is stopped (hold)
-  and the transit handed to the VLA.
+  planner trajectory still short of its target after its duration times ``duration_scale`` (and at least
+  OVERDUE_MIN_S past its end) is stopped (hold) and the transit handed to the VLA.
 - Nothing is commanded that a driver must reject (``checked``: names, NaN/Inf, joint limits, velocity limits
   between the points and from the measured joints to the first point; positions clipped into the limits). A
-  chunk's gripper part is rate-limited from the measured opening instead of rejected for its speed (a VLA's
+  chunk's gripper part is clipped into the gripper's range and rate-limited from the measured opening instead
+  of rejected for its speed (a VLA's
   open / close step becomes a ramp at the gripper's speed).
 - E-stop (``estop``, after the caller's ``hold``): every outstanding request dropped, a running episode ended
   (result ``estop``), mode ``estop``; tasks are refused until ``estop_reset``.
@@ -63,6 +64,9 @@ from skipvla_ros.core.kinematics import Kinematics
 
 PLANNER_FAILURES = ("no_target", "ik_failure", "planning_failure", "invalid_start", "superseded")
 HOLD_S = 0.1  # a hold command reaches the held position after this [s]
+# A planner trajectory is overdue duration_scale times its duration after its start, and not before this
+# long after its end [s]: a short one's 20 % is a tick or two of transport and tracking lag.
+OVERDUE_MIN_S = 0.3
 MAX_CHUNK_POINTS = 1000  # an action chunk longer than this is malformed (policies give tens)
 GRIPPER_RATE_MARGIN = 0.95  # gripper commands move at most this fraction of its velocity limit per step
 # The first step of a chunk's gripper part, as a fraction of the others: the opening it starts from was read a
@@ -178,6 +182,7 @@ class Arbitration:
         self.grip_command: tuple[float, np.ndarray, np.ndarray] | None = None  # last sent: (start, times, openings)
         self.squeeze_at: float | None = None
         self.squeeze_since: float | None = None
+        self.arm_command: tuple[float, np.ndarray, np.ndarray] | None = None   # last sent: (start, times, [P+1, 6])
         self.speed = 0.0            # fastest arm joint [rad/s], from the last joint state
         self.settle_since: float | None = None   # VLA mode: waiting for the arm to settle before a request
         self.fingers = FingerRest()   # from /joint_states
@@ -288,6 +293,7 @@ class Arbitration:
         # the fingers). A hold must not close an open gripper to it: that reads as a grasp (seen in the graph).
         self.grip_command = None
         self.squeeze_at, self.squeeze_since = None, None   # the opening where the fingers squeeze; since when
+        self.arm_command = None                            # so is the arm's (a reset has moved it since)
         self.indicator = ind.Indicator(self.p.mode, self.p.eps_d, self.p.gripper_close_below,
                                        self.p.gripper_open_above, self.p.height_threshold)
         self.out.log("info", f"episode {self.episodes}: {task!r} in {self.p.mode} mode")
@@ -364,7 +370,7 @@ class Arbitration:
     def _enter_vla(self, reason: str, fallback: bool = False) -> None:
         """To VLA mode; the chunk is asked for once the planner trajectory, which still runs (the indicator
         switches within eps_d of its end), has ended and the arm has settled (see _tick_vla)."""
-        self.plan_id = None
+        self.plan_id, self.settle_since = None, None
         if fallback:
             self.episode.planner_fallbacks += 1
             self.indicator.force(ind.Source.VLA)
@@ -394,7 +400,7 @@ class Arbitration:
     # ---- planner results ----
     def plan_status(self, plan_id: str, values: dict[str, str], error: bool, message: str) -> None:
         """The planner's status of a request (``values``: its key-values; ``error``: level ERROR)."""
-        if self.episode is not None and "total_ms" in values:
+        if self.running and plan_id.endswith(f"-{self.tag}") and "total_ms" in values:   # this episode's own
             try:
                 self.episode.planner_compute_ms += duration(values, "total_ms")
             except ValueError:
@@ -422,7 +428,7 @@ class Arbitration:
         self.target = self.kinematics.fk(q_goal)[0]
         self.plan_duration = float(plan.times[-1])
         self.plan_end = self.now() + self.plan_duration
-        self.out.command_arm(plan.names, plan.times, positions, plan.velocities)
+        self._command_arm(plan.names, plan.times, positions, plan.velocities)
         self.out.log("info", f"{self.plan_id}: forwarding a {self.plan_duration:.2f} s trajectory to the hover pose"
                              f" {np.round(self.target, 3).tolist()}")
 
@@ -476,8 +482,11 @@ class Arbitration:
             # The gripper part is rate-limited from the measured opening, not rejected for its speed: a VLA
             # may step it (open / close), and a gripper squeezing a block drifts between the observation and
             # now while its fingers meet the block; the drivers take it from where the fingers are.
+            # Its targets are clipped into the gripper's range first: a policy's "closed" or "open" beyond the
+            # fingers' travel (-5 mm, say) is that end of it, not a chunk outside the limits.
             max_step = GRIPPER_RATE_MARGIN * self.grip_limits.velocity / self.p.control_rate_hz
-            grip = traj.rate_limit(self.q[6:], actions[:, 6:], max_step, GRIPPER_FIRST_STEP * max_step)
+            grip = traj.rate_limit(self.q[6:], self.grip_limits.clip(actions[:, 6:]), max_step,
+                                   GRIPPER_FIRST_STEP * max_step)
             grip = checked(self.grip_limits, (robot_model.GRIPPER_JOINT,), steps, grip, self.q[6:])
         except traj.TrajectoryRejected as exc:
             self.hold()
@@ -499,7 +508,7 @@ class Arbitration:
         self.chunk_retry = 0
         if probing:
             self._resume("the VLA answered again", have_chunk=True)
-        self.out.command_arm(robot_model.ARM_JOINTS, steps, arm)
+        self._command_arm(robot_model.ARM_JOINTS, steps, arm)
         self._command_gripper(now, steps, grip)
         self.next_chunk_at = now + len(actions) / self.p.control_rate_hz
 
@@ -589,11 +598,12 @@ class Arbitration:
                                 " this transit", fallback=True)
             return
         self._hide_latency(now)
-        overdue = now - (self.plan_end - self.plan_duration) > self.plan_duration * self.p.duration_scale
-        if overdue:
+        allowed = max(self.plan_duration * self.p.duration_scale, self.plan_duration + OVERDUE_MIN_S)
+        if now - (self.plan_end - self.plan_duration) > allowed:
             distance = np.linalg.norm(self.kinematics.fk(self.q[:6])[0] - self.target)
             self._hold_arm()
-            self._enter_vla(f"trajectory ran past {self.p.duration_scale:.1f}x its duration"
+            self._enter_vla(f"trajectory ran past {self.p.duration_scale:.1f}x its duration (at least"
+                            f" {OVERDUE_MIN_S:.1f} s more)"
                             f" {distance * 1000:.0f} mm short of the target; stopped, the VLA takes over",
                             fallback=True)
 
@@ -677,7 +687,7 @@ class Arbitration:
         self.plan_id, self.target, self.plan_end = None, None, None
         if cause != "vla":
             self.chunk_id = None
-        self.hold()
+        self.hold(stale=cause == "joint_states")
         self._set_mode(FAULT, reason)
 
     def _tick_fault(self, now: float) -> None:
@@ -712,10 +722,12 @@ class Arbitration:
             self._enter_vla(reason)
 
     # ---- commands ----
-    def hold(self) -> None:
+    def hold(self, stale: bool = False) -> None:
         """Hold the arm, and the gripper where it is; a gripper squeezing an object (its set-point below the
-        measured opening) keeps its set-point, so that a grasped block does not slip out."""
-        self._hold_arm()
+        measured opening) keeps its set-point, so that a grasped block does not slip out. ``stale``: the
+        joint states are old, the arm is held where the last command has it now (the measured joints of
+        ``joint_state_timeout_s`` ago would pull a moving arm back, faster than a driver accepts)."""
+        self._hold_arm(self._arm_setpoint(self.now()) if stale else None)
         q = self.q
         if q is not None:
             now = self.now()
@@ -737,12 +749,29 @@ class Arbitration:
         self.out.command_gripper(times, openings, velocities)
         self.grip_command = (now, np.asarray(times, dtype=float), openings[:, 0])
 
-    def _hold_arm(self) -> None:
-        """Stay where the joints are, at zero velocity (clipped into the limits: a reading may sit a hair
-        outside)."""
-        q = self.q
+    def _hold_arm(self, at: np.ndarray | None = None) -> None:
+        """Stay where the joints are (or at ``at``), at zero velocity (clipped into the limits: a reading may
+        sit a hair outside)."""
+        q = self.q[:6] if at is None and self.q is not None else at
         if q is not None:
-            self.out.command_arm(robot_model.ARM_JOINTS, [HOLD_S], [self.arm_limits.clip(q[:6])], [np.zeros(6)])
+            self._command_arm(robot_model.ARM_JOINTS, [HOLD_S], [self.arm_limits.clip(q)], [np.zeros(6)])
+
+    def _command_arm(self, names, times, positions, velocities=None) -> None:
+        """To the arm controller, and kept for ``_arm_setpoint``: all six joints, from where the command before
+        had them (the measured ones before the first)."""
+        self.out.command_arm(names, times, positions, velocities)
+        now = self.now()
+        start = self._arm_setpoint(now)
+        rows = np.tile(self.q[:6] if start is None else start, (len(times) + 1, 1))
+        rows[1:, self.arm_limits.index(list(names))] = positions
+        self.arm_command = (now, np.concatenate([[0.0], np.asarray(times, float)]), rows)
+
+    def _arm_setpoint(self, now: float) -> np.ndarray | None:
+        """Where the last arm command has the joints at ``now`` (linear between its points), None if none."""
+        if self.arm_command is None:
+            return None
+        start, times, rows = self.arm_command
+        return np.array([np.interp(now - start, times, rows[:, j]) for j in range(rows.shape[1])])
 
     # ---- reports ----
     def metrics(self) -> dict | None:

@@ -101,7 +101,7 @@ class ArbiterParams(robot_model.LimitParams):
     planner_timeout_s: float = params.param(5.0, "a plan that has not arrived by then falls back to the VLA [s]",
                                             low=0.1, high=120.0)
     duration_scale: float = params.param(1.2, "a planner trajectory still short of the target after its duration"
-                                         " times this is stopped and the transit handed to the VLA", low=1.0,
+                                         " times this (and at least 0.3 s after its end) is stopped and the transit handed to the VLA", low=1.0,
                                          high=5.0)
     latency_hiding: bool = params.param(True, "request a skill's first chunk, for an observation at the arrival,"
                                         " while the planner trajectory still has the measured VLA latency to go"
