@@ -191,6 +191,15 @@ def test_a_block_grasped_at_the_tray_rim_is_held_and_the_tray_stays_the_target(p
     assert planner.plan(pl.PlanRequest(q, np.array([TRAY]), 0)).success
 
 
+def test_the_block_under_the_one_held_is_not_held(planner):
+    """A block taken off another, the detector having cut the held one out: the one beneath contains the TCP
+    grown by held_tolerance, but its top is below the fingertips; it stays an obstacle, the held one a cube."""
+    under = [0.30, -0.15, 0.02, 0.04, 0.04, 0.04]
+    q = np.append(top_down_at(planner, [0.30, -0.15, 0.055]), 0.043)   # closed on a block resting on it
+    ctx = context(planner, q, [under, TRAY], 1, ("check_request", "load_scene"))
+    assert not ctx.held and ctx.attached.source == "opening"
+
+
 def test_stack_top_is_the_box_resting_on_the_target_and_on_it_in_turn():
     tower = [[0.30, 0.10, 0.02, 0.04, 0.04, 0.04], [0.305, 0.10, 0.06, 0.04, 0.04, 0.04], [0.30, 0.10, 0.10, 0.04, 0.04, 0.04]]
     assert [pl.stack_top(tower, k) for k in range(3)] == [2, 2, 2]

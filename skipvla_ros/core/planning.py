@@ -59,8 +59,9 @@ Collision model, held objects and the target (documented choices):
   exclusion plus the pairs in contact at the zero pose (the two fingers); the finger opening is the start
   state's (a transit does not move the gripper).
 - Held object: the gripper is closed on something when its opening is between ``empty_grip_opening``
-  and ``held_max_opening``. A detected box containing the TCP (grown by ``held_tolerance``) and no wider
-  than the open gripper on its narrower horizontal side is then the held object, of several the one whose
+  and ``held_max_opening``. A detected box containing the TCP (grown by ``held_tolerance``), no wider
+  than the open gripper on its narrower horizontal side and reaching ``HELD_MIN_REACH`` above the fingertips
+  (not the block under the one held) is then the held object, of several the one whose
   centre is nearest the TCP (a block grasped at the tray's rim is inside the tray's grown box too); it
   leaves the obstacles and rides on the TCP as a cuboid of its extents, and the others stay obstacles.
   With none
@@ -102,6 +103,7 @@ N_ARM = len(robot_model.ARM_JOINTS)
 IK_POS_TOL = 2e-3       # [m] a goal's TCP within this of the hover position (0.4 mm seen)
 IK_ROT_TOL = 0.02       # [rad] and within this of its orientation
 RETREAT_STEP = 0.02     # [m] a retreat lengthened for a free line to the goal grows by this
+HELD_MIN_REACH = 0.005  # [m] a held box's top is at least this above the fingertips (between the fingers)
 
 
 class Result(str, enum.Enum):
@@ -633,11 +635,15 @@ def load_scene(ctx: PlanningContext) -> None:
     tcp, quat = ctx.start_pose
     closed = cfg.empty_grip_opening < ctx.opening < cfg.held_max_opening
     if closed:
-        inside = [k for k, b in enumerate(ctx.boxes)      # and narrow enough to be between the fingers
-                  if np.all(np.abs(tcp - b[:3]) <= b[3:] / 2 + cfg.held_tolerance)
-                  and min(b[3], b[4]) <= robot_model.GRIPPER_MAX_OPENING]
         t_base_tcp = np.eye(4)
         t_base_tcp[:3, :3], t_base_tcp[:3, 3] = Rotation.from_quat(quat).as_matrix(), tcp
+        # and narrow enough to be between the fingers, and reaching up between them: a box whose top is below
+        # the fingertips (the block under the one held, that one cut out by the detector) is not held
+        fingertips_z = float((tcp + robot_model.FINGERTIP_LENGTH * t_base_tcp[:3, 2])[2])
+        inside = [k for k, b in enumerate(ctx.boxes)
+                  if np.all(np.abs(tcp - b[:3]) <= b[3:] / 2 + cfg.held_tolerance)
+                  and min(b[3], b[4]) <= robot_model.GRIPPER_MAX_OPENING
+                  and b[2] + b[5] / 2 > fingertips_z + HELD_MIN_REACH]
         if inside:
             # until 2026-12-22 any box, the largest, and all of them left the obstacles: a block grasped at the
             # tray's rim attached the tray (bench planner --starts toggles, stack seed 2008: no hover free of
