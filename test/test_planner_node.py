@@ -90,6 +90,7 @@ def test_a_request_gives_a_trajectory_with_its_id_and_a_success_status(planner_g
     index, scores = scorer.select(kept, TOKENS, STATE)
     assert values["target_box_id"] == str([4, 6][index])
     assert np.allclose([float(s) for s in values["scores"].split()], scores, atol=1e-3)
+    assert values["scored_box_ids"] == "4 6"         # the dropped box has no score
     assert float(values["target_score"]) == pytest.approx(scores[index], abs=1e-3)
     marker = inbox["box"].wait(timeout=5)
     assert np.allclose([marker.pose.position.x, marker.pose.position.y], kept[index, :2])

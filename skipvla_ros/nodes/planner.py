@@ -27,7 +27,8 @@ error), ``message`` = the reason, ``values``: ``result`` = success | no_target |
 planning_failure | invalid_start | superseded, the time of each stage ``<stage>_ms``, ``boxes_ms`` and ``latent_ms`` (the
 waits for the inputs), ``inputs_ms`` (both), ``scorer_ms``, ``pipeline_ms`` (the planning stages together),
 ``total_ms`` (from the request to the status), and the target: ``target_box_id``, ``target_box`` (centre and
-extents [m]), ``target_score`` and ``scores`` (the scorer's logits, one per box in /skipvla/boxes order); the
+extents [m]), ``target_score``, ``scores`` (the scorer's logits) and ``scored_box_ids`` (the box of each score:
+those of /skipvla/boxes in its order, less any dropped as unusable); the
 log line of each request has the result, the target box, the message and the stage times).
 Counts and timings on ``/diagnostics`` once a second.
 
@@ -393,7 +394,8 @@ class PlannerNode(Node):
         box = boxes[index]
         scores = np.asarray(scores).reshape(-1)
         values.update(target_box_id=ids[index], target_box=" ".join(f"{v:.4f}" for v in box),
-                      target_score=f"{scores[index]:.3f}", scores=" ".join(f"{s:.3f}" for s in scores))
+                      target_score=f"{scores[index]:.3f}", scores=" ".join(f"{s:.3f}" for s in scores),
+                      scored_box_ids=" ".join(str(i) for i in ids))
         target = (f"box {ids[index]} (of the {len(boxes)} scored) at [{', '.join(f'{v:.4f}' for v in box[:3])}]"
                   f" (scorer logit {scores[index]:.3f})")
         self._publish_box(box, ids[index])
