@@ -44,6 +44,20 @@ def test_recorded_dataset_has_the_schema(recorded):
     assert "stand-in" in meta["source"].lower()
 
 
+def test_a_malformed_sidecar_is_a_clear_error(recorded, tmp_path):
+    from skipvla_ros.training.dataset import DemoDataset
+
+    ds = copy_dataset(recorded, tmp_path / "ds")
+    good = json.loads((ds / schema.SIDECAR).read_text())
+    for change, reason in ((lambda m: m.setdefault("features", {}).update(wrsit="x"), "unknown features"),
+                           (lambda m: m["cameras"]["workspace"].pop("T_base_camera_optical"), "T_base_camera_optical")):
+        meta = json.loads(json.dumps(good))
+        change(meta)
+        (ds / schema.SIDECAR).write_text(json.dumps(meta))
+        with pytest.raises(ValueError, match=reason):
+            DemoDataset(ds)
+
+
 def test_labels_have_a_grasp_and_a_release_per_episode(recorded):
     from skipvla_ros.training.label import load_labels
 

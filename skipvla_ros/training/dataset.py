@@ -148,12 +148,21 @@ class DemoDataset:
             raise FileNotFoundError(f"{self.root}: no {SIDECAR} (camera intrinsics and extrinsics); see"
                                     " skipvla_ros/training/dataset.py for its fields")
         self.meta = json.loads(sidecar.read_text())
-        self.schema = Schema(**self.meta.get("features", {}))
+        names = self.meta.get("features", {})
+        unknown = sorted(set(names) - set(Schema.__dataclass_fields__))
+        if unknown:
+            raise ValueError(f"{sidecar}: unknown features {unknown} (known: {sorted(Schema.__dataclass_fields__)})")
+        self.schema = Schema(**names)
         self.lerobot = LeRobotDataset(repo_id=f"local/{self.root.name}", root=self.root)
         missing = [k for k in self.schema.__dict__.values() if k not in self.lerobot.features]
         if missing:
             raise ValueError(f"{self.root}: features {missing} missing (has {sorted(self.lerobot.features)})")
         hf = self.lerobot.hf_dataset
+        for key in (self.schema.workspace, self.schema.wrist, self.schema.depth):
+            if self.lerobot.features[key].get("dtype") != "image" or key not in hf.column_names:
+                raise ValueError(f"{self.root}: {key} is stored as {self.lerobot.features[key].get('dtype')!r}, not"
+                                 " as images: record with use_videos=False (PNG frames; videos need FFmpeg for"
+                                 " torchcodec, which this install lacks)")
         cols = hf.with_format("numpy", columns=[self.schema.state, "episode_index", "frame_index", "index",
                                                 "task_index"])[:]
         order = np.argsort(cols["index"], kind="stable")
@@ -174,11 +183,17 @@ class DemoDataset:
         self.episodes: dict[int, tuple[int, int]] = {}
         for e in np.unique(self.episode):
             rows = np.flatnonzero(self.episode == e)
+            if not np.array_equal(self.frame[rows], np.arange(len(rows))) or rows[-1] - rows[0] + 1 != len(rows):
+                raise ValueError(f"{self.root}: episode {int(e)}'s frames are not one run of frame_index 0..n-1")
             self.episodes[int(e)] = (int(rows[0]), int(rows[-1]) + 1)
-        ws = self.meta["cameras"]["workspace"]
-        self.workspace_camera = CameraModel(int(ws["width"]), int(ws["height"]), float(ws["fx"]), float(ws["fy"]),
-                                            float(ws["cx"]), float(ws["cy"]))
-        self.T_base_camera = np.asarray(ws["T_base_camera_optical"], dtype=float).reshape(4, 4)
+        try:
+            ws = self.meta["cameras"]["workspace"]
+            self.workspace_camera = CameraModel(int(ws["width"]), int(ws["height"]), float(ws["fx"]),
+                                                float(ws["fy"]), float(ws["cx"]), float(ws["cy"]))
+            self.T_base_camera = np.asarray(ws["T_base_camera_optical"], dtype=float).reshape(4, 4)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{sidecar}: cameras.workspace needs width, height, fx, fy, cx, cy and"
+                             f" T_base_camera_optical (16 values): {type(exc).__name__} {exc}") from None
         self.fps = int(self.lerobot.fps)
 
     def __len__(self) -> int:
