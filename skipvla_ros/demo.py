@@ -27,7 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--modes", default="skipvla,vla_only", type=_modes,
                         help="arbiter modes to compare (comma-separated)")
     parser.add_argument("--latency", type=float, default=0.25, help="emulated VLA latency of the stand-in [s]")
-    parser.add_argument("--seed", type=int, default=100, help="layout seed before the first episode")
+    parser.add_argument("--seed", type=int, default=1000,
+                        help="layout seed before the first episode (the demo scorer trained on seeds from 0)")
     parser.add_argument("--out", default="out/demo", help="folder for the CDF plot and the node logs")
     parser.add_argument("--cache", default=None, help="asset cache (default ~/.cache/skipvla_ros/demo)")
 
