@@ -191,6 +191,20 @@ def test_a_block_grasped_at_the_tray_rim_is_held_and_the_tray_stays_the_target(p
     assert planner.plan(pl.PlanRequest(q, np.array([TRAY]), 0)).success
 
 
+def test_a_tall_held_object_raises_the_hover_above_the_target(planner):
+    """A 12 cm block grasped 1 cm under its top hangs 11 cm below the TCP: at the 8 cm clearance every goal
+    put it into the tray (IK_FAILURE, blocked); the hover rises until it clears the tray."""
+    tall = [0.30, -0.15, 0.06, 0.04, 0.04, 0.12]
+    q = np.append(top_down_at(planner, [0.30, -0.15, 0.11]), 0.04)
+    response = planner.plan(pl.PlanRequest(q, np.array([tall, TRAY]), 1))
+    assert response.success, response.message
+    hover = response.context.hover[0]
+    tray_top = TRAY[2] + TRAY[5] / 2
+    assert hover[2] - 0.11 >= tray_top + planner.config.box_margin, hover   # its bottom above the tray
+    ctx = context(planner, home(), [BLOCK, TRAY], 1, ("check_request", "load_scene", "target_pose"))
+    assert ctx.hover_poses[0][0][2] == pytest.approx(tray_top + planner.config.clearance)   # nothing held: as before
+
+
 def test_the_block_under_the_one_held_is_not_held(planner):
     """A block taken off another, the detector having cut the held one out: the one beneath contains the TCP
     grown by held_tolerance, but its top is below the fingertips; it stays an obstacle, the held one a cube."""

@@ -78,7 +78,8 @@ Collision model, held objects and the target (documented choices):
   retreat, and the transit took the block off the tower).
 - Target: it stays an obstacle (a transit never passes through it), inflated by ``box_margin`` on its
   sides and below but not above its top face, so the hover pose ``clearance`` above the true top face
-  is never invalidated by the target's margin.
+  is never invalidated by the target's margin. A held object reaching further below the TCP than
+  ``clearance`` less ``box_margin`` and ``HELD_HOVER_GAP`` raises the hover by that much.
 """
 
 from __future__ import annotations
@@ -104,6 +105,7 @@ IK_POS_TOL = 2e-3       # [m] a goal's TCP within this of the hover position (0.
 IK_ROT_TOL = 0.02       # [rad] and within this of its orientation
 RETREAT_STEP = 0.02     # [m] a retreat lengthened for a free line to the goal grows by this
 HELD_MIN_REACH = 0.005  # [m] a held box's top is at least this above the fingertips (between the fingers)
+HELD_HOVER_GAP = 0.01   # [m] a held object's lowest point at the hover is this beyond box_margin above the target
 
 
 class Result(str, enum.Enum):
@@ -726,12 +728,25 @@ def check_start(ctx: PlanningContext) -> None:
                         f" straight retreat out of it within {cfg.retreat_distance} m")
 
 
+def held_drop(attached: Attached | None, quat) -> float:
+    """How far [m] the held object reaches below the TCP at orientation ``quat`` (0 with none)."""
+    if attached is None:
+        return 0.0
+    corners = np.array([[x, y, z] for x in (-0.5, 0.5) for y in (-0.5, 0.5) for z in (-0.5, 0.5)]) * attached.extents
+    in_tcp = corners @ attached.tcp_T_object[:3, :3].T + attached.tcp_T_object[:3, 3]
+    return max(0.0, -float((in_tcp @ Rotation.from_quat(quat).as_matrix().T)[:, 2].min()))
+
+
 def target_pose(ctx: PlanningContext) -> None:
-    """Hover poses above the target box, one per candidate yaw (nearest the current wrist yaw first)."""
-    box = ctx.boxes[ctx.target]
+    """Hover poses above the target box, one per candidate yaw (nearest the current wrist yaw first): the TCP
+    ``clearance`` above its top face, or higher where the held object would reach within ``box_margin`` +
+    HELD_HOVER_GAP of it (a tall object; at ``clearance`` every goal collided with the target)."""
+    box, cfg = ctx.boxes[ctx.target], ctx.config
     _, quat = ctx.start_pose
-    for yaw in hover_yaws(box, tcp_yaw(quat), ctx.config.square_tolerance, float(ctx.yaws[ctx.target])):
-        pos, q = hover_pose(box, ctx.config.clearance, yaw)
+    for yaw in hover_yaws(box, tcp_yaw(quat), cfg.square_tolerance, float(ctx.yaws[ctx.target])):
+        _, q = hover_pose(box, cfg.clearance, yaw)
+        clearance = max(cfg.clearance, held_drop(ctx.attached, q) + cfg.box_margin + HELD_HOVER_GAP)
+        pos, q = hover_pose(box, clearance, yaw)
         ctx.hover_poses.append((pos, q, yaw))
 
 
