@@ -378,6 +378,26 @@ def test_a_gripper_target_beyond_its_travel_is_its_end_not_a_rejected_chunk():
         rig.t += 2.0
 
 
+def test_a_chunk_at_another_control_rate_is_rejected_with_the_reason():
+    rig = ready_rig(mode="vla_only")
+    rig.core.start_episode("task")
+    rig.settle_and_request()
+    rows = [list(rig.q)] * 30
+    rig.core.chunk(rig.core.chunk_id, arb.Trajectory(list(ALL_JOINTS), np.arange(1, 31) / 15.0, rows))   # 15 Hz
+    assert rig.core.rejected["chunk"] == 1 and "control_rate_hz" in rig.core.last_rejection
+    assert all(len(times) == 1 for _, times, _ in rig.out.arm)   # holds only: nothing run at twice its speed
+
+
+def test_the_arm_speed_of_states_without_stamps_or_velocities_is_from_their_receipt():
+    rig = Rig()
+    rig.core.joint_state(rig.q.copy(), 0.0)
+    rig.t += 0.05
+    q = rig.q.copy()
+    q[0] += 0.1
+    rig.core.joint_state(q, 0.0)
+    assert rig.core.speed == pytest.approx(2.0)
+
+
 def test_a_settle_wait_left_from_before_does_not_skip_the_next_one():
     rig = ready_rig(mode="vla_only")
     rig.core.settle_since = rig.t - 10.0             # left by an episode that ended while the arm settled

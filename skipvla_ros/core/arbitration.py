@@ -245,8 +245,10 @@ class Arbitration:
             return
         if arm_velocity is not None:
             self.speed = float(np.max(np.abs(arm_velocity)))
-        elif self.q is not None and stamp - self.js_stamp > 1e-3:
-            self.speed = float(np.max(np.abs(q[:6] - self.q[:6]))) / (stamp - self.js_stamp)
+        elif self.q is not None:     # from the stamps, or the receipts where there are none
+            dt = stamp - self.js_stamp if stamp > 0.0 and self.js_stamp > 0.0 else now - self.q_received
+            if dt > 1e-3:
+                self.speed = float(np.max(np.abs(q[:6] - self.q[:6]))) / dt
         # Freshness from the header stamp (as MoveIt's CurrentStateMonitor), not the receipt: a backlog of
         # states worked off late on a loaded machine (seen: the last states of a killed driver, 0.5 s after)
         # is no evidence of a live driver. A stamp ahead of this clock, or none, counts as the receipt.
@@ -475,6 +477,11 @@ class Arbitration:
                 raise ValueError(f"{len(chunk.positions)} points: 1 to {MAX_CHUNK_POINTS} expected")
             if set(chunk.names) != set(robot_model.ALL_JOINTS):
                 raise ValueError(f"chunk joints {chunk.names}, expected {list(robot_model.ALL_JOINTS)}")
+            period = float(np.median(np.diff(chunk.times))) if len(chunk.times) > 1 else 1 / self.p.control_rate_hz
+            if abs(period * self.p.control_rate_hz - 1) > 0.1:   # executed at this rate: faster or slower
+                raise ValueError(f"chunk actions {period * 1e3:.1f} ms apart, the control period here"
+                                 f" {1e3 / self.p.control_rate_hz:.1f} ms: set the vla node's control_rate_hz"
+                                 " to the arbiter's")
             actions = np.asarray(chunk.positions, dtype=float)[: self.p.n_action_steps]
             actions = actions[:, [chunk.names.index(n) for n in robot_model.ALL_JOINTS]]
             steps = (np.arange(len(actions)) + 1) / self.p.control_rate_hz
