@@ -187,7 +187,8 @@ def trajectory_arrays(msg: JointTrajectory) -> tuple[np.ndarray, list[list[float
 # VL latents (/skipvla/vla/latent): Float32MultiArray [T, d], row-major. A Float32MultiArray has no
 # header, so the request id and the observation stamp travel in the first dimension's label:
 # ``layout.dim[0].label = "tokens|<request id>|<stamp ns>"``, ``layout.dim[1].label = "dim"``.
-def latent_msg(tokens: np.ndarray, request_id: str = "", stamp_ns: int = 0):
+def latent_msg(tokens: np.ndarray, request_id: str = "", stamp_ns: int = 0, layout: str = ""):
+    """``layout``: the backend's token layout id, in the second dimension's label (``dim|<layout>``)."""
     from std_msgs.msg import Float32MultiArray, MultiArrayDimension
 
     tokens = np.asarray(tokens, dtype=np.float32)
@@ -196,7 +197,7 @@ def latent_msg(tokens: np.ndarray, request_id: str = "", stamp_ns: int = 0):
     t, d = tokens.shape
     msg = Float32MultiArray()
     msg.layout.dim = [MultiArrayDimension(label=f"tokens|{request_id}|{int(stamp_ns)}", size=t, stride=t * d),
-                      MultiArrayDimension(label="dim", size=d, stride=d)]
+                      MultiArrayDimension(label=f"dim|{layout}" if layout else "dim", size=d, stride=d)]
     msg.data = float32_data(tokens)
     return msg
 
@@ -204,7 +205,7 @@ def latent_msg(tokens: np.ndarray, request_id: str = "", stamp_ns: int = 0):
 def latent_arrays(msg) -> tuple[np.ndarray, str, int]:
     """(tokens [T, d], request id, observation stamp in ns) of a latent message."""
     dims = msg.layout.dim
-    if len(dims) != 2 or not dims[0].label.startswith("tokens|") or dims[1].label != "dim":
+    if len(dims) != 2 or not dims[0].label.startswith("tokens|") or dims[1].label.split("|")[0] != "dim":
         raise ConversionError(f"latent: expected dims tokens|<id>|<stamp ns>, dim; got {[x.label for x in dims]}")
     t, d = dims[0].size, dims[1].size
     if len(msg.data) != t * d:
@@ -212,6 +213,12 @@ def latent_arrays(msg) -> tuple[np.ndarray, str, int]:
     request_id, stamp_ns = dims[0].label[len("tokens|"):].rsplit("|", 1)
     tokens = np.array(msg.data, dtype=np.float32).reshape(t, d)
     return tokens, request_id, int(stamp_ns)
+
+
+def latent_layout(msg) -> str:
+    """The token layout id of a latent message ("" where it has none)."""
+    dims = msg.layout.dim
+    return dims[1].label.partition("|")[2] if len(dims) == 2 else ""
 
 
 def depth_metres(msg: Image) -> np.ndarray:

@@ -29,7 +29,7 @@ STATE = np.array(list(HOME_Q) + [robot_model.GRIPPER_MAX_OPENING])
 def planner_graph(module_graph, tmp_path_factory):
     folder = tmp_path_factory.mktemp("scorer")
     scorer = TargetScorer(ScorerConfig(token_dim=16, num_tokens=8))
-    scorer.save(folder)
+    scorer.save(folder, extra={"token_layout": "trained0layout"})
     module_graph.start("planner", params={"scorer_path": str(folder)})
     with module_graph.client() as ros:
         now_ns = lambda: ros.now().nanoseconds  # noqa: E731
@@ -43,7 +43,8 @@ def planner_graph(module_graph, tmp_path_factory):
                 vla_status_pub.publish(DiagnosticStatus(level=DiagnosticStatus.ERROR, name="vla: request",
                                                         message="no wrist image", hardware_id=msg.frame_id))
             else:
-                latent_pub.publish(conversions.latent_msg(TOKENS, msg.frame_id, now_ns()))
+                layout = "other0layout" if msg.frame_id.startswith("other-layout") else "trained0layout"
+                latent_pub.publish(conversions.latent_msg(TOKENS, msg.frame_id, now_ns(), layout))
 
         ros.node.create_subscription(Header, topics.VLA_FEATURES_REQUEST, answer, topics.qos("events"))
         pubs = {"request": ros.publisher(topics.PLANNER_REQUEST, Header, qos="events"),
@@ -137,6 +138,14 @@ def test_a_vla_error_on_the_features_request_fails_the_request_at_once_with_its_
     status, values = request("vla-fails-1", [box([0.30, -0.15, 0.02])], [1])
     assert values["result"] == "no_target" and "no wrist image" in status.message, status.message
     assert float(values["total_ms"]) < 2000.0          # not the latent_wait_s timeout (3 s)
+
+
+def test_tokens_of_another_layout_than_the_scorers_fail_the_request_at_once_with_the_reason(planner_graph):
+    """Two cameras swapped in the vla node's feature_map, say: the latent is the same size, its meaning not."""
+    request, *_ = planner_graph
+    status, values = request("other-layout-1", [box([0.30, -0.15, 0.02])], [1])
+    assert values["result"] == "no_target" and "token layout other0layout" in status.message, status.message
+    assert float(values["total_ms"]) < 2000.0
 
 
 def test_an_answer_kept_from_a_restarted_arbiters_request_of_the_same_id_is_not_this_ones(planner_graph):

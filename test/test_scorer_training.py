@@ -112,7 +112,7 @@ def test_a_scorer_of_another_latent_width_is_a_clear_error(recorded, trained, ti
         assert cli.main(trained[1]) == 0
         c = TargetScorer.load(trained[0]).config
     other = TargetScorer(ScorerConfig(token_dim=c.token_dim // 2, num_tokens=c.num_tokens)).save(tmp_path / "other")
-    with pytest.raises(ValueError, match="does not fit the scorer"):
+    with pytest.raises(ValueError, match="do not fit the scorer"):
         evaluate_dataset(other, recorded, tiny_policy, progress=False)
 
 
@@ -180,6 +180,9 @@ def test_train_scorer_feeds_the_policy_as_the_vla_node_does(recorded, trained, t
     assert cli.main(base + swapped) == 0
     assert "VL tokens: 0 computed" not in capsys.readouterr().out      # not the default feeding's cache
     assert TargetScorer.load(out).meta["train"]["config"]["feature_map"] == swapped
+    if not (trained[0] / "scorer.pt").is_file():
+        assert cli.main(trained[1]) == 0
+    assert TargetScorer.load(out).meta["token_layout"] != TargetScorer.load(trained[0]).meta["token_layout"]
     assert evaluate_dataset(out, recorded, tiny_policy, progress=False)["frames"] > 0
     assert cli.main(base + ["observation.images.workspace=workspace"]) == 2
     assert "has no observation in the feature map" in capsys.readouterr().err

@@ -114,6 +114,8 @@ def test_request_gives_a_chunk_and_the_latent_with_its_id(vla, reference):
 
     tokens, latent_id, stamp_ns = latent_of(vla.latents, request_id)
     assert latent_id == request_id and stamp_ns == stamp.sec * 10**9 + stamp.nanosec
+    layouts = {conversions.latent_layout(m) for m in vla.latents.messages if conversions.latent_arrays(m)[1] == request_id}
+    assert layouts == {reference.token_layout()} and len(reference.token_layout()) == 12   # what a scorer checks
     expected = reference.features(obs, TASK).tokens
     assert tokens.shape == expected.shape == (41, 128)  # 2 cameras x 16, 8 language tokens, 1 state
     np.testing.assert_allclose(tokens, expected, atol=1e-4)

@@ -148,8 +148,9 @@ class PlannerNode(Node):
             scorer = TargetScorer.load(Path(self.p.scorer_path).expanduser())
             selector = scorer.select
             self.token_dim: int | None = scorer.config.token_dim
+            self.token_layout = scorer.meta.get("token_layout", "")   # "" for a scorer saved before it existed
         else:
-            self.token_dim = None
+            self.token_dim, self.token_layout = None, ""
         self.select = selector
         self.core = planning.Planner(config, robot_model.joint_limits(overrides), robot_model.motion_limits(overrides))
 
@@ -242,6 +243,16 @@ class PlannerNode(Node):
         if self.token_dim is not None and tokens.shape[1] != self.token_dim:
             self._reject("latent_width", f"latent of {request_id!r} is [{tokens.shape[0]}, {tokens.shape[1]}];"
                                          f" the scorer takes tokens of width {self.token_dim}")
+            return
+        layout = conversions.latent_layout(msg)
+        if self.token_layout and layout and layout != self.token_layout:
+            reason = (f"latent of {request_id!r} has token layout {layout}, the scorer was trained on"
+                      f" {self.token_layout}: another policy config or feeding (feature_map, resize_images,"
+                      " vlm_path) than in training")
+            self._reject("latent_layout", reason)
+            with self.cond:                  # the features request waiting for it fails now, with the reason
+                self.vla_error = (request_id, reason)
+                self.cond.notify_all()
             return
         with self.cond:
             self.latent = (time.monotonic(), tokens, request_id, stamp_ns)

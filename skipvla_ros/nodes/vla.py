@@ -10,7 +10,8 @@ takes the newest) and publishes
   gripper``, point k at (k+1)/``control_rate_hz``; ``header.frame_id`` = the request id, ``header.stamp`` =
   the observation's stamp;
 - ``/skipvla/vla/latent``: std_msgs/Float32MultiArray [T, d], dims ``tokens|<request id>|<stamp ns>`` and
-  ``dim`` (``conversions.latent_arrays`` reads it), from the same forward pass.
+  ``dim|<token layout id>`` (``conversions.latent_arrays`` / ``latent_layout`` read them), from the same
+  forward pass.
 
 A request on ``/skipvla/vla/features_request`` publishes the latent only (a VLM prefix pass, no denoising).
 Every request ends with one diagnostic_msgs/DiagnosticStatus on ``/skipvla/vla/status`` (``hardware_id`` =
@@ -116,6 +117,7 @@ class VlaNode(Node):
         super().__init__("vla")
         self.p = params.declare(self, VlaParams)
         self.backend = self._make_backend()
+        self.token_layout = self.backend.token_layout()
         unknown = set(self.backend.cameras) - set(CAMERA_TOPICS)
         if unknown:
             raise ValueError(f"the policy reads cameras {sorted(unknown)}; this node has {sorted(CAMERA_TOPICS)}")
@@ -396,7 +398,7 @@ class VlaNode(Node):
                                                               stamp=stamp_msg, frame_id=request.request_id))
         if tokens is not None:
             self.latent_pub.publish(conversions.latent_msg(tokens, request.request_id,
-                                                           conversions.time_ns(stamp_msg)))
+                                                           conversions.time_ns(stamp_msg), self.token_layout))
         total_ms = (time.monotonic() - request.received) * 1e3
         with self.lock:
             self.counts[f"{request.kind}_queries"] += 1

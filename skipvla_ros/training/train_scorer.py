@@ -142,7 +142,8 @@ def token_grid(ds, policy_path: str, torch_threads: int = 0, inputs: tuple = DEF
 def vl_tokens(ds, indices, policy_path: str, progress: bool = True, torch_threads: int = 0,
               inputs: tuple = DEFAULT_INPUTS):
     """{frame index: tokens [T, d] float32} of the frames, from the cache or the frozen policy fed as
-    ``inputs`` (TrainConfig.policy_inputs); and the feature source text."""
+    ``inputs`` (TrainConfig.policy_inputs); the feature source text, how many were computed, the cache file and
+    the backend's token layout id."""
     from tqdm import tqdm
 
     from skipvla_ros.vla.backends import Observation
@@ -162,7 +163,8 @@ def vl_tokens(ds, indices, policy_path: str, progress: bool = True, torch_thread
                 cache.save()
                 last_save = time.perf_counter()
         cache.save()
-    return {int(i): cache.tokens[int(i)].astype(np.float32) for i in indices}, source, len(todo), cache.path
+    tokens = {int(i): cache.tokens[int(i)].astype(np.float32) for i in indices}
+    return tokens, source, len(todo), cache.path, backend.token_layout()
 
 
 def split_episodes(episodes: np.ndarray, tasks: np.ndarray, fraction: float, seed: int) -> set[int]:
@@ -324,8 +326,8 @@ def train_scorer(dataset: str | Path, policy: str, out: str | Path, config: Trai
     labels = load_labels(ds.root)
     rows = labelled_rows(ds, labels)
     t0 = time.perf_counter()
-    tokens, source, computed, cache_path = vl_tokens(ds, labels["index"][rows], policy, progress, config.torch_threads,
-                                                     config.policy_inputs())
+    tokens, source, computed, cache_path, layout = vl_tokens(ds, labels["index"][rows], policy, progress,
+                                                             config.torch_threads, config.policy_inputs())
     tokens_s = time.perf_counter() - t0
     for i, t in tokens.items():
         if not np.all(np.isfinite(t)):
@@ -392,7 +394,7 @@ def train_scorer(dataset: str | Path, policy: str, out: str | Path, config: Trai
         "val_episodes": sorted(held), "best_epoch": best_epoch, "config": asdict(config),
         "train_eval": evaluate(model, train), "val_eval": evaluate(model, val) if val is not None else None,
     }
-    model.save(out, extra={"features": source, "train": summary, "history": history})
+    model.save(out, extra={"features": source, "token_layout": layout, "train": summary, "history": history})
     _plot(history, out / "loss.png", f"target scorer on {ds.root.name}: {source}")
     summary["out"] = str(out)
     summary["features"] = source
@@ -413,13 +415,18 @@ def evaluate_dataset(scorer_dir: str | Path, dataset: str | Path, policy: str, p
     rows = labelled_rows(ds, labels)
     trained = TrainConfig(**{k: v for k, v in model.meta.get("train", {}).get("config", {}).items()
                              if k in TrainConfig.__dataclass_fields__})   # fed as in training
-    tokens, source, _, _ = vl_tokens(ds, labels["index"][rows], policy, progress, torch_threads,
-                                     trained.policy_inputs())
+    tokens, source, _, _, layout = vl_tokens(ds, labels["index"][rows], policy, progress, torch_threads,
+                                             trained.policy_inputs())
+    if model.meta.get("token_layout", layout) != layout:
+        raise ValueError(f"{policy} fed as in training gives tokens of layout {layout}, the scorer was trained on"
+                         f" {model.meta['token_layout']} (another policy config or feeding)")
     lengths = {len(t) for t in tokens.values()}
     c = model.config
-    if tokens and (next(iter(tokens.values())).shape[1] != c.token_dim or max(lengths) > c.num_tokens):
-        raise ValueError(f"the policy's latent [{max(lengths)}, {next(iter(tokens.values())).shape[1]}] does not fit"
-                         f" the scorer (trained on [{c.min_tokens}..{c.num_tokens}, {c.token_dim}])")
+    fewest = c.num_tokens if c.min_tokens is None else c.min_tokens     # as the scorer's check_inputs online
+    if tokens and (next(iter(tokens.values())).shape[1] != c.token_dim or max(lengths) > c.num_tokens
+                   or min(lengths) < fewest):
+        raise ValueError(f"the policy's latents [{min(lengths)}..{max(lengths)}, {next(iter(tokens.values())).shape[1]}]"
+                         f" do not fit the scorer (trained on [{fewest}..{c.num_tokens}, {c.token_dim}])")
     out = evaluate(model, make_samples(labels, rows, tokens, ds.state, ds.tasks, c.num_tokens))
     out["features"] = source
     return out

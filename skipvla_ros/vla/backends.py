@@ -141,6 +141,11 @@ class Backend(ABC):
     def describe(self) -> str:
         return type(self).__name__
 
+    def token_layout(self) -> str:
+        """A short id of what the VL tokens mean ("" where unknown): a scorer reads only the tokens it was
+        trained on (``skipvla train-scorer`` saves it, the planner compares it with the latents')."""
+        return ""
+
     def reset(self) -> None:
         """A new episode begins: drop what the backend keeps from the last one (lerobot's
         ``predict_action_chunk`` keeps nothing between calls; the scripted stand-in keeps its expert's plan)."""
@@ -211,6 +216,7 @@ class LeRobotBackend(Backend):
                                     f" `skipvla make-tiny-policy DIR` writes DIR/policy)")
         self.device = device
         self.resize_images = resize_images
+        self.vlm_path = os.path.expanduser(vlm_path) if vlm_path else ""
         config = PreTrainedConfig.from_pretrained(self.policy_path)
         config.device = device
         pre_overrides = {"device_processor": {"device": device}}
@@ -248,6 +254,21 @@ class LeRobotBackend(Backend):
         import torch
 
         return f"lerobot {self.policy_type} {self.policy_path} ({self.device}, {torch.get_num_threads()} torch threads)"
+
+    def token_layout(self) -> str:
+        """The policy's config.json (content, not path: a checkpoint copied to the robot PC keeps it), the
+        observation fed to each input (two cameras swapped differ), the resize, the VLM's config.json. Not
+        the weights: a fine-tune with the VLM frozen has the same tokens (one that trained it does not, unseen)."""
+        import hashlib
+        import json
+
+        h = hashlib.sha256(open(os.path.join(self.policy_path, "config.json"), "rb").read())
+        h.update(json.dumps(sorted((name, key) for name, (key, _, _) in self.inputs.items())).encode())
+        h.update(b"resize" if self.resize_images else b"")
+        vlm_config = os.path.join(self.vlm_path, "config.json")
+        if self.vlm_path and os.path.isfile(vlm_config):
+            h.update(open(vlm_config, "rb").read())
+        return h.hexdigest()[:12]
 
     @property
     def n_parameters(self) -> int:
@@ -375,6 +396,9 @@ class ScriptedBackend(Backend):
     def describe(self) -> str:
         return (f"scripted sim expert (stand-in, emulated latency {self.latency_s * 1e3:.0f} ms) + features from"
                 f" {self.features_backend.describe()}")
+
+    def token_layout(self) -> str:
+        return self.features_backend.token_layout()
 
     def reset(self) -> None:
         self._expert_task = None        # the next call of expert() closes this one and starts a new one
