@@ -690,6 +690,9 @@ def test_without_a_latency_the_first_chunk_is_not_asked_for_while_the_trajectory
     while rig.t + 1 / 30 < rig.core.plan_end:
         rig.step()
         assert not rig.out.chunks, f"asked for {rig.core.plan_end - rig.t:.2f} s before the trajectory's end"
+    for _ in range(3):                               # its time up, the arm still short of eps_d (tracking lag)
+        rig.step()
+    assert rig.core.mode == PLANNER and not rig.out.chunks   # no observation of the arm still moving asked for
     rig.q = Q_HOVER.copy()
     while not rig.out.chunks:
         rig.step()

@@ -387,7 +387,8 @@ class Arbitration:
         """Latency hiding: a skill's first chunk asked for while the planner trajectory has the measured VLA
         latency to go, for an observation at its end: one of the arm still in transit would start the chunk
         where the arm no longer is (the start check rejects it). The request waits at the VLA instead."""
-        if self.p.latency_hiding and self.chunk_id is None and self.plan_end - now < self.vla_latency_s:
+        if (self.p.latency_hiding and self.vla_latency_s > 0 and self.chunk_id is None
+                and self.plan_end - now < self.vla_latency_s):
             self._request_chunk(not_before=self.plan_end)
 
     def _request_chunk(self, not_before: float | None = None) -> None:
