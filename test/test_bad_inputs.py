@@ -219,6 +219,13 @@ def _next(inbox, count_before, timeout=5.0):
     return inbox.last().frame_id
 
 
+def past_lower_limit(q, joint: int, n: int) -> np.ndarray:
+    """``n`` actions from ``q`` taking ``joint`` linearly to 0.05 below its lower limit, the rest held."""
+    actions = np.repeat(np.asarray(q, float)[None], n, axis=0)
+    actions[:, joint] = np.linspace(q[joint], LIMITS.lower[joint] - 0.05, n + 1)[1:]
+    return actions
+
+
 def vla_mode(wire) -> str:
     """A new episode whose planner fails at once, so the arbiter asks the VLA: the chunk request's id."""
     plan_id = new_episode(wire)
@@ -385,8 +392,10 @@ CASES = {
         ((ARB, "rejected_chunk_start"),), "out of reach from the measured joints", setup=vla_mode),
     "chunk_empty": Case("control", pub("chunk", lambda w, c: trajectory(ALL, [], [], frame_id=c)),
                         ((ARB, "rejected_chunk"),), "0 points", setup=vla_mode),
+    # joint2 driven 5 cm past its lower limit, within its speed (a gripper target past its travel is clipped
+    # instead: the policy's "closed")
     "chunk_beyond_limits": Case("control", pub("chunk", lambda w, c: trajectory(
-        ALL, steps(10), np.repeat(np.r_[q_now(w)[:6], LIMITS.upper[6] + 0.005][None], 10, axis=0), frame_id=c)),
+        ALL, steps(20), past_lower_limit(q_now(w), 1, 20), frame_id=c)),
         ((ARB, "rejected_chunk"),), "outside its limits", setup=vla_mode),
 }
 
