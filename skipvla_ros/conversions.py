@@ -262,13 +262,15 @@ def box_markers(boxes, ids, stamp: Time, frame_id: str, remembered=()):
         label.pose.orientation.w = 1.0
         label.scale.z = 0.02
         label.color.r = label.color.g = label.color.b = label.color.a = 1.0
-        # The footprint's yaw (the CUBE is axis-aligned): an ARROW along its first side, over the top face.
+        # The footprint (the CUBE is axis-aligned): a flat ARROW along its first side at its yaw, over the top
+        # face, as long as that side and as wide as the other (scale x, y; unknown: 0).
         arrow = Marker(type=Marker.ARROW, action=Marker.ADD, ns=BOX_YAW_NS, id=int(i))
         arrow.header.stamp, arrow.header.frame_id = stamp, frame_id
         arrow.pose.position.x, arrow.pose.position.y = float(box.center[0]), float(box.center[1])
         arrow.pose.position.z = float(box.center[2] + box.extents[2] / 2 + 0.005)
         arrow.pose.orientation.z, arrow.pose.orientation.w = float(np.sin(box.yaw / 2)), float(np.cos(box.yaw / 2))
-        arrow.scale.x, arrow.scale.y, arrow.scale.z = max(float(box.extents[0]) / 2, 0.02), 0.004, 0.004
+        sides = (0.0, 0.0) if box.sides is None else box.sides
+        arrow.scale.x, arrow.scale.y, arrow.scale.z = float(sides[0]), float(sides[1]), 0.004
         arrow.color.r, arrow.color.g, arrow.color.b, arrow.color.a = 1.0, 0.6, 0.1, 1.0
         out.markers += [cube, label, arrow]
     return out
@@ -276,10 +278,17 @@ def box_markers(boxes, ids, stamp: Time, frame_id: str, remembered=()):
 
 def box_yaws_from_markers(msg) -> dict[int, float]:
     """Footprint yaw [rad] per box id of a /skipvla/boxes MarkerArray (its ARROW markers; none: no entry)."""
+    return {i: yaw for i, (yaw, _) in box_footprints_from_markers(msg).items()}
+
+
+def box_footprints_from_markers(msg) -> dict[int, tuple[float, np.ndarray | None]]:
+    """(footprint yaw [rad], sides along it and across [m], None where unknown) per box id of a
+    /skipvla/boxes MarkerArray (its ARROW markers; none: no entry)."""
     from visualization_msgs.msg import Marker
 
-    return {m.id: float(2 * np.arctan2(m.pose.orientation.z, m.pose.orientation.w)) for m in msg.markers
-            if m.ns == BOX_YAW_NS and m.type == Marker.ARROW and m.action == Marker.ADD}
+    return {m.id: (float(2 * np.arctan2(m.pose.orientation.z, m.pose.orientation.w)),
+                   np.array([m.scale.x, m.scale.y]) if m.scale.x > 0 and m.scale.y > 0 else None)
+            for m in msg.markers if m.ns == BOX_YAW_NS and m.type == Marker.ARROW and m.action == Marker.ADD}
 
 
 def boxes_from_markers(msg) -> list[tuple[int, np.ndarray, np.ndarray]]:

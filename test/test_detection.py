@@ -306,8 +306,8 @@ def _side_angle(a: float, b: float) -> float:
     return abs((a - b + np.pi / 4) % (np.pi / 2) - np.pi / 4)
 
 
-def test_footprint_yaw_of_a_turned_rectangle():
-    from skipvla_ros.core.detection import footprint_yaw
+def test_footprint_yaw_and_sides_of_a_turned_rectangle():
+    from skipvla_ros.core.detection import footprint_sides, footprint_yaw
 
     rng = np.random.default_rng(0)
     for yaw in (-0.7, -0.2, 0.0, 0.35, 0.78, 1.3):
@@ -317,6 +317,9 @@ def test_footprint_yaw_of_a_turned_rectangle():
         got = footprint_yaw(pts)
         assert -np.pi / 4 <= got < np.pi / 4
         assert _side_angle(got, yaw) < np.radians(2.0)
+        along_12cm = abs(np.cos(got - yaw)) > 0.5                        # the long side along the yaw found
+        sides = footprint_sides(pts, got)
+        assert np.allclose(sides, [0.12, 0.04] if along_12cm else [0.04, 0.12], atol=0.004), (yaw, sides)
 
 
 def test_stand_in_objects_yaw_from_their_depth():

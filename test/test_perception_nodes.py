@@ -159,6 +159,8 @@ def test_box_detector_boxes_on_rate_and_request_hidden_and_bad_input(graph):
         ids = sorted(i for i, _, _ in found)
         yaws = conversions.box_yaws_from_markers(msg)     # the scene's boxes are axis-aligned
         assert sorted(yaws) == ids and all(abs(y) < np.radians(3) for y in yaws.values()), yaws
+        footprints = conversions.box_footprints_from_markers(msg)   # and their footprints' sides their extents
+        assert all(np.allclose(footprints[i][1], extents[:2], atol=0.004) for i, _, extents in found), footprints
 
         # On request: the latest boxes at once, not at the next 2 s tick.
         time.sleep(0.3)

@@ -73,6 +73,16 @@ def test_hover_yaws_follow_the_box_axes_nearest_the_wrist_first():
     assert turned[0] == pytest.approx(0.3 + np.pi / 2)
 
 
+def test_hover_yaws_of_a_turned_rectangle_close_across_its_narrow_side():
+    """A 2 x 6 cm footprint turned 40 deg: its axis-aligned bounds (5.4 x 5.9 cm) are square within 1 cm, and
+    all four yaws were offered (the planner chose one closing across the 6 cm side); its sides are not."""
+    box, yaw = [0, 0, 0, 0.0539, 0.0588, 0.04], np.radians(40) - np.pi / 2      # the detector's yaw convention
+    assert len(pl.hover_yaws(box, 0.0, box_yaw=yaw)) == 4
+    yaws = pl.hover_yaws(box, 0.0, box_yaw=yaw, sides=[0.02, 0.06])             # 2 cm along the yaw
+    assert np.allclose(sorted(np.abs(pl._wrap(np.array(yaws) - yaw))), [0.0, np.pi])   # the fingers on its 2 cm width
+    assert len(pl.hover_yaws(box, 0.0, box_yaw=yaw, sides=[np.nan, np.nan])) == 4   # unknown: the bounds
+
+
 def test_the_hover_pose_lines_up_with_the_target_footprint(planner):
     request = pl.PlanRequest(np.append(top_down_at(planner, [0.25, -0.1, 0.15]), 0.07), np.array([BLOCK]), 0,
                              yaws=[0.4])

@@ -80,8 +80,8 @@ class DetectedBoxes:
         if sim.time >= self.next:
             self(sim)
 
-    def __call__(self, sim) -> tuple[np.ndarray, np.ndarray]:
-        """Boxes [K, 6] (those seen, then those remembered) and their footprint yaws [K]."""
+    def __call__(self, sim) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Boxes [K, 6] (those seen, then those remembered), their footprint yaws [K] and sides [K, 2]."""
         from skipvla_ros.core import robot_model
         from skipvla_ros.core.detection import CameraModel, hidden
 
@@ -94,7 +94,8 @@ class DetectedBoxes:
         found = self.detector.detect(depth, self.camera, T, rgb=rgb, exclude_boxes=exclude)
         self.tracker.update(found, lambda b: hidden(b, depth, self.camera, T, exclude))
         found = found + list(self.tracker.remembered.values())
-        return np.array([[*b.center, *b.extents] for b in found]).reshape(-1, 6), np.array([b.yaw for b in found])
+        sides = np.array([b.sides if b.sides is not None else [np.nan, np.nan] for b in found]).reshape(-1, 2)
+        return np.array([[*b.center, *b.extents] for b in found]).reshape(-1, 6), np.array([b.yaw for b in found]), sides
 
     def close(self) -> None:
         self.arm.close()
@@ -141,19 +142,22 @@ def reachable(kin, world_planner, box, clearance: float, rng) -> bool:
     return False
 
 
-def truth_boxes(sim) -> tuple[np.ndarray, np.ndarray]:
-    """Boxes [K, 6] of the stand-in's ground truth (:func:`aabb`) and their footprint yaws [K] (the
-    detector's convention: the sides' yaw in [-pi/4, pi/4))."""
+def truth_boxes(sim) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Boxes [K, 6] of the stand-in's ground truth (:func:`aabb`), their footprint yaws [K] (the detector's
+    convention: the sides' yaw in [-pi/4, pi/4)) and sides [K, 2] (along that yaw and across)."""
     from scipy.spatial.transform import Rotation
 
     objects = sim.objects()
-    yaws = [Rotation.from_quat(o.quat_xyzw).as_euler("xyz")[2] for o in objects]
-    return np.array([aabb(o) for o in objects]), (np.array(yaws) + np.pi / 4) % (np.pi / 2) - np.pi / 4
+    yaws = np.array([Rotation.from_quat(o.quat_xyzw).as_euler("xyz")[2] for o in objects])
+    footprint = (yaws + np.pi / 4) % (np.pi / 2) - np.pi / 4
+    turned = np.round((yaws - footprint) / (np.pi / 2)).astype(int) % 2 == 1     # a quarter turn: sides swap
+    sides = np.array([o.size[[1, 0]] if t else o.size[:2] for o, t in zip(objects, turned)]).reshape(-1, 2)
+    return np.array([aabb(o) for o in objects]), footprint, sides
 
 
 def toggle_requests(task: str, seed: int, sim, boxes_of=truth_boxes, watch=None) -> list[tuple]:
     """The plan requests of a SkipVLA episode of ``task`` on layout ``seed`` (see the module's doc), the
-    boxes from ``boxes_of(sim)`` (boxes [K, 6], yaws [K]) at each, ``watch(sim)`` called after every action:
+    boxes from ``boxes_of(sim)`` (boxes [K, 6], yaws [K], sides [K, 2]) at each, ``watch(sim)`` called after every action:
     (label, the target's name, whether a block is held, ``PlanRequest``, or None where no box lies at the
     target) each."""
     from skipvla_ros.core import arbitration as arb
@@ -190,7 +194,7 @@ def toggle_requests(task: str, seed: int, sim, boxes_of=truth_boxes, watch=None)
         expert.close()
     tcp_next = [state[3] for state in states[1:]] + [sim.tcp_pose()[0]]
     requests = []
-    for k, (event, q, objects, tcp, (boxes, yaws)) in enumerate(states):
+    for k, (event, q, objects, tcp, (boxes, yaws, sides)) in enumerate(states):
         nxt = tcp_next[k]
         names = [o.name for o in objects]
         held = int(np.argmin([np.linalg.norm(o.position - tcp) for o in objects])) if event == "close" else None
@@ -206,7 +210,7 @@ def toggle_requests(task: str, seed: int, sim, boxes_of=truth_boxes, watch=None)
         at = [i for i in range(len(boxes)) if np.linalg.norm(boxes[i, :2] - objects[target].position[:2]) < 0.03]
         box = max(at, key=lambda i: boxes[i, 2] + boxes[i, 5] / 2) if at else None    # the top one there
         requests.append((f"{task} {seed} {event} {k}", names[target], held is not None,
-                         None if box is None else PlanRequest(q, boxes, box, yaws)))
+                         None if box is None else PlanRequest(q, boxes, box, yaws, sides)))
     return requests
 
 
@@ -298,7 +302,7 @@ def main(argv: list[str] | None = None) -> int:
             position = {o.name: o.position for o in objects}
             if tracked:
                 tracked.reset()
-            boxes, _ = boxes_of(sim)
+            boxes, *_ = boxes_of(sim)
             if args.boxes == "truth":
                 target, held = names.index(target), None if held is None else names.index(held)
             else:

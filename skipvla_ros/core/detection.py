@@ -76,6 +76,8 @@ class Box:
     on_table: bool        # bottom set to the table plane (see the module docstring)
     yaw: float = 0.0      # [rad] of the footprint's sides about base z, in [-pi/4, pi/4) (a rectangle's
     #                       sides repeat every pi/2); the box itself stays axis-aligned
+    sides: np.ndarray | None = None   # (2,) [m] the footprint's sides along yaw and yaw + pi/2 (None: unknown;
+    #                                   the extents' x, y are its axis-aligned bounds, equal-ish when turned)
 
     def contains(self, p: np.ndarray) -> bool:
         return bool(np.all(np.abs(np.asarray(p) - self.center) <= self.extents / 2))
@@ -313,7 +315,9 @@ def _box(points: np.ndarray, plane: np.ndarray, config: DetectorConfig) -> Box |
             or min(extents[:2]) < config.min_extent
             or max(extents) > config.max_extent):
         return None
-    return Box(np.array([cx, cy, (top + bottom) / 2]), extents, len(points), bool(on_table), footprint_yaw(points))
+    yaw = footprint_yaw(points)
+    return Box(np.array([cx, cy, (top + bottom) / 2]), extents, len(points), bool(on_table), yaw,
+               footprint_sides(points, yaw))
 
 
 def footprint_yaw(points: np.ndarray) -> float:
@@ -334,6 +338,14 @@ def voxel_centroids(points: np.ndarray, size: float) -> tuple[np.ndarray, np.nda
     voxel_of = voxel_of.ravel()
     sums = np.stack([np.bincount(voxel_of, points[:, d], len(cells)) for d in range(3)], axis=1)
     return sums / counts[:, None], voxel_of
+
+
+def footprint_sides(points: np.ndarray, yaw: float) -> np.ndarray:
+    """The sides [m] of ``points``' xy footprint along ``yaw`` and ``yaw`` + pi/2."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    xy = np.asarray(points, dtype=float)[:, :2]
+    local = np.stack([c * xy[:, 0] + s * xy[:, 1], -s * xy[:, 0] + c * xy[:, 1]], axis=1)
+    return np.ptp(local, axis=0)
 
 
 def cluster_boxes(points: np.ndarray, plane: np.ndarray, config: DetectorConfig, main_only: bool) -> list[Box]:

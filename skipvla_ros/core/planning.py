@@ -229,12 +229,16 @@ def _wrap(a):
     return np.angle(np.exp(1j * np.asarray(a, float)))
 
 
-def hover_yaws(box, current_yaw: float, square_tolerance: float = 0.01, box_yaw: float = 0.0) -> list[float]:
+def hover_yaws(box, current_yaw: float, square_tolerance: float = 0.01, box_yaw: float = 0.0,
+               sides=None) -> list[float]:
     """Candidate closing-axis yaws of a top-down grasp of an axis-aligned box whose footprint's sides are
-    at ``box_yaw`` [rad]: across its narrower horizontal side (both directions), or all four sides when
-    the footprint is square within ``square_tolerance``, each turned by ``box_yaw``; nearest to
-    ``current_yaw`` first (the least TCP rotation; ``goal_ik`` then takes the solution reached soonest)."""
-    ex, ey = float(box[3]), float(box[4])
+    at ``box_yaw`` [rad], ``sides`` long (along it and across; None or NaN: the box's x and y extents, its
+    axis-aligned bounds, near equal for a turned rectangle): across its narrower side (both directions), or
+    all four sides when the footprint is square within ``square_tolerance``, each turned by ``box_yaw``;
+    nearest to ``current_yaw`` first (the least TCP rotation; ``goal_ik`` then takes the solution reached
+    soonest)."""
+    known = sides is not None and np.all(np.isfinite(sides))
+    ex, ey = (float(sides[0]), float(sides[1])) if known else (float(box[3]), float(box[4]))
     if abs(ex - ey) <= square_tolerance:
         yaws = [0.0, np.pi / 2, np.pi, -np.pi / 2]
     elif ex < ey:
@@ -572,6 +576,8 @@ class PlanRequest:
     target: int | None                # index into ``boxes`` (the scorer's choice); None: no target
     yaws: np.ndarray | None = None    # [M] each box's footprint yaw [rad] (detection.Box.yaw; None: 0): the hover
                                       # lines up with the faces of the box it is above (the target, or its stack's top)
+    sides: np.ndarray | None = None   # [M, 2] each footprint's sides along its yaw and across [m] (detection.Box.sides;
+                                      # None or a NaN row: the extents' x, y): which side the grasp closes across
 
 
 @dataclass
@@ -585,6 +591,7 @@ class PlanningContext:
     opening: float = 0.0
     boxes: np.ndarray | None = None           # [M, 6] as requested
     yaws: np.ndarray | None = None            # [M] their footprint yaws [rad]
+    sides: np.ndarray | None = None           # [M, 2] their footprint sides [m] (NaN: unknown)
     target: int = 0                           # the box the hover is above: the requested one, or the top of its stack
     attached: Attached | None = None
     held: list[int] = field(default_factory=list)      # index of the held box, if any (not an obstacle)
@@ -625,6 +632,11 @@ def check_request(ctx: PlanningContext) -> None:
     if len(yaws) != len(boxes) or not np.all(np.isfinite(yaws)):
         raise PlanningError(Result.NO_TARGET, f"yaws must be {len(boxes)} finite values, one per box, got {yaws.tolist()}")
     ctx.yaws = yaws
+    sides = np.full((len(boxes), 2), np.nan) if req.sides is None else np.asarray(req.sides, dtype=float)
+    if sides.shape != (len(boxes), 2) or np.any(sides <= 0):
+        raise PlanningError(Result.NO_TARGET, f"sides must be [{len(boxes)}, 2] values > 0 (NaN: unknown), got"
+                            f" {sides.tolist()}")
+    ctx.sides = sides
     if req.target is None or len(boxes) == 0:
         raise PlanningError(Result.NO_TARGET, "no target box" if len(boxes) else "no boxes detected")
     if not 0 <= int(req.target) < len(boxes):
@@ -743,7 +755,8 @@ def target_pose(ctx: PlanningContext) -> None:
     HELD_HOVER_GAP of it (a tall object; at ``clearance`` every goal collided with the target)."""
     box, cfg = ctx.boxes[ctx.target], ctx.config
     _, quat = ctx.start_pose
-    for yaw in hover_yaws(box, tcp_yaw(quat), cfg.square_tolerance, float(ctx.yaws[ctx.target])):
+    for yaw in hover_yaws(box, tcp_yaw(quat), cfg.square_tolerance, float(ctx.yaws[ctx.target]),
+                          ctx.sides[ctx.target]):
         _, q = hover_pose(box, cfg.clearance, yaw)
         clearance = max(cfg.clearance, held_drop(ctx.attached, q) + cfg.box_margin + HELD_HOVER_GAP)
         pos, q = hover_pose(box, clearance, yaw)

@@ -286,9 +286,9 @@ class PlannerNode(Node):
         except conversions.ConversionError as e:
             raise InputError(planning.Result.INVALID_START, f"joint state: {e}") from None
 
-    def _boxes(self, request_id: str) -> tuple[list[int], np.ndarray, np.ndarray, list[str]]:
-        """(track ids, boxes [M, 6], their footprint yaws [M] (0 where none or not finite), notes): fresh boxes,
-        unusable ones dropped (planning.finite_boxes)."""
+    def _boxes(self, request_id: str) -> tuple[list[int], np.ndarray, np.ndarray, np.ndarray, list[str]]:
+        """(track ids, boxes [M, 6], their footprint yaws [M] (0 where none or not finite) and sides [M, 2]
+        (NaN where none), notes): fresh boxes, unusable ones dropped (planning.finite_boxes)."""
         notes = []
         with self.cond:
             cached = self.boxes
@@ -318,9 +318,12 @@ class PlannerNode(Node):
             self.get_logger().warn(f"{request_id}: dropped boxes {dropped} (not finite, too large or too far)")
             notes.append(f"dropped boxes {dropped}")
         kept = [ids[k] for k in keep]
-        yaw_of = conversions.box_yaws_from_markers(cached[1])
-        yaws = np.array([yaw_of.get(i, 0.0) for i in kept])
-        return kept, boxes, np.where(np.isfinite(yaws), yaws, 0.0), notes
+        footprint = conversions.box_footprints_from_markers(cached[1])
+        yaws = np.array([footprint[i][0] if i in footprint else 0.0 for i in kept])
+        sides = np.array([footprint[i][1] if i in footprint and footprint[i][1] is not None else [np.nan, np.nan]
+                          for i in kept], dtype=float).reshape(-1, 2)
+        sides[~np.all(np.isfinite(sides) & (sides > 0), axis=1)] = np.nan
+        return kept, boxes, np.where(np.isfinite(yaws), yaws, 0.0), sides, notes
 
     def _tokens(self, request_id: str, not_before) -> np.ndarray:
         """VL tokens [T, d] of an observation at most latent_max_age_s old and taken at or after ``not_before``
@@ -383,7 +386,7 @@ class PlannerNode(Node):
         values: dict = {}
         try:
             self._state()           # no joint state: fail before asking the VLA for tokens
-            ids, boxes, yaws, notes = self._boxes(request_id)
+            ids, boxes, yaws, sides, notes = self._boxes(request_id)
             values["boxes_ms"] = f"{(time.perf_counter() - t0) * 1e3:.2f}"
             if len(boxes) == 0:
                 raise InputError(planning.Result.NO_TARGET, "no boxes detected" + (f" ({'; '.join(notes)})" if notes else ""))
@@ -410,7 +413,7 @@ class PlannerNode(Node):
         target = (f"box {ids[index]} (of the {len(boxes)} scored) at [{', '.join(f'{v:.4f}' for v in box[:3])}]"
                   f" (scorer logit {scores[index]:.3f})")
         self._publish_box(box, ids[index])
-        response = self.core.plan(planning.PlanRequest(q, boxes, int(index), yaws))
+        response = self.core.plan(planning.PlanRequest(q, boxes, int(index), yaws, sides))
         values.update({f"{name}_ms": f"{ms:.2f}" for name, ms in response.stage_ms.items()})
         values["pipeline_ms"] = f"{response.total_ms:.2f}"
         message = "; ".join([response.message] + notes)
