@@ -40,9 +40,9 @@ planner:
     # DEMO_VERSION), trained on the tokens of the demo's tiny SmolVLA below.
     scorer_path: ~/.cache/skipvla_ros/demo/v2/scorer
     clearance: 0.08             # hover TCP height above the target's top face [m] (a realistic pre-grasp)
-    box_margin: 0.015
-    table_margin: 0.015
-    check_resolution: 0.06      # margins >= check_resolution / 4
+    box_margin: 0.017
+    table_margin: 0.017
+    check_resolution: 0.06      # margins >= check_resolution / 4 + 0.002 (the planning hulls)
     planning_time: 0.25         # RRTConnect's limit [s]: at 0.05 it timed out in 1 of 20 e2e plans on 2 loaded cores
     # The stand-in arm's full joint limits (config/yam.yaml starts the real arm at half of them).
     velocity_scale: 1.0

@@ -56,6 +56,8 @@ def test_hover_pose_is_top_down_at_the_clearance():
     assert pl.tcp_yaw(quat) == pytest.approx(0.3)
     with pytest.raises(ValueError, match="0.08"):
         pl.PlannerConfig(clearance=0.05)
+    with pytest.raises(ValueError, match="planning hulls"):     # the motion between checks alone: not enough
+        pl.PlannerConfig(box_margin=pl.PlannerConfig().check_resolution / 4)
 
 
 def robot_model_matrix(quat):

@@ -51,9 +51,10 @@ Collision model, held objects and the target (documented choices):
   straight lines with the midpoints too), the validation states at most ``check_resolution / 2`` apart on
   every segment of the timed trajectory, so every point of the arm is within ``check_resolution / 4`` of a
   pose that validation checked, which the margins (``box_margin``, ``table_margin`` >=
-  ``check_resolution / 4``) cover. RRTConnect's own edge checks use the equivalent L2 joint-space
-  resolution, on a grid of their own: only the validation's covers its edges to ``check_resolution / 4``
-  (the midpoints of the planner's grid left points up to 3 cm from a checked pose on its edges).
+  ``check_resolution / 4`` + ``HULL_INSIDE_M``, the planning hulls' shortfall below) cover. RRTConnect's
+  own edge checks use the equivalent L2 joint-space resolution, on a grid of their own: only the
+  validation's covers its edges to ``check_resolution / 4`` (the midpoints of the planner's grid left
+  points up to 3 cm from a checked pose on its edges).
 - Model: :func:`collision_urdf`, the corrected URDF with one convex hull of <= 64 vertices per link (at
   most 1.4 mm inside the full hulls), twice as fast to check. Self-collision: PyBullet's parent-child
   exclusion plus the pairs in contact at the zero pose (the two fingers); the finger opening is the start
@@ -130,9 +131,9 @@ class PlanningError(Exception):
 class PlannerConfig:
     """Settings of the planner (the planner node's parameters of the same names)."""
     clearance: float = 0.08           # [m] TCP above the target's top face at the hover pose (>= 0.08)
-    box_margin: float = 0.015         # [m] growth of each detected box (>= check_resolution / 4)
+    box_margin: float = 0.017         # [m] growth of each detected box (>= check_resolution / 4 + HULL_INSIDE_M)
     table_height: float = 0.0         # [m] table top in the base frame
-    table_margin: float = 0.015       # [m] the table top is raised by this (>= check_resolution / 4)
+    table_margin: float = 0.017       # [m] the table top is raised by this (>= check_resolution / 4 + HULL_INSIDE_M)
     check_resolution: float = 0.06    # [m] motion of any point of the arm between the planner's checks
     planning_time: float = 0.05       # [s] RRTConnect time limit
     ik_seeds: int = 4                 # IK seeds per candidate yaw (posture, start, then random)
@@ -163,9 +164,10 @@ class PlannerConfig:
             raise ValueError("velocity_scale and acceleration_scale must be in (0, 1]")
         if self.ik_seeds < 1:
             raise ValueError("ik_seeds must be >= 1")
-        if min(self.box_margin, self.table_margin) < self.check_resolution / 4 - 1e-12:
-            raise ValueError(f"box_margin and table_margin must be >= check_resolution / 4"
-                             f" ({self.check_resolution / 4:.4f} m): the margins cover the motion between checks")
+        if min(self.box_margin, self.table_margin) < self.check_resolution / 4 + HULL_INSIDE_M - 1e-12:
+            raise ValueError(f"box_margin and table_margin must be >= check_resolution / 4 + {HULL_INSIDE_M}"
+                             f" ({self.check_resolution / 4 + HULL_INSIDE_M:.4f} m): the margins cover the motion"
+                             " between checks and the planning hulls' shortfall")
 
 
 # ----------------------------------------------------------------------------- boxes and the hover pose
@@ -250,6 +252,7 @@ def hover_yaws(box, current_yaw: float, square_tolerance: float = 0.01, box_yaw:
 
 # ----------------------------------------------------------------------------- collision checking
 COLLISION_VERTICES = 64   # per link hull of the planning model
+HULL_INSIDE_M = 0.002     # [m] the planning model's hulls lie at most this inside the full ones (1.4 mm: link4)
 
 
 @lru_cache(maxsize=None)
@@ -258,7 +261,7 @@ def collision_urdf(max_vertices: int = COLLISION_VERTICES) -> Path:
     finger pieces too) replaced by one convex hull of at most ``max_vertices`` vertices (quadric decimation
     of the hull, then its hull): PyBullet checks about twice as fast as with the 130-720 vertex hulls.
     The reduced hull lies inside the full one, by at most 1.4 mm (link4) at 64 vertices; the box and table
-    margins cover that. Generated once beside the corrected URDF (keyed by its folder, so by its source
+    margins cover that (HULL_INSIDE_M). Generated once beside the corrected URDF (keyed by its folder, so by its source
     and generator version); safe when several processes call it at once."""
     src = robot_model.corrected_urdf()
     final = src.parent.with_name(f"{src.parent.name}_planning{max_vertices}")

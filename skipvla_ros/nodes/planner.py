@@ -68,11 +68,11 @@ class PlannerParams(robot_model.LimitParams):
                                     " train-scorer); required")
     clearance: float = params.param(_C.clearance, "hover height of the TCP above the target's top face [m]",
                                     low=0.08, high=0.5)
-    box_margin: float = params.param(_C.box_margin, "growth of each detected box [m] (>= check_resolution / 4)",
+    box_margin: float = params.param(_C.box_margin, "growth of each detected box [m] (>= check_resolution / 4 + 0.002)",
                                      low=0.0, high=0.2)
     table_height: float = params.param(_C.table_height, "table top in the base frame [m]", low=-1.0, high=1.0)
     table_margin: float = params.param(_C.table_margin, "the table top is raised by this [m]"
-                                       " (>= check_resolution / 4)", low=0.0, high=0.2)
+                                       " (>= check_resolution / 4 + 0.002)", low=0.0, high=0.2)
     check_resolution: float = params.param(_C.check_resolution, "motion of any point of the arm between"
                                            " collision-checked states [m] (validation checks the midpoints)",
                                            low=0.001, high=0.5)
