@@ -26,6 +26,10 @@ def test_depth_round_trip():
     assert back.dtype == np.float32 and back[0, 0] == 0 and back[1, 0] == 0
     assert np.allclose(back[[0, 0, 1], [1, 2, 1]], [0.457, 1.2, 2.999], atol=5e-4)
     assert back[1, 2] == pytest.approx(65.535)              # clipped to the uint16 range
+    coloured = schema.encode_depth(depth)
+    coloured[0, 1, 2] = 7                                    # a colour image where the depth should be
+    with pytest.raises(ValueError, match="blue channel"):
+        schema.decode_depth(coloured)
 
 
 def test_recorded_dataset_has_the_schema(recorded):

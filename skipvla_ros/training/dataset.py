@@ -92,6 +92,8 @@ def decode_depth(image: np.ndarray) -> np.ndarray:
     image = np.asarray(image)
     if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
         raise ValueError(f"depth image must be uint8 [H, W, 3] ({DEPTH_ENCODING}), got {image.dtype} {list(image.shape)}")
+    if image[..., 2].any():     # a colour image or a colour-mapped depth: no millimetres in it
+        raise ValueError(f"depth image has a non-zero blue channel: not {DEPTH_ENCODING}")
     mm = image[..., 0].astype(np.uint16) << 8 | image[..., 1].astype(np.uint16)
     return mm.astype(np.float32) / 1000.0
 
