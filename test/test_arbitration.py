@@ -204,6 +204,22 @@ def test_a_fault_on_stale_joint_states_holds_where_the_command_has_the_arm_not_w
     traj.build(rig.core.arm_limits, setpoint, 0.0, ARM_JOINTS, times, positions)   # the drivers accept it
 
 
+def test_a_fault_on_stale_states_that_ends_the_episode_holds_on_the_command_too():
+    rig = ready_rig(fault_timeout_s=0.5)
+    rig.core.start_episode("task")
+    rig.plan(duration=2.0)
+    rig.t += 0.3
+    rig.core.tick()
+    rig.t += 1 / 30
+    rig.core.tick()
+    assert rig.core.mode == FAULT
+    rig.t += 0.6                                     # never fresh again: the episode ends with a last hold
+    setpoint = rig.core._arm_setpoint(rig.t)
+    rig.core.tick()
+    assert rig.core.episode.result == "fault"
+    assert np.allclose(rig.out.arm[-1][2][-1], setpoint)
+
+
 def test_states_measured_long_ago_are_stale_though_just_received():
     rig = Rig()                                      # a driver whose clock is 2 s behind this one's
     rig.core.start_episode("task")
@@ -385,6 +401,10 @@ def test_a_chunk_at_another_control_rate_is_rejected_with_the_reason():
     rows = [list(rig.q)] * 30
     rig.core.chunk(rig.core.chunk_id, arb.Trajectory(list(ALL_JOINTS), np.arange(1, 31) / 15.0, rows))   # 15 Hz
     assert rig.core.rejected["chunk"] == 1 and "control_rate_hz" in rig.core.last_rejection
+    rig.core.chunk_id, rig.core.chunk_error = None, None
+    rig.settle_and_request()
+    rig.core.chunk(rig.core.chunk_id, arb.Trajectory(list(ALL_JOINTS), np.array([0.1]), rows[:1]))  # one point
+    assert rig.core.rejected["chunk"] == 2
     assert all(len(times) == 1 for _, times, _ in rig.out.arm)   # holds only: nothing run at twice its speed
 
 
@@ -428,6 +448,11 @@ def test_planner_times_count_for_this_episode_s_own_requests_only(rig):
         rig.step()
     rig.core.plan_status(rig.core.plan_id or "plan-1-1-" + rig.core.tag, {"total_ms": "9.0"}, False, "")  # late
     assert rig.core.episode.planner_compute_ms == pytest.approx(4.0)
+    rig.core.start_episode("task")
+    first = rig.core.plan_id
+    rig.core.start_episode("another task")           # the one before aborted, its plan still computing
+    rig.core.plan_status(first, {"total_ms": "7.0"}, False, "")
+    assert rig.core.episode.planner_compute_ms == 0.0
 
 
 def chunk_at_the_hover(rig, grip_to: float) -> None:
@@ -499,6 +524,37 @@ def test_a_grasp_of_an_object_wider_than_close_below_toggles_once_the_fingers_sq
     follow_the_gripper(rig, 10, stop_at=0.07)
     assert rig.core.mode == PLANNER
     assert any("gripper opened" in text for _, text in rig.out.logs)
+
+
+def squeezed_at_the_place_hover(rig, width: float) -> None:
+    """A grasp of a ``width`` wide object read by the squeeze rule, the transit, and VLA mode at the place."""
+    chunk_at_the_hover(rig, 0.0)
+    follow_the_gripper(rig, 15, stop_at=width)
+    assert rig.core.mode == PLANNER
+    rig.plan()
+    rig.t = rig.core.plan_end
+    follow_the_gripper(rig, 1, stop_at=width)
+    assert rig.core.mode == VLA
+    rig.settle_and_request()
+
+
+def test_a_release_that_opens_the_fingers_by_less_than_the_margin_is_read():
+    rig = ready_rig()
+    squeezed_at_the_place_hover(rig, 0.062)
+    rig.chunk(grip_to=0.065)                         # the stand-in's release opening: 3 mm wider
+    follow_the_gripper(rig, 10, stop_at=0.062)
+    assert rig.core.mode == PLANNER and any("gripper opened" in text for _, text in rig.out.logs)
+
+
+def test_a_block_turning_in_a_squeezing_grasp_is_no_release():
+    rig = ready_rig()
+    squeezed_at_the_place_hover(rig, 0.058)
+    rig.chunk(grip_to=0.0)                           # held closed while the block turns onto an edge
+    for opening in np.linspace(0.058, 0.066, 8):
+        rig.q[6] = opening
+        rig.step()
+    follow_the_gripper(rig, 10, stop_at=0.066)
+    assert rig.core.mode == VLA and not any("gripper opened" in text for _, text in rig.out.logs)
 
 
 @pytest.mark.parametrize("lag_s", [0.0, 0.15])

@@ -180,7 +180,7 @@ class Arbitration:
         self.js_order = 0.0         # ... at most its receipt: a later state must not be older (one from ahead of
                                     # this clock would otherwise reject the good ones after it)
         self.grip_command: tuple[float, np.ndarray, np.ndarray] | None = None  # last sent: (start, times, openings)
-        self.squeeze_at: float | None = None
+        self.squeezing = False                        # the gripper squeezes an object (_squeezing)
         self.squeeze_since: float | None = None
         self.arm_command: tuple[float, np.ndarray, np.ndarray] | None = None   # last sent: (start, times, [P+1, 6])
         self.speed = 0.0            # fastest arm joint [rad/s], from the last joint state
@@ -294,7 +294,7 @@ class Arbitration:
         # still held) may have left it squeezing; the scene has been reset since (the sim's /sim/reset opens
         # the fingers). A hold must not close an open gripper to it: that reads as a grasp (seen in the graph).
         self.grip_command = None
-        self.squeeze_at, self.squeeze_since = None, None   # the opening where the fingers squeeze; since when
+        self.squeezing, self.squeeze_since = False, None   # (the last episode's squeeze is not this one's)
         self.arm_command = None                            # so is the arm's (a reset has moved it since)
         self.indicator = ind.Indicator(self.p.mode, self.p.eps_d, self.p.gripper_close_below,
                                        self.p.gripper_open_above, self.p.height_threshold)
@@ -403,7 +403,9 @@ class Arbitration:
     # ---- planner results ----
     def plan_status(self, plan_id: str, values: dict[str, str], error: bool, message: str) -> None:
         """The planner's status of a request (``values``: its key-values; ``error``: level ERROR)."""
-        if self.running and plan_id.endswith(f"-{self.tag}") and "total_ms" in values:   # this episode's own
+        own = plan_id.startswith(f"plan-{self.episode.number}-") and plan_id.endswith(f"-{self.tag}") \
+            if self.running else False                                  # this episode's, of this arbiter
+        if own and "total_ms" in values:
             try:
                 self.episode.planner_compute_ms += duration(values, "total_ms")
             except ValueError:
@@ -478,7 +480,7 @@ class Arbitration:
                 raise ValueError(f"{len(chunk.positions)} points: 1 to {MAX_CHUNK_POINTS} expected")
             if set(chunk.names) != set(robot_model.ALL_JOINTS):
                 raise ValueError(f"chunk joints {chunk.names}, expected {list(robot_model.ALL_JOINTS)}")
-            period = float(np.median(np.diff(chunk.times))) if len(chunk.times) > 1 else 1 / self.p.control_rate_hz
+            period = float(np.median(np.diff(chunk.times)) if len(chunk.times) > 1 else chunk.times[0])
             if abs(period * self.p.control_rate_hz - 1) > 0.1:   # executed at this rate: faster or slower
                 raise ValueError(f"chunk actions {period * 1e3:.1f} ms apart, the control period here"
                                  f" {1e3 / self.p.control_rate_hz:.1f} ms: set the vla node's control_rate_hz"
@@ -570,20 +572,23 @@ class Arbitration:
     def _squeezing(self, now: float) -> bool:
         """Whether the gripper squeezes an object: from when the set-point commanded has stayed
         ``gripper_squeeze_m`` below the fingers at every tick for GRIPPER_SQUEEZE_S, the fingers at rest (not
-        the first steps of a close, which they have not followed yet), until they open by that much again."""
-        margin, opening = self.p.gripper_squeeze_m, float(self.q[6])
-        if self.squeeze_at is not None and opening > self.squeeze_at + margin:
-            self.squeeze_at = None
-        if self.squeeze_at is not None or margin <= 0 or self.grip_command is None:
-            return self.squeeze_at is not None
+        the first steps of a close, which they have not followed yet), until the set-point is no longer below
+        them (a release commanded; a new chunk's first step toward closed, half a step below, is not one).
+        The fingers moving meanwhile (a block turning in the grasp) change nothing."""
+        if self.p.gripper_squeeze_m <= 0 or self.grip_command is None:
+            return False
         start, times, openings = self.grip_command
-        if float(np.interp(now - start, times, openings)) >= opening - margin:
+        below = float(self.q[6]) - float(np.interp(now - start, times, openings))
+        if self.squeezing:
+            self.squeezing = below > GRIPPER_STILL_M
+            self.squeeze_since = now if self.squeezing else None
+        elif below <= self.p.gripper_squeeze_m:
             self.squeeze_since = None
         elif self.squeeze_since is None:
             self.squeeze_since = now
         elif now - self.squeeze_since >= GRIPPER_SQUEEZE_S and self.fingers.at_rest(now, GRIPPER_SQUEEZE_S):
-            self.squeeze_at = opening
-        return self.squeeze_at is not None
+            self.squeezing = True
+        return self.squeezing
 
     def _stale_reason(self, age: float, received_age: float) -> str:
         reason = (f"/joint_states stale: the newest measured {age * 1000:.0f} ms ago (joint_state_timeout_s"
@@ -695,7 +700,7 @@ class Arbitration:
         self.plan_id, self.target, self.plan_end = None, None, None
         if cause != "vla":
             self.chunk_id = None
-        self.hold(stale=cause == "joint_states")
+        self.hold()
         self._set_mode(FAULT, reason)
 
     def _tick_fault(self, now: float) -> None:
@@ -730,11 +735,12 @@ class Arbitration:
             self._enter_vla(reason)
 
     # ---- commands ----
-    def hold(self, stale: bool = False) -> None:
+    def hold(self) -> None:
         """Hold the arm, and the gripper where it is; a gripper squeezing an object (its set-point below the
-        measured opening) keeps its set-point, so that a grasped block does not slip out. ``stale``: the
-        joint states are old, the arm is held where the last command has it now (the measured joints of
-        ``joint_state_timeout_s`` ago would pull a moving arm back, faster than a driver accepts)."""
+        measured opening) keeps its set-point, so that a grasped block does not slip out. With the joint
+        states stale the arm is held where the last command has it now (the measured joints of
+        ``joint_state_timeout_s`` ago or more would pull a moving arm back, faster than a driver accepts)."""
+        stale = self.q is not None and self.now() - self.q_stamp > self.p.joint_state_timeout_s
         self._hold_arm(self._arm_setpoint(self.now()) if stale else None)
         q = self.q
         if q is not None:
