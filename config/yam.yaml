@@ -85,7 +85,7 @@ planner:
     box_margin: 0.025
     table_height: 0.0             # table top in the base frame [m]: MEASURE on your set-up
     table_margin: 0.02
-    check_resolution: 0.06        # margins >= check_resolution / 4
+    check_resolution: 0.06        # margins >= check_resolution / 4 + 0.002 (the planning hulls)
     # An object just let go of is cut out of the points with the gripper: after a release the transit first
     # rises to this TCP height above the surface under it. Your tallest object + 1.5 cm (fingertips) + margin.
     release_clearance: 0.07

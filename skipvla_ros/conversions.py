@@ -235,6 +235,7 @@ def depth_metres(msg: Image) -> np.ndarray:
 # TEXT_VIEW_FACING label in namespace ``box_label`` and an ARROW in namespace ``box_yaw`` (its orientation:
 # the footprint's yaw about z), each with the same id.
 BOX_NS, BOX_LABEL_NS, BOX_YAW_NS = "box", "box_label", "box_yaw"
+FOOTPRINT_MIN_SIDE = 0.005  # [m] a yaw ARROW's scale below this is no footprint side (markers before them: 4 mm wide)
 
 
 def box_markers(boxes, ids, stamp: Time, frame_id: str, remembered=()):
@@ -262,15 +263,17 @@ def box_markers(boxes, ids, stamp: Time, frame_id: str, remembered=()):
         label.pose.orientation.w = 1.0
         label.scale.z = 0.02
         label.color.r = label.color.g = label.color.b = label.color.a = 1.0
-        # The footprint (the CUBE is axis-aligned): a flat ARROW along its first side at its yaw, over the top
-        # face, as long as that side and as wide as the other (scale x, y; unknown: 0).
+        # The footprint (the CUBE is axis-aligned): a flat ARROW across it along its first side at its yaw,
+        # over the top face, as long as that side and as wide as the other (scale x, y); where the sides are
+        # unknown a thin one, 2 cm x 4 mm (FOOTPRINT_MIN_SIDE: not a side).
         arrow = Marker(type=Marker.ARROW, action=Marker.ADD, ns=BOX_YAW_NS, id=int(i))
         arrow.header.stamp, arrow.header.frame_id = stamp, frame_id
-        arrow.pose.position.x, arrow.pose.position.y = float(box.center[0]), float(box.center[1])
+        sides = (0.02, 0.004) if box.sides is None else (float(box.sides[0]), float(box.sides[1]))
+        arrow.pose.position.x = float(box.center[0] - np.cos(box.yaw) * sides[0] / 2)
+        arrow.pose.position.y = float(box.center[1] - np.sin(box.yaw) * sides[0] / 2)
         arrow.pose.position.z = float(box.center[2] + box.extents[2] / 2 + 0.005)
         arrow.pose.orientation.z, arrow.pose.orientation.w = float(np.sin(box.yaw / 2)), float(np.cos(box.yaw / 2))
-        sides = (0.0, 0.0) if box.sides is None else box.sides
-        arrow.scale.x, arrow.scale.y, arrow.scale.z = float(sides[0]), float(sides[1]), 0.004
+        arrow.scale.x, arrow.scale.y, arrow.scale.z = sides[0], sides[1], 0.004
         arrow.color.r, arrow.color.g, arrow.color.b, arrow.color.a = 1.0, 0.6, 0.1, 1.0
         out.markers += [cube, label, arrow]
     return out
@@ -287,7 +290,7 @@ def box_footprints_from_markers(msg) -> dict[int, tuple[float, np.ndarray | None
     from visualization_msgs.msg import Marker
 
     return {m.id: (float(2 * np.arctan2(m.pose.orientation.z, m.pose.orientation.w)),
-                   np.array([m.scale.x, m.scale.y]) if m.scale.x > 0 and m.scale.y > 0 else None)
+                   np.array([m.scale.x, m.scale.y]) if min(m.scale.x, m.scale.y) >= FOOTPRINT_MIN_SIDE else None)
             for m in msg.markers if m.ns == BOX_YAW_NS and m.type == Marker.ARROW and m.action == Marker.ADD}
 
 

@@ -48,6 +48,8 @@ def test_solve_refuses_too_few_poses_and_rotations_that_do_not_differ():
     spread = handeye.rotation_spread_deg(handeye.perturbed_poses(start, 6, rotation_deg=20.0))
     assert 25.0 < spread <= 40.0 + 1e-9      # two poses turned 20 deg about different axes
     assert handeye.off_axis_rotation_deg(handeye.perturbed_poses(start, 3)) > 10.0
+    small = handeye.perturbed_poses(start, 3, rotation_deg=10.0)          # small, but about spread axes: taken
+    handeye.solve(small, small)
 
 
 def test_solve_refuses_rotations_about_one_axis_only():

@@ -322,6 +322,21 @@ def test_footprint_yaw_and_sides_of_a_turned_rectangle():
         assert np.allclose(sides, [0.12, 0.04] if along_12cm else [0.04, 0.12], atol=0.004), (yaw, sides)
 
 
+def test_box_markers_carry_the_footprint_and_older_ones_read_as_unknown():
+    from skipvla_ros import conversions
+
+    turned = Box(np.array([0.3, 0.1, 0.02]), np.array([0.054, 0.059, 0.04]), 100, True, 0.7 - np.pi / 2,
+                 np.array([0.02, 0.06]))
+    msg = conversions.box_markers([turned, Box(np.array([0.5, 0.0, 0.02]), np.full(3, 0.04), 100, True)],
+                                  [3, 4], conversions.to_time(1.0), "base")
+    footprints = conversions.box_footprints_from_markers(msg)
+    assert footprints[3][0] == pytest.approx(0.7 - np.pi / 2) and np.allclose(footprints[3][1], [0.02, 0.06])
+    assert footprints[4][1] is None                                       # sides unknown
+    arrow = next(m for m in msg.markers if m.ns == conversions.BOX_YAW_NS and m.id == 3)
+    arrow.scale.x, arrow.scale.y = 0.027, 0.004                           # as published before the sides
+    assert conversions.box_footprints_from_markers(msg)[3][1] is None
+
+
 def test_stand_in_objects_yaw_from_their_depth():
     """The blocks and the tray of stand-in layouts (yaws drawn at random): each box's footprint yaw is
     within 4 deg of its object's (modulo the quarter turn a square's sides repeat by)."""

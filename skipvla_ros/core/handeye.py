@@ -152,10 +152,10 @@ def solve(t_base_tcp, t_camera_board, method: str = "park", min_rotation_deg: fl
     spread = rotation_spread_deg(t_base_tcp)
     if spread < min_rotation_deg:
         raise ValueError(f"the TCP rotations differ by {spread:.1f} deg at most, {min_rotation_deg:.0f} needed")
-    off_axis = off_axis_rotation_deg(t_base_tcp)
-    if off_axis < min_rotation_deg:
+    off_axis = off_axis_rotation_deg(t_base_tcp)     # about the rotation's own size, the spread about twice it
+    if off_axis < min_rotation_deg / 2:
         raise ValueError(f"the TCP rotations turn about one axis: {off_axis:.1f} deg about any other at most,"
-                         f" {min_rotation_deg:.0f} needed")
+                         f" {min_rotation_deg / 2:.0f} needed")
     t_tcp_base = [np.linalg.inv(t) for t in t_base_tcp]
     r, t = cv2.calibrateHandEye([x[:3, :3] for x in t_tcp_base], [x[:3, 3] for x in t_tcp_base],
                                 [x[:3, :3] for x in t_camera_board], [x[:3, 3] for x in t_camera_board],

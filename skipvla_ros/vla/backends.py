@@ -216,7 +216,6 @@ class LeRobotBackend(Backend):
                                     f" `skipvla make-tiny-policy DIR` writes DIR/policy)")
         self.device = device
         self.resize_images = resize_images
-        self.vlm_path = os.path.expanduser(vlm_path) if vlm_path else ""
         config = PreTrainedConfig.from_pretrained(self.policy_path)
         config.device = device
         pre_overrides = {"device_processor": {"device": device}}
@@ -256,18 +255,17 @@ class LeRobotBackend(Backend):
         return f"lerobot {self.policy_type} {self.policy_path} ({self.device}, {torch.get_num_threads()} torch threads)"
 
     def token_layout(self) -> str:
-        """The policy's config.json (content, not path: a checkpoint copied to the robot PC keeps it), the
-        observation fed to each input (two cameras swapped differ), the resize, the VLM's config.json. Not
-        the weights: a fine-tune with the VLM frozen has the same tokens (one that trained it does not, unseen)."""
+        """The policy's config.json (content, not path: a checkpoint copied to the robot PC keeps it; a hub id
+        where there is no folder), the observation fed to each input (two cameras swapped differ) and the
+        resize. Not the weights: a fine-tune with the VLM frozen has the same tokens (one that trained it
+        does not, unseen); nor ``vlm_path``: the config names the VLM, a local copy of it is the same one."""
         import hashlib
         import json
 
-        h = hashlib.sha256(open(os.path.join(self.policy_path, "config.json"), "rb").read())
+        config = os.path.join(self.policy_path, "config.json")
+        h = hashlib.sha256(open(config, "rb").read() if os.path.isfile(config) else self.policy_path.encode())
         h.update(json.dumps(sorted((name, key) for name, (key, _, _) in self.inputs.items())).encode())
         h.update(b"resize" if self.resize_images else b"")
-        vlm_config = os.path.join(self.vlm_path, "config.json")
-        if self.vlm_path and os.path.isfile(vlm_config):
-            h.update(open(vlm_config, "rb").read())
         return h.hexdigest()[:12]
 
     @property
