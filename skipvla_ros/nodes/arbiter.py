@@ -60,7 +60,7 @@ class ArbiterParams(robot_model.LimitParams):
     gripper_squeeze_m: float = params.param(
         0.005, "gripper state: closed also while the fingers rest this far short of the set-point the arbiter"
         " commanded, for 0.2 s (an object wider than gripper_close_below, or one turned onto an edge in the"
-        " grasp); open above gripper_open_above once no longer [m]; 0: the opening alone", low=0.0, high=0.1)
+        " grasp), until the set-point is no longer below them [m]; 0: the opening alone", low=0.0, high=0.1)
     release_still_s: float = params.param(
         arb.RELEASE_STILL_S, "after a place the hand-over to the planner waits until the fingers rest (the opening within 1 mm)"
         " this long, the VLA's chunk running on: the plan starts from their final opening, and a last release"
