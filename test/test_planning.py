@@ -203,6 +203,25 @@ def test_a_block_grasped_at_the_tray_rim_is_held_and_the_tray_stays_the_target(p
     assert planner.plan(pl.PlanRequest(q, np.array([TRAY]), 0)).success
 
 
+def test_goals_are_solved_within_the_limits_the_planner_is_given():
+    """Narrower position limits than the model's: IK (its seeds and wrapping) keeps to them, or every goal
+    outside them failed late, in validation or as OMPL planning failures."""
+    import dataclasses
+
+    full = robot_model.joint_limits()
+    upper = full.upper.copy()
+    upper[5] = -0.3                                  # the wrist: -2.09 .. -0.3 rad (its home -pi/2), not to 2.09
+    narrow = pl.Planner(limits=dataclasses.replace(full, upper=upper))
+    try:
+        assert narrow.kin.upper[5] == pytest.approx(-0.3)
+        for target in (0, 1):
+            response = narrow.plan(pl.PlanRequest(home(), np.array([BLOCK, TRAY]), target, yaws=[0.7, -0.3]))
+            assert response.success, response.message
+            assert np.all(response.context.trajectory.positions[:, 5] <= -0.3 + 1e-6)
+    finally:
+        narrow.close()
+
+
 def test_a_tall_held_object_raises_the_hover_above_the_target(planner):
     """A 12 cm block grasped 1 cm under its top hangs 11 cm below the TCP: at the 8 cm clearance every goal
     put it into the tray (IK_FAILURE, blocked); the hover rises until it clears the tray."""

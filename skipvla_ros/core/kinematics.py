@@ -41,7 +41,9 @@ class Kinematics(robot_model.PyBulletClient):
 
     HOME = np.zeros(6)
 
-    def __init__(self, urdf: str | None = None, seed: int = 0):
+    def __init__(self, urdf: str | None = None, seed: int = 0, limits=None):
+        """``limits``: a JointLimits over ALL_JOINTS whose arm positions bound IK and its seeds (default the
+        model's, :func:`robot_model.joint_limits`)."""
         self._client = p.connect(p.DIRECT)
         self._robot = p.loadURDF(str(urdf or robot_model.corrected_urdf()), useFixedBase=True,
                                  physicsClientId=self._client)
@@ -54,7 +56,7 @@ class Kinematics(robot_model.PyBulletClient):
         # PyBullet's IK solves over every movable joint: the arm, then the two fingers.
         self._movable = [j for j in range(len(names))
                          if p.getJointInfo(self._robot, j, physicsClientId=self._client)[2] != p.JOINT_FIXED]
-        limits = robot_model.joint_limits()
+        limits = limits or robot_model.joint_limits()
         self.lower = limits.lower[:6].copy()
         self.upper = limits.upper[:6].copy()
         self.velocity = limits.velocity[:6].copy()

@@ -970,7 +970,7 @@ class Planner:
         self.jmax = motion.jerk[:N_ARM] * cfg.acceleration_scale
         self.pipeline = pipeline
         self.rng = np.random.default_rng(cfg.seed)
-        self.kin = Kinematics(seed=cfg.seed)
+        self.kin = Kinematics(seed=cfg.seed, limits=self.limits)   # IK within the bounds OMPL plans in
         self.world = CollisionWorld()
         ou.setLogLevel(ou.LOG_WARN)
         if not _OMPL_SEEDED:
