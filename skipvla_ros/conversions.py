@@ -285,12 +285,15 @@ def box_yaws_from_markers(msg) -> dict[int, float]:
 
 
 def box_footprints_from_markers(msg) -> dict[int, tuple[float, np.ndarray | None]]:
-    """(footprint yaw [rad], sides along it and across [m], None where unknown) per box id of a
-    /skipvla/boxes MarkerArray (its ARROW markers; none: no entry)."""
+    """(footprint yaw [rad], sides along it and across [m], None where unknown: below FOOTPRINT_MIN_SIDE or
+    not finite) per box id of a /skipvla/boxes MarkerArray (its ARROW markers; none: no entry)."""
     from visualization_msgs.msg import Marker
 
-    return {m.id: (float(2 * np.arctan2(m.pose.orientation.z, m.pose.orientation.w)),
-                   np.array([m.scale.x, m.scale.y]) if min(m.scale.x, m.scale.y) >= FOOTPRINT_MIN_SIDE else None)
+    def sides(m):
+        s = np.array([m.scale.x, m.scale.y])
+        return s if np.all(np.isfinite(s)) and s.min() >= FOOTPRINT_MIN_SIDE else None
+
+    return {m.id: (float(2 * np.arctan2(m.pose.orientation.z, m.pose.orientation.w)), sides(m))
             for m in msg.markers if m.ns == BOX_YAW_NS and m.type == Marker.ARROW and m.action == Marker.ADD}
 
 

@@ -403,8 +403,8 @@ class Arbitration:
     # ---- planner results ----
     def plan_status(self, plan_id: str, values: dict[str, str], error: bool, message: str) -> None:
         """The planner's status of a request (``values``: its key-values; ``error``: level ERROR)."""
-        own = plan_id.startswith(f"plan-{self.episode.number}-") and plan_id.endswith(f"-{self.tag}") \
-            if self.running else False                                  # this episode's, of this arbiter
+        own = self.running and plan_id.startswith(f"plan-{self.episode.number}-") \
+            and plan_id.endswith(f"-{self.tag}")                        # this episode's, of this arbiter
         if own and "total_ms" in values:
             try:
                 self.episode.planner_compute_ms += duration(values, "total_ms")
@@ -575,10 +575,10 @@ class Arbitration:
         the first steps of a close, which they have not followed yet), until the set-point is no longer below
         them (a release commanded; a new chunk's first step toward closed, half a step below, is not one).
         The fingers moving meanwhile (a block turning in the grasp) change nothing."""
-        if self.p.gripper_squeeze_m <= 0 or self.grip_command is None:
+        setpoint = self._grip_setpoint(now)
+        if self.p.gripper_squeeze_m <= 0 or setpoint is None:
             return False
-        start, times, openings = self.grip_command
-        below = float(self.q[6]) - float(np.interp(now - start, times, openings))
+        below = float(self.q[6]) - setpoint
         if self.squeezing:
             self.squeezing = below > GRIPPER_STILL_M
             self.squeeze_since = now if self.squeezing else None
@@ -740,15 +740,12 @@ class Arbitration:
         measured opening) keeps its set-point, so that a grasped block does not slip out. With the joint
         states stale the arm is held where the last command has it now (the measured joints of
         ``joint_state_timeout_s`` ago or more would pull a moving arm back, faster than a driver accepts)."""
-        stale = self.q is not None and self.now() - self.q_stamp > self.p.joint_state_timeout_s
-        self._hold_arm(self._arm_setpoint(self.now()) if stale else None)
-        q = self.q
+        now, q = self.now(), self.q
+        stale = q is not None and now - self.q_stamp > self.p.joint_state_timeout_s
+        self._hold_arm(self._arm_setpoint(now) if stale else None)
         if q is not None:
-            now = self.now()
-            opening = float(q[6])
-            if self.grip_command is not None:
-                start, times, openings = self.grip_command
-                opening = min(opening, float(np.interp(now - start, times, openings)))
+            setpoint = self._grip_setpoint(now)
+            opening = float(q[6]) if setpoint is None else min(float(q[6]), setpoint)
             self._grip_to(now, opening, float(q[6]))
 
     def _grip_to(self, now: float, opening: float, measured: float) -> None:
@@ -779,6 +776,13 @@ class Arbitration:
         rows = np.tile(self.q[:6] if start is None else start, (len(times) + 1, 1))
         rows[1:, self.arm_limits.index(list(names))] = positions
         self.arm_command = (now, np.concatenate([[0.0], np.asarray(times, float)]), rows)
+
+    def _grip_setpoint(self, now: float) -> float | None:
+        """Where the last gripper command has the opening at ``now`` (linear between its points), None if none."""
+        if self.grip_command is None:
+            return None
+        start, times, openings = self.grip_command
+        return float(np.interp(now - start, times, openings))
 
     def _arm_setpoint(self, now: float) -> np.ndarray | None:
         """Where the last arm command has the joints at ``now`` (linear between its points), None if none."""

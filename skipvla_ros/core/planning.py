@@ -758,10 +758,10 @@ def target_pose(ctx: PlanningContext) -> None:
     HELD_HOVER_GAP of it (a tall object; at ``clearance`` every goal collided with the target)."""
     box, cfg = ctx.boxes[ctx.target], ctx.config
     _, quat = ctx.start_pose
+    # the drop below a top-down TCP is the same at every yaw (a turn about the vertical)
+    clearance = max(cfg.clearance, held_drop(ctx.attached, _top_down_quat(0.0)) + cfg.box_margin + HELD_HOVER_GAP)
     for yaw in hover_yaws(box, tcp_yaw(quat), cfg.square_tolerance, float(ctx.yaws[ctx.target]),
                           ctx.sides[ctx.target]):
-        _, q = hover_pose(box, cfg.clearance, yaw)
-        clearance = max(cfg.clearance, held_drop(ctx.attached, q) + cfg.box_margin + HELD_HOVER_GAP)
         pos, q = hover_pose(box, clearance, yaw)
         ctx.hover_poses.append((pos, q, yaw))
 

@@ -69,6 +69,11 @@ class ScorerConfig:
     state_std: list | None = None
     grid: dict | None = None       # where the workspace camera's image tokens sit (None: no prior), see below
 
+    @property
+    def fewest_tokens(self) -> int:
+        """The shortest latent accepted (``min_tokens``, or exactly ``num_tokens``)."""
+        return self.num_tokens if self.min_tokens is None else self.min_tokens
+
 
 def grid_spec(offset: int, rows: int, cols: int, policy_input: tuple[int, int], padded: tuple[int, int],
               camera: dict, T_base_camera: np.ndarray) -> dict:
@@ -196,7 +201,7 @@ class TargetScorer(nn.Module):
             raise ValueError("no boxes to choose from")
         if tokens.ndim != 2 or tokens.shape[1] != c.token_dim:
             raise ValueError(f"latent must be [T, {c.token_dim}], got {list(tokens.shape)}")
-        fewest = c.num_tokens if c.min_tokens is None else c.min_tokens
+        fewest = c.fewest_tokens
         if not fewest <= tokens.shape[0] <= c.num_tokens:
             trained = c.num_tokens if fewest == c.num_tokens else f"{fewest}..{c.num_tokens}"
             raise ValueError(f"latent has {tokens.shape[0]} tokens; the scorer was trained on {trained}"

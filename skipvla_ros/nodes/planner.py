@@ -247,8 +247,8 @@ class PlannerNode(Node):
         layout = conversions.latent_layout(msg)
         if self.token_layout and layout and layout != self.token_layout:
             reason = (f"latent of {request_id!r} has token layout {layout}, the scorer was trained on"
-                      f" {self.token_layout}: another policy config or feeding (feature_map, resize_images,"
-                      " vlm_path) than in training")
+                      f" {self.token_layout}: another policy config or feeding (feature_map, resize_images)"
+                      " than in training")
             self._reject("latent_layout", reason)
             with self.cond:                  # the features request waiting for it fails now, with the reason
                 self.vla_error = (request_id, reason)
@@ -322,7 +322,6 @@ class PlannerNode(Node):
         yaws = np.array([footprint[i][0] if i in footprint else 0.0 for i in kept])
         sides = np.array([footprint[i][1] if i in footprint and footprint[i][1] is not None else [np.nan, np.nan]
                           for i in kept], dtype=float).reshape(-1, 2)
-        sides[~np.all(np.isfinite(sides) & (sides > 0), axis=1)] = np.nan
         return kept, boxes, np.where(np.isfinite(yaws), yaws, 0.0), sides, notes
 
     def _tokens(self, request_id: str, not_before) -> np.ndarray:

@@ -422,7 +422,7 @@ def evaluate_dataset(scorer_dir: str | Path, dataset: str | Path, policy: str, p
                          f" {model.meta['token_layout']} (another policy config or feeding)")
     lengths = {len(t) for t in tokens.values()}
     c = model.config
-    fewest = c.num_tokens if c.min_tokens is None else c.min_tokens     # as the scorer's check_inputs online
+    fewest = c.fewest_tokens                     # as the scorer's check_inputs online
     if tokens and (next(iter(tokens.values())).shape[1] != c.token_dim or max(lengths) > c.num_tokens
                    or min(lengths) < fewest):
         raise ValueError(f"the policy's latents [{min(lengths)}..{max(lengths)}, {next(iter(tokens.values())).shape[1]}]"

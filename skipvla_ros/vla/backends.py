@@ -262,8 +262,10 @@ class LeRobotBackend(Backend):
         import hashlib
         import json
 
-        config = os.path.join(self.policy_path, "config.json")
-        h = hashlib.sha256(open(config, "rb").read() if os.path.isfile(config) else self.policy_path.encode())
+        from pathlib import Path
+
+        config = Path(self.policy_path, "config.json")
+        h = hashlib.sha256(config.read_bytes() if config.is_file() else self.policy_path.encode())
         h.update(json.dumps(sorted((name, key) for name, (key, _, _) in self.inputs.items())).encode())
         h.update(b"resize" if self.resize_images else b"")
         return h.hexdigest()[:12]
