@@ -244,7 +244,12 @@ def test_stopped_and_killed_recorders_leave_readable_records(live):
     # more (flush_period_s 1); SIGKILL mid-episode.
     killed = episode_folders(out)[1]
     deadline = time.monotonic() + 30.0
-    while json.loads((killed / "summary.json").read_text())["messages"].get(topics.JOINT_STATES, 0) < 40:
+
+    def joint_states_kept() -> int:              # the folder comes before its first summary (its first flush)
+        summary = killed / "summary.json"
+        return json.loads(summary.read_text())["messages"].get(topics.JOINT_STATES, 0) if summary.is_file() else 0
+
+    while joint_states_kept() < 40:
         assert time.monotonic() < deadline, summaries(out)
         publish_images(ros, 0.5)
     publish_images(ros, 2.2)
