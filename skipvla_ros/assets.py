@@ -11,7 +11,6 @@ Everything is a STAND-IN: random policy weights, scripted sim expert demonstrati
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -39,9 +38,13 @@ DEMO_FRAME_STRIDE = 10     # 3 fps: neighbouring frames of a segment add little
 DEMO_EPOCHS = 40
 
 
-def _built(folder: Path, params: dict) -> bool:
+def _marked(folder: Path) -> dict | None:
     marker = folder / MARKER
-    return marker.is_file() and json.loads(marker.read_text()) == json.loads(json.dumps(params))  # tuples: lists
+    return json.loads(marker.read_text()) if marker.is_file() else None
+
+
+def _built(folder: Path, params: dict) -> bool:
+    return _marked(folder) == json.loads(json.dumps(params))  # tuples: lists
 
 
 def _mark(folder: Path, params: dict) -> None:
@@ -65,22 +68,29 @@ def ensure_policy(folder: str | Path, spec: dict | None = None) -> Path:
 
 def ensure_dataset(folder: str | Path, tasks, episodes: int, seed: int = 0, frame_stride: int = DEMO_FRAME_STRIDE,
                    progress: bool = True) -> Path:
-    """A recorded and labelled dataset (``skipvla record`` + ``skipvla label``) at ``folder``."""
+    """A recorded and labelled dataset (``skipvla record`` + ``skipvla label``) at ``folder``: recorded again
+    when what the recording depends on changed, labelled again when that or what the labels depend on did."""
     from skipvla_ros.bench.detector import sim_camera
     from skipvla_ros.training.label import LABELS, LabelConfig, label_dataset, make_detector
     from skipvla_ros.training.record import record
 
     folder = Path(folder).expanduser().resolve()
-    # What the recording and the labels depend on in config/sim.yaml too: the camera, the detector.
+    # What they depend on in config/sim.yaml too: the camera (the recording), the detector (the labels).
     camera = {k: np.asarray(v).round(9).tolist() for k, v in sim_camera().items()}
     detector = {k: v for k, v in make_detector(LabelConfig().params)[3].items() if k != "params"}
-    params = {"step": "record+label", "tasks": list(tasks), "episodes": int(episodes), "seed": int(seed),
-              "frame_stride": int(frame_stride), "label": LabelConfig().__dict__, "camera": camera,
-              "detector": detector}
-    if not _built(folder, params):
+    params = json.loads(json.dumps({
+        "step": "record+label",
+        "record": {"tasks": list(tasks), "episodes": int(episodes), "seed": int(seed),
+                   "frame_stride": int(frame_stride), "camera": camera},
+        "label": {"config": LabelConfig().__dict__, "detector": detector}}))
+    marked = _marked(folder) or {}
+    if marked.get("record") != params["record"]:
         print(f"[assets] recording {episodes} episode(s) of {', '.join(tasks)} with the scripted sim expert"
               f" (stand-in) in {folder}", flush=True)
         record(list(tasks), episodes, folder, seed=seed, frame_stride=frame_stride, overwrite=True, progress=progress)
+    elif marked.get("label") != params["label"]:
+        print(f"[assets] labelling {folder} again (the labels' settings changed)", flush=True)
+    if marked != params:
         label_dataset(folder, progress=progress)
         assert (folder / LABELS).is_file()
         _mark(folder, params)
@@ -98,15 +108,13 @@ def ensure_scorer(folder: str | Path, dataset: str | Path, policy: str | Path, p
                   **train) -> Path:
     """A scorer trained (``skipvla train-scorer``) on ``dataset`` with ``policy``'s tokens at ``folder``."""
     from skipvla_ros.training.dataset import DemoDataset
-    from skipvla_ros.training.label import LABELS
+    from skipvla_ros.training.label import labels_fingerprint
     from skipvla_ros.training.train_scorer import TrainConfig, policy_fingerprint, train_scorer
 
     folder = Path(folder).expanduser().resolve()
     config = TrainConfig(**train)
-    labels = Path(dataset).expanduser().resolve() / LABELS
     params = {"step": "train-scorer", "dataset": DemoDataset(dataset).fingerprint(),
-              "labels": hashlib.sha256(labels.read_bytes()).hexdigest()[:16] if labels.is_file() else None,
-              "policy": policy_fingerprint(policy), "config": config.__dict__}
+              "labels": labels_fingerprint(dataset), "policy": policy_fingerprint(policy), "config": config.__dict__}
     if not _built(folder, params):
         print(f"[assets] training the target scorer in {folder}", flush=True)
         shutil.rmtree(folder, ignore_errors=True)

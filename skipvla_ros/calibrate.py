@@ -126,7 +126,8 @@ def run(ros, params_file: str = "yam.yaml", poses: int = 15, rotation_deg: float
     board = board or handeye.Board()
     bridge = {**vars(CameraBridgeParams()), **node_params(params_file, "camera_bridge")}
     planner = node_params(params_file, "planner")
-    limit_params = robot_model.LimitParams(**{k: planner[k] for k in vars(robot_model.LimitParams()) if k in planner})
+    arm = robot_model.ArmLimitParams
+    limit_params = arm(**{k: planner[k] for k in vars(arm()) if k in planner})
     overrides = limit_params.limit_overrides()
     limits, motion = robot_model.joint_limits(overrides), robot_model.motion_limits(overrides)
     session = Session(ros, bridge["workspace_color_topic"], bridge["workspace_color_info_topic"], limits, motion,

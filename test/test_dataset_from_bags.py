@@ -14,6 +14,7 @@ from skipvla_ros import cli, conversions, recording, topics
 from skipvla_ros.core import robot_model
 
 CAMERA_EVERY = 6          # control steps (30 Hz) per observation: 5 Hz, as a recorder downsampled to 5 Hz keeps
+COMMANDED: dict[str, set] = {}   # per episode folder: the gripper openings commanded
 
 
 def write_episode_bag(folder, seed: int, drop_wrist_at: int, bgr_wrist_at: int) -> int:
@@ -29,6 +30,7 @@ def write_episode_bag(folder, seed: int, drop_wrist_at: int, bgr_wrist_at: int) 
     expert = ScriptedExpert("single", colour="red", control_rate_hz=30.0)
     bag = recording.EpisodeBag(folder)
     step = {"n": 0, "obs": 0}
+    commanded = COMMANDED.setdefault(folder.name, set())
 
     def write(topic, msg, t):
         bag.write(topic, recording.msgtype_name(type(msg)), serialize_message(msg), int(t * 1e9))
@@ -49,8 +51,11 @@ def write_episode_bag(folder, seed: int, drop_wrist_at: int, bgr_wrist_at: int) 
         if wrist:
             write(topics.OBS_WRIST_RGB, conversions.image_to_msg(sim.render_wrist(160, 120), wrist, stamp, "wr"), t)
 
-    def on_action(_action):
+    def on_action(action):
         t = 100.0 + sim.time
+        write(topics.GRIPPER_COMMAND, conversions.trajectory_msg([robot_model.GRIPPER_JOINT], [1 / 30],
+                                                                 [[float(action[6])]], stamp=conversions.to_time(t)), t)
+        commanded.add(float(action[6]))
         if step["n"] % CAMERA_EVERY == 0:
             observe(t, wrist={drop_wrist_at: None, bgr_wrist_at: "bgr8"}.get(step["obs"], "rgb8"))
             step["obs"] += 1
@@ -111,9 +116,12 @@ def test_bags_become_a_dataset_of_the_schema(converted):
     rgb, depth = ds.workspace(0)
     assert rgb.shape == (240, 320, 3) and 0.3 < np.median(depth[depth > 0]) < 1.5
     assert ds.images(0)["wrist"].shape == (120, 160, 3)
-    # actions: the next frame's state
+    # actions: the next frame's state; the gripper's the opening commanded then (squeezing the block carried)
     actions = np.stack(ds.lerobot.hf_dataset.with_format("numpy", columns=["action"])[:]["action"])
-    assert np.allclose(actions[:-1], ds.state[1:], atol=1e-6)
+    assert np.allclose(actions[:-1, :6], ds.state[1:, :6], atol=1e-6)
+    commanded = np.array(sorted(COMMANDED["ep1_20261218T000000"]))
+    assert np.all(np.min(np.abs(actions[:, 6, None] - commanded[None]), axis=1) < 1e-6)
+    assert np.sum(actions[:, 6] < ds.state[:, 6] - 0.005) >= 5
     meta = json.loads((out / SIDECAR).read_text())
     T = np.asarray(meta["cameras"]["workspace"]["T_base_camera_optical"])
     assert np.allclose(T[:3, 3], [0.58, -0.25, 0.55])               # sim.yaml's box_detector calibration

@@ -27,7 +27,7 @@ def first_below(g, x):
 
 def test_events_at_the_threshold_crossings():
     g = opening_profile()
-    events = labels.gripper_events(g, close_below=0.05, open_above=0.06)
+    events = labels.gripper_events(g)
     grasp = first_below(g, 0.05)
     release = grasp + int(np.flatnonzero(g[grasp:] > 0.06)[0])
     assert events == [labels.Event(grasp, labels.GRASP), labels.Event(release, labels.RELEASE)]
@@ -36,21 +36,50 @@ def test_events_at_the_threshold_crossings():
 def test_hysteresis_ignores_noise_around_one_threshold():
     g = opening_profile()
     g[40:70] = 0.05 + np.random.default_rng(1).normal(0, 0.003, 30)   # dithering around close_below
-    events = labels.gripper_events(g, close_below=0.05, open_above=0.06)
+    events = labels.gripper_events(g)
     assert [e.kind for e in events] == [labels.GRASP, labels.RELEASE]
 
 
 def test_a_release_that_never_opens_wide_enough_is_no_event():
     g = opening_profile()
     g[80:] = 0.055
-    assert [e.kind for e in labels.gripper_events(g, 0.05, 0.06)] == [labels.GRASP]
+    assert [e.kind for e in labels.gripper_events(g)] == [labels.GRASP]
 
 
 def test_bad_opening_is_an_error():
     with pytest.raises(ValueError, match="finite"):
-        labels.gripper_events([0.07, np.nan, 0.04], 0.05, 0.06)
+        labels.gripper_events([0.07, np.nan, 0.04])
     with pytest.raises(ValueError, match="close_below"):
-        labels.gripper_events([0.07], 0.06, 0.05)
+        labels.gripper_events([0.07], labels.GripperReading(0.06, 0.05))
+
+
+SQUEEZE = labels.GripperReading(0.05, 0.06, squeeze_m=0.005, fps=30.0)
+
+
+def test_an_object_wider_than_close_below_is_a_grasp_once_the_fingers_squeeze_it():
+    """A 70 mm object: the action closes the gripper (to 0) at frame 30, the fingers stop on it at 72 mm
+    after 4 frames; the action opens to 94 mm at frame 80 (72 mm: above open_above). Read as the arbiter
+    reads it: closed once the fingers rested 0.2 s (6 frames) short of the set-point, open as the set-point
+    rises above them."""
+    n = 120
+    setpoint = np.full(n, PREGRASP)
+    setpoint[30:80] = 0.0
+    setpoint[80:] = OPEN
+    g = np.full(n, PREGRASP)
+    g[30:34] = np.linspace(PREGRASP, 0.072, 4)
+    g[34:80] = 0.072
+    g[80:84] = np.linspace(0.072, OPEN, 4)
+    g[84:] = OPEN
+    assert labels.gripper_events(g, SQUEEZE) == []                 # no set-point: the opening alone
+    assert labels.gripper_events(g, labels.GripperReading(), setpoint) == []   # squeeze_m 0: off
+    events = labels.gripper_events(g, SQUEEZE, setpoint)
+    assert events == [labels.Event(40, labels.GRASP, squeeze=True), labels.Event(80, labels.RELEASE)], events
+    # A 40 mm block: the same events as from the opening alone (closed below 50 mm before any squeeze)
+    block = opening_profile()
+    commanded = np.where((np.arange(len(block)) >= 30) & (np.arange(len(block)) < 80), 0.0, block)
+    assert labels.gripper_events(block, SQUEEZE, commanded) == labels.gripper_events(block)
+    with pytest.raises(ValueError, match="set-point"):
+        labels.gripper_events(g, SQUEEZE, setpoint[:-1])
 
 
 def synthetic_episode(n=120, close_at=30, release_at=80, seed=0):
@@ -87,7 +116,7 @@ def test_each_frame_of_a_segment_gets_the_box_nearest_the_event():
         asked.append(f)
         return frames[f]
 
-    segments = labels.label_episode(g, lambda f: ee[f], boxes_at, 0.05, 0.06, margin=0.03)
+    segments = labels.label_episode(g, lambda f: ee[f], boxes_at, margin=0.03)
     assert [(s.start, s.end, s.event.kind) for s in segments] == [(0, grasp, "grasp"), (grasp, release, "release")]
     assert asked == list(range(release))          # frames after the last event belong to no segment
     for seg, name in zip(segments, ("b", "box")):

@@ -75,6 +75,22 @@ def test_labels_have_a_grasp_and_a_release_per_episode(recorded):
         assert np.all(width > 0.12) if kind == "release" else np.all(width < 0.07)
 
 
+def test_the_labels_fingerprint_is_of_their_content(recorded, tmp_path):
+    """Labelled again (here with the squeeze off: no grasp of the stand-in expert needs it), the same labels
+    have the same fingerprint, whatever their meta (settings, wall time); other targets another."""
+    from skipvla_ros.training.label import LABELS, labels_fingerprint
+
+    ds = copy_dataset(recorded, tmp_path / "ds")
+    assert cli.main(["label", str(ds), "--squeeze-m", "0"]) == 0
+    assert labels_fingerprint(ds) == labels_fingerprint(recorded) is not None
+    with np.load(ds / LABELS) as f:
+        arrays = {k: f[k] for k in f.files}
+    arrays["target"] = np.where(arrays["target"] >= 0, 0, -1)
+    np.savez_compressed(ds / LABELS, **arrays)
+    assert labels_fingerprint(ds) != labels_fingerprint(recorded)
+    assert labels_fingerprint(tmp_path) is None
+
+
 @pytest.fixture(scope="module")
 def trained(recorded, tiny_policy, tmp_path_factory):  # noqa: F811
     """The scorer trained through the CLI (3 epochs) and the CLI's output of that run."""

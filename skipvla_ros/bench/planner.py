@@ -161,15 +161,15 @@ def toggle_requests(task: str, seed: int, sim, boxes_of=truth_boxes, watch=None)
     (label, the target's name, whether a block is held, ``PlanRequest``, or None where no box lies at the
     target) each."""
     from skipvla_ros.core import arbitration as arb
-    from skipvla_ros.core.indicator import Indicator
+    from skipvla_ros.core import indicator as ind
     from skipvla_ros.core.planning import PlanRequest
     from skipvla_ros.standins.expert import ScriptedExpert, run_episode
 
     sim.reset(seed)
-    gripper = Indicator().gripper
+    gripper = ind.Indicator().gripper
     gripper.update(sim.joint_positions()[6])
     states = [("start", sim.joint_positions(), sim.objects(), sim.tcp_pose()[0], boxes_of(sim))]
-    fingers = arb.FingerRest()
+    fingers = ind.FingerRest()
     released_at = None    # read open then, the fingers not yet at rest
 
     def on_action(_action) -> None:
@@ -183,7 +183,8 @@ def toggle_requests(task: str, seed: int, sim, boxes_of=truth_boxes, watch=None)
             released_at = None if gripper.closed else now
             if gripper.closed:
                 states.append(("close", q, sim.objects(), sim.tcp_pose()[0], boxes_of(sim)))
-        elif released_at is not None and (fingers.at_rest(now) or now - released_at >= arb.RELEASE_WAIT_S):
+        elif released_at is not None and (fingers.at_rest(now, arb.RELEASE_STILL_S)
+                                          or now - released_at >= arb.RELEASE_WAIT_S):
             released_at = None
             states.append(("release", q, sim.objects(), sim.tcp_pose()[0], boxes_of(sim)))
 

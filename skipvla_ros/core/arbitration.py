@@ -73,27 +73,7 @@ GRIPPER_RATE_MARGIN = 0.95  # gripper commands move at most this fraction of its
 # joint-state period and a transport ago, and the drivers check the step from where the fingers are on
 # receipt (fingers reversing their motion made it 0.204 m/s against 0.200 m/s, +2 % allowed, in sim_arm).
 GRIPPER_FIRST_STEP = 0.5
-GRIPPER_STILL_M = 0.001  # the fingers rest (release_still_s) while the opening stays within this of one value [m]
 RELEASE_STILL_S, RELEASE_WAIT_S = 0.1, 1.0   # the defaults of release_still_s and release_wait_s [s]
-# The gripper squeezes (the indicator reads it closed) once its fingers rested this long with the set-point
-# gripper_squeeze_m below them all the while [s]: longer than a gripper's response to a new set-point.
-GRIPPER_SQUEEZE_S = 0.2
-
-
-@dataclass
-class FingerRest:
-    """Whether the fingers rest, from the openings read: the readings stayed within GRIPPER_STILL_M of
-    ``opening`` since ``since`` [s]. The arbiter's hand-over after a place waits for it; bench planner's
-    release requests use the same rule."""
-    opening: float = 0.0
-    since: float = 0.0
-
-    def update(self, opening: float, now: float) -> None:
-        if abs(opening - self.opening) > GRIPPER_STILL_M:
-            self.opening, self.since = opening, now
-
-    def at_rest(self, now: float, still_s: float = RELEASE_STILL_S) -> bool:
-        return now - self.since >= still_s
 
 
 @dataclass
@@ -180,12 +160,11 @@ class Arbitration:
         self.js_order = 0.0         # ... at most its receipt: a later state must not be older (one from ahead of
                                     # this clock would otherwise reject the good ones after it)
         self.grip_command: tuple[float, np.ndarray, np.ndarray] | None = None  # last sent: (start, times, openings)
-        self.squeezing = False                        # the gripper squeezes an object (_squeezing)
-        self.squeeze_since: float | None = None
+        self.squeeze = ind.Squeeze(self.p.gripper_squeeze_m)   # the gripper squeezes an object
         self.arm_command: tuple[float, np.ndarray, np.ndarray] | None = None   # last sent: (start, times, [P+1, 6])
         self.speed = 0.0            # fastest arm joint [rad/s], from the last joint state
         self.settle_since: float | None = None   # VLA mode: waiting for the arm to settle before a request
-        self.fingers = FingerRest()   # from /joint_states
+        self.fingers = ind.FingerRest()   # from /joint_states
         self.release: tuple[float, str] | None = None  # VLA mode: a place ended (when, why), the fingers to rest
         self.success = False
         self.success_since: float | None = None
@@ -294,7 +273,7 @@ class Arbitration:
         # still held) may have left it squeezing; the scene has been reset since (the sim's /sim/reset opens
         # the fingers). A hold must not close an open gripper to it: that reads as a grasp (seen in the graph).
         self.grip_command = None
-        self.squeezing, self.squeeze_since = False, None   # (the last episode's squeeze is not this one's)
+        self.squeeze = ind.Squeeze(self.p.gripper_squeeze_m)   # (the last episode's squeeze is not this one's)
         self.arm_command = None                            # so is the arm's (a reset has moved it since)
         self.indicator = ind.Indicator(self.p.mode, self.p.eps_d, self.p.gripper_close_below,
                                        self.p.gripper_open_above, self.p.height_threshold)
@@ -562,33 +541,13 @@ class Arbitration:
             self._tick_fault(now)
             return
         ee = self.kinematics.fk(self.q[:6])[0]
+        squeezing = self.squeeze.update(float(self.q[6]), self._grip_setpoint(now), now, self.fingers)
         switch = self.indicator.update(ee, self.target if self.mode == PLANNER else None, float(self.q[6]),
-                                       self.objects if self.p.mode == "height" else None, self._squeezing(now))
+                                       self.objects if self.p.mode == "height" else None, squeezing)
         if self.mode == PLANNER:
             self._tick_planner(now, switch)
         elif self.mode == VLA:
             self._tick_vla(now, switch)
-
-    def _squeezing(self, now: float) -> bool:
-        """Whether the gripper squeezes an object: from when the set-point commanded has stayed
-        ``gripper_squeeze_m`` below the fingers at every tick for GRIPPER_SQUEEZE_S, the fingers at rest (not
-        the first steps of a close, which they have not followed yet), until the set-point is no longer below
-        them (a release commanded; a new chunk's first step toward closed, half a step below, is not one).
-        The fingers moving meanwhile (a block turning in the grasp) change nothing."""
-        setpoint = self._grip_setpoint(now)
-        if self.p.gripper_squeeze_m <= 0 or setpoint is None:
-            return False
-        below = float(self.q[6]) - setpoint
-        if self.squeezing:
-            self.squeezing = below > GRIPPER_STILL_M
-            self.squeeze_since = now if self.squeezing else None
-        elif below <= self.p.gripper_squeeze_m:
-            self.squeeze_since = None
-        elif self.squeeze_since is None:
-            self.squeeze_since = now
-        elif now - self.squeeze_since >= GRIPPER_SQUEEZE_S and self.fingers.at_rest(now, GRIPPER_SQUEEZE_S):
-            self.squeezing = True
-        return self.squeezing
 
     def _stale_reason(self, age: float, received_age: float) -> str:
         reason = (f"/joint_states stale: the newest measured {age * 1000:.0f} ms ago (joint_state_timeout_s"

@@ -57,6 +57,58 @@ class _HeightSkill:
     gap0: float            # a place: the end-effector's height above the held object then [m]
 
 
+GRIPPER_STILL_M = 0.001  # the fingers rest while the opening stays within this of one value [m]
+# The gripper squeezes (reads closed) once its fingers rested this long with the set-point the squeeze margin
+# below them all the while [s]: longer than a gripper's response to a new set-point.
+GRIPPER_SQUEEZE_S = 0.2
+
+
+@dataclass
+class FingerRest:
+    """Whether the fingers rest, from the openings read: the readings stayed within GRIPPER_STILL_M of
+    ``opening`` since ``since`` [s]. The squeeze rule reads it; so does the arbiter's hand-over after a place
+    and bench planner's release requests."""
+    opening: float = 0.0
+    since: float = 0.0
+
+    def update(self, opening: float, now: float) -> None:
+        if abs(opening - self.opening) > GRIPPER_STILL_M:
+            self.opening, self.since = opening, now
+
+    def at_rest(self, now: float, still_s: float) -> bool:
+        return now - self.since >= still_s
+
+
+@dataclass
+class Squeeze:
+    """Whether the gripper squeezes an object (``GripperState`` then reads it closed, whatever its opening):
+    from when the set-point commanded has stayed ``margin`` [m] below the fingers at every reading for
+    GRIPPER_SQUEEZE_S, the fingers at rest (not the first steps of a close, which they have not followed
+    yet), until the set-point is no longer below them (a release commanded; a new chunk's first step toward
+    closed, half a step below, is not one). The fingers moving meanwhile (a block turning in the grasp)
+    change nothing. ``margin`` <= 0: never. The arbiter reads it from /joint_states and its own commands,
+    the labeller from a demonstration's state and action."""
+    margin: float
+    squeezing: bool = False
+    since: float | None = None
+
+    def update(self, opening: float, setpoint: float | None, now: float, fingers: FingerRest) -> bool:
+        """The reading at ``now`` [s] from the opening [m] and the set-point commanded (None: none yet)."""
+        if self.margin <= 0 or setpoint is None:
+            return False
+        below = opening - setpoint
+        if self.squeezing:
+            self.squeezing = below > GRIPPER_STILL_M
+            self.since = now if self.squeezing else None
+        elif below <= self.margin:
+            self.since = None
+        elif self.since is None:
+            self.since = now
+        elif now - self.since >= GRIPPER_SQUEEZE_S and fingers.at_rest(now, GRIPPER_SQUEEZE_S):
+            self.squeezing = True
+        return self.squeezing
+
+
 class GripperState:
     """Binary gripper state g_s from the opening [m], with hysteresis."""
 

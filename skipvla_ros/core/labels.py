@@ -1,8 +1,9 @@
 """Self-supervised target labels from demonstrations (paper Sec. Training the Hybrid Architecture), no rclpy.
 
 A reach-and-place segment ends at a gripper event: the binary gripper state (the opening read with
-hysteresis, :class:`skipvla_ros.core.indicator.GripperState`, as the indicator of Eq. 10 reads it)
-toggles, closing = grasp, opening = release. At the event the target is the box nearest the
+hysteresis, :class:`skipvla_ros.core.indicator.GripperState`, and closed while the fingers squeeze an
+object short of the opening commanded, :class:`skipvla_ros.core.indicator.Squeeze`: as the indicator of
+Eq. 10 reads it) toggles, closing = grasp, opening = release. At the event the target is the box nearest the
 end-effector,
 
     i* = argmin_i || p_ee_event - c_i ||,
@@ -26,7 +27,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from skipvla_ros.core.detection import CameraModel, project
-from skipvla_ros.core.indicator import GripperState
+from skipvla_ros.core.indicator import FingerRest, GripperState, Squeeze
 
 GRASP, RELEASE = "grasp", "release"
 
@@ -35,6 +36,7 @@ GRASP, RELEASE = "grasp", "release"
 class Event:
     frame: int      # first frame (within the episode) with the new gripper state
     kind: str       # GRASP (closed) or RELEASE (opened)
+    squeeze: bool = False   # a grasp read from the squeeze, the opening not below close_below
 
 
 @dataclass
@@ -47,17 +49,37 @@ class Segment:
     targets: np.ndarray = field(default_factory=lambda: np.zeros(0, int))  # box index per frame, or -1
 
 
-def gripper_events(opening: Sequence[float], close_below: float, open_above: float) -> list[Event]:
-    """The gripper events of one episode's opening readings [m] (the first reading sets the state)."""
-    state = GripperState(close_below, open_above)
+@dataclass(frozen=True)
+class GripperReading:
+    """How the gripper state is read: the hysteresis [m], and the squeeze (``squeeze_m`` [m], 0: the opening
+    alone; the arbiter's ``gripper_squeeze_m``) from the opening commanded, at ``fps`` frames per second."""
+    close_below: float = 0.05
+    open_above: float = 0.06
+    squeeze_m: float = 0.0
+    fps: float = 30.0
+
+
+def gripper_events(opening: Sequence[float], reading: GripperReading = GripperReading(),
+                   setpoint: Sequence[float] | None = None) -> list[Event]:
+    """The gripper events of one episode's opening readings [m] (the first reading sets the state);
+    ``setpoint``: the opening commanded at each frame [m] (a demonstration's action), for the squeeze."""
+    state = GripperState(reading.close_below, reading.open_above)
     opening = np.asarray(opening, dtype=float)
     if opening.ndim != 1 or not np.all(np.isfinite(opening)):
         raise ValueError("gripper opening must be a finite 1-D sequence")
+    if setpoint is not None:
+        setpoint = np.asarray(setpoint, dtype=float)
+        if setpoint.shape != opening.shape or not np.all(np.isfinite(setpoint)):
+            raise ValueError("gripper set-point must be finite, one per opening")
+    squeeze, fingers = Squeeze(reading.squeeze_m), FingerRest()
     events, previous = [], None
     for i, value in enumerate(opening):
-        closed = state.update(float(value))
+        now = i / reading.fps
+        fingers.update(float(value), now)
+        squeezing = squeeze.update(float(value), None if setpoint is None else float(setpoint[i]), now, fingers)
+        closed = state.update(float(value), squeezing)
         if previous is not None and closed != previous:
-            events.append(Event(i, GRASP if closed else RELEASE))
+            events.append(Event(i, GRASP if closed else RELEASE, bool(closed and value >= reading.close_below)))
         previous = closed
     return events
 
@@ -74,19 +96,20 @@ def nearest_box(point: np.ndarray, boxes: np.ndarray, margin: float) -> int:
 
 
 def label_episode(opening: Sequence[float], ee_at: Callable[[int], np.ndarray],
-                  boxes_at: Callable[[int], np.ndarray | None], close_below: float = 0.05,
-                  open_above: float = 0.06, margin: float = 0.03, stride: int = 1) -> list[Segment]:
+                  boxes_at: Callable[[int], np.ndarray | None], reading: GripperReading = GripperReading(),
+                  margin: float = 0.03, stride: int = 1, setpoint: Sequence[float] | None = None) -> list[Segment]:
     """Segments of one episode, each with its labelled frames (every ``stride``-th from its start) and
     their targets.
 
-    ``opening``: the gripper opening per frame [m]; ``ee_at(frame)``: end-effector position [3] (FK of
-    the joint state); ``boxes_at(frame)``: the frame's boxes [M, 6] (centre, extents), or None where
-    there are none to be had (the target is then -1). It is asked for the labelled frames only, in order.
+    ``opening``: the gripper opening per frame [m] (``setpoint``: the opening commanded, as for
+    :func:`gripper_events`); ``ee_at(frame)``: end-effector position [3] (FK of the joint state);
+    ``boxes_at(frame)``: the frame's boxes [M, 6] (centre, extents), or None where there are none to be had
+    (the target is then -1). It is asked for the labelled frames only, in order.
     """
     if stride < 1:
         raise ValueError("stride must be >= 1")
     segments, start = [], 0
-    for event in gripper_events(opening, close_below, open_above):
+    for event in gripper_events(opening, reading, setpoint):
         ee = np.asarray(ee_at(event.frame), dtype=float).reshape(3)
         frames = np.arange(start, event.frame, stride)
         targets = np.full(len(frames), -1, dtype=int)

@@ -337,13 +337,11 @@ def motion_limits(overrides: dict | None = None) -> MotionLimits:
 
 
 @dataclass
-class LimitParams:
-    """Joint limit parameters shared by every node that commands or checks the arm (a params dataclass
-    mixin: ``class SimArmParams(LimitParams)``); positions always come from the model."""
+class ArmLimitParams:
+    """The arm's limit parameters (a params dataclass mixin): for a node that plans or checks arm motion only
+    (the planner); positions always come from the model."""
     arm_velocity_limit: float = param(DEFAULT_VELOCITY["arm"], "velocity limit of each arm joint [rad/s]",
                                       low=0.01, high=20.0)
-    gripper_velocity_limit: float = param(DEFAULT_VELOCITY["gripper"], "velocity limit of the gripper opening [m/s]",
-                                          low=0.001, high=2.0)
     arm_acceleration_limit: float = param(DEFAULT_ACCELERATION["arm"], "acceleration limit of each arm joint"
                                           " [rad/s^2]", low=0.01, high=200.0)
     arm_jerk_limit: float = param(DEFAULT_JERK["arm"], "jerk limit of each arm joint [rad/s^3]", low=0.01,
@@ -351,6 +349,16 @@ class LimitParams:
 
     def limit_overrides(self) -> dict:
         return {"arm": {"velocity": self.arm_velocity_limit, "acceleration": self.arm_acceleration_limit,
-                        "jerk": self.arm_jerk_limit},
-                "gripper": {"velocity": self.gripper_velocity_limit}}
+                        "jerk": self.arm_jerk_limit}}
+
+
+@dataclass
+class LimitParams(ArmLimitParams):
+    """Joint limit parameters shared by every node that commands or checks the arm and the gripper (a params
+    dataclass mixin: ``class SimArmParams(LimitParams)``)."""
+    gripper_velocity_limit: float = param(DEFAULT_VELOCITY["gripper"], "velocity limit of the gripper opening [m/s]",
+                                          low=0.001, high=2.0)
+
+    def limit_overrides(self) -> dict:
+        return {**super().limit_overrides(), "gripper": {"velocity": self.gripper_velocity_limit}}
 

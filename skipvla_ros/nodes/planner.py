@@ -63,7 +63,7 @@ _C = planning.PlannerConfig()   # the core's defaults
 
 
 @dataclass
-class PlannerParams(robot_model.LimitParams):
+class PlannerParams(robot_model.ArmLimitParams):
     scorer_path: str = params.param("", "trained target scorer folder (scorer.pt + scorer.json, from skipvla"
                                     " train-scorer); required")
     clearance: float = params.param(_C.clearance, "hover height of the TCP above the target's top face [m]",

@@ -165,8 +165,8 @@ class DemoDataset:
                 raise ValueError(f"{self.root}: {key} is stored as {self.lerobot.features[key].get('dtype')!r}, not"
                                  " as images: record with use_videos=False (PNG frames; videos need FFmpeg for"
                                  " torchcodec, which this install lacks)")
-        cols = hf.with_format("numpy", columns=[self.schema.state, "episode_index", "frame_index", "index",
-                                                "task_index"])[:]
+        cols = hf.with_format("numpy", columns=[self.schema.state, self.schema.action, "episode_index", "frame_index",
+                                                "index", "task_index"])[:]
         order = np.argsort(cols["index"], kind="stable")
         if not np.array_equal(cols["index"][order], np.arange(len(order))):
             raise ValueError(f"{self.root}: frame indices are not 0..N-1")
@@ -178,6 +178,11 @@ class DemoDataset:
             raise ValueError(f"{self.root}: {self.schema.state} must be {STATE_NAMES} (gripper opening in m), got"
                              f" {list(self.state.shape[1:])} values named {names}: the labels read the gripper and"
                              " the kinematics from those columns")
+        self.action = np.asarray(cols[self.schema.action], dtype=np.float64)[order]
+        if self.action.shape != self.state.shape:
+            raise ValueError(f"{self.root}: {self.schema.action} must be {STATE_NAMES} as the state, got"
+                             f" {list(self.action.shape[1:])} values: the labels read the gripper's commanded"
+                             " opening from it")
         self.episode = np.asarray(cols["episode_index"], dtype=np.int64)[order]
         self.frame = np.asarray(cols["frame_index"], dtype=np.int64)[order]
         task_names = {int(i): t for t, i in zip(self.lerobot.meta.tasks.index, self.lerobot.meta.tasks["task_index"])}

@@ -16,7 +16,10 @@ recorder is repaired when the recorder starts again):
   rgb8 and a depth one, data not matching the size) is dropped and counted;
 - its state is the joint state nearest that stamp (none within ``max_state_gap_s``: the frame is dropped and
   counted), its action the next frame's state (where the arm was at the next frame: the bags hold the arm's
-  commands as trajectories, not as targets per frame), its task the episode's (``summary.json``);
+  commands as trajectories, not as targets per frame) but for the gripper: the opening its last command
+  (``/gripper_controller/joint_trajectory``, where the bag holds it) has then, by which ``skipvla label``
+  reads fingers squeezing an object wider than its ``--close-below`` as a grasp; its task the episode's
+  (``summary.json``);
 - an episode whose result is not ``success`` is skipped unless ``include_failures``; so is one that cannot be
   used (its summary or bag unreadable, no camera_info in it before the first episode written, images of
   another size than the first's), with the reason in the returned summary; the rest are written.
@@ -48,12 +51,14 @@ OBSERVATION = ("workspace", "depth", "wrist")
 def _topics():
     from sensor_msgs.msg import CameraInfo, Image, JointState
     from std_msgs.msg import String
+    from trajectory_msgs.msg import JointTrajectory
 
     from skipvla_ros import topics
 
     return {topics.OBS_WORKSPACE_RGB: ("workspace", Image), topics.OBS_WORKSPACE_DEPTH: ("depth", Image),
             topics.OBS_WRIST_RGB: ("wrist", Image), topics.OBS_WORKSPACE_INFO: ("info", CameraInfo),
-            topics.JOINT_STATES: ("joints", JointState), topics.MODE: ("mode", String)}
+            topics.JOINT_STATES: ("joints", JointState), topics.MODE: ("mode", String),
+            topics.GRIPPER_COMMAND: ("gripper", JointTrajectory)}
 
 
 def episode_folders(root: str | Path) -> list[Path]:
@@ -80,8 +85,9 @@ def episode_span(modes: list[tuple[int, str]]) -> tuple[float, float]:
 
 
 def read_episode(folder: Path, fps: float, max_state_gap_s: float) -> tuple[list[dict], dict]:
-    """(frames, counts) of one bag: each frame {workspace, depth (float metres), wrist, state, stamp}, and
-    the camera_info of the workspace as ``counts["info"]``."""
+    """(frames, counts) of one bag: each frame {workspace, depth (float metres), wrist, state, stamp,
+    setpoint (the gripper's commanded opening then [m], None before the first command)}, and the camera_info
+    of the workspace as ``counts["info"]``."""
     from rclpy.serialization import deserialize_message
     from rosbags.rosbag2 import Reader
 
@@ -90,6 +96,7 @@ def read_episode(folder: Path, fps: float, max_state_gap_s: float) -> tuple[list
 
     wanted = _topics()
     states_t, states, info, modes = [], [], None, []
+    commands = []                           # gripper: (bag time [s], start [s], times [P], openings [P])
     images: dict[int, dict] = {}
     received: dict[int, int] = {}           # stamp -> the bag's time of its first image
     with Reader(folder) as reader:
@@ -106,6 +113,16 @@ def read_episode(folder: Path, fps: float, max_state_gap_s: float) -> tuple[list
                     continue
                 states_t.append(conversions.from_time(msg.header.stamp))
                 states.append(q)
+            elif kind == "gripper":
+                try:
+                    times, positions, _ = conversions.trajectory_arrays(msg)
+                    j = list(msg.joint_names).index(robot_model.GRIPPER_JOINT)
+                except (conversions.ConversionError, ValueError):
+                    continue
+                if len(times):
+                    stamp = conversions.from_time(msg.header.stamp)
+                    commands.append((t_bag * 1e-9, stamp if stamp > 0.0 else t_bag * 1e-9, times,
+                                     np.array([p[j] for p in positions], float)))
             elif kind == "info":
                 info = info or msg
             else:
@@ -115,6 +132,8 @@ def read_episode(folder: Path, fps: float, max_state_gap_s: float) -> tuple[list
     begin, end = episode_span(modes)
     order = np.argsort(states_t)
     states_t, states = [states_t[k] for k in order], [states[k] for k in order]
+    commands.sort(key=lambda c: c[0])
+    commands_t = [c[0] for c in commands]
     counts = {"observations": len(images), "incomplete": 0, "no_state": 0, "outside": 0, "unreadable": 0,
               "info": info}
     frames, last = [], -np.inf
@@ -135,11 +154,15 @@ def read_episode(folder: Path, fps: float, max_state_gap_s: float) -> tuple[list
         if j is None or abs(states_t[j] - t) > max_state_gap_s:
             counts["no_state"] += 1
             continue
+        # the set-point then: where the last gripper command received by then has the opening (linear between
+        # its points, as the arbiter reads its own)
+        c = bisect.bisect_right(commands_t, t) - 1
+        setpoint = None if c < 0 else float(np.interp(t - commands[c][1], commands[c][2], commands[c][3]))
         try:
             frames.append({"workspace": conversions.msg_to_image(observation["workspace"], "rgb8"),
                            "depth": conversions.depth_metres(observation["depth"]),
                            "wrist": conversions.msg_to_image(observation["wrist"], "rgb8"),
-                           "state": states[j].astype(np.float32), "stamp": t})
+                           "state": states[j].astype(np.float32), "stamp": t, "setpoint": setpoint})
         except conversions.ConversionError:     # another encoding, data not matching the size
             counts["unreadable"] += 1
             continue
@@ -224,7 +247,9 @@ def convert(episodes: str | Path, out: str | Path, params_file: str = "yam.yaml"
                 skipped[folder.name] = f"images {shape} differ from the first episode's {sizes}"
                 continue
             for k, frame in enumerate(frames):
-                action = frames[min(k + 1, len(frames) - 1)]["state"]
+                action = frames[min(k + 1, len(frames) - 1)]["state"].copy()
+                if frame["setpoint"] is not None:
+                    action[6] = frame["setpoint"]
                 ds.add_frame({names.workspace: frame["workspace"], names.wrist: frame["wrist"],
                               names.depth: schema.encode_depth(frame["depth"]), names.state: frame["state"],
                               names.action: action, "task": meta["task"]})

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import time
 from pathlib import Path
@@ -38,6 +39,8 @@ LABELS = "meta/skipvla_labels.npz"
 class LabelConfig:
     close_below: float = 0.05     # [m] gripper closed below this opening (a 4 cm block stops it at 0.04)
     open_above: float = 0.06      # [m] open above this (the sim expert releases to 0.065)
+    squeeze_m: float = 0.005      # [m] closed too while the fingers rest this far above the action's opening
+                                  # (the arbiter's gripper_squeeze_m); 0: the opening alone
     margin: float = 0.03          # [m] p_ee_event within the nearest box grown by this, or no label
     frame_stride: int = 1         # label every N-th frame of a segment
     params: str = "sim.yaml"      # ROS params file whose box_detector section sets the detector
@@ -74,6 +77,7 @@ def label_dataset(root: str | Path, config: LabelConfig = LabelConfig(), progres
     ds = DemoDataset(root)
     detector, remove_arm, arm_margin, settings = make_detector(config.params)
     cam = ds.workspace_camera
+    reading = core.GripperReading(config.close_below, config.open_above, config.squeeze_m, ds.fps)
     arm = ArmBoxes() if remove_arm else None
     kin = Kinematics()
     rows, segs, episodes = [], [], []
@@ -101,8 +105,8 @@ def label_dataset(root: str | Path, config: LabelConfig = LabelConfig(), progres
                 bar.update(1)
                 return boxes
 
-            segments = core.label_episode(state[:, 6], lambda f: kin.fk(state[f, :6])[0], boxes_at,
-                                          config.close_below, config.open_above, config.margin, config.frame_stride)
+            segments = core.label_episode(state[:, 6], lambda f: kin.fk(state[f, :6])[0], boxes_at, reading,
+                                          config.margin, config.frame_stride, setpoint=ds.action[first:end, 6])
             for seg in segments:
                 for frame, target in zip(seg.frames, seg.targets):
                     boxes, rgb_mean = found[int(frame)]
@@ -129,7 +133,8 @@ def label_dataset(root: str | Path, config: LabelConfig = LabelConfig(), progres
 
 def _episode_report(episode: int, task: str, n_frames: int, segments) -> dict:
     return {"episode": episode, "task": task, "frames": n_frames,
-            "segments": [{"kind": s.event.kind, "frames": f"{s.start}-{s.end}", "labelled": int(np.sum(s.targets >= 0)),
+            "segments": [{"kind": s.event.kind, "squeeze": s.event.squeeze, "frames": f"{s.start}-{s.end}",
+                          "labelled": int(np.sum(s.targets >= 0)),
                           "boxed": len(s.frames),
                           "target_box_counts": {int(t): int(c) for t, c in zip(*np.unique(s.targets, return_counts=True))}}
                          for s in segments]}
@@ -176,6 +181,19 @@ def load_labels(root: str | Path) -> dict:
     return out
 
 
+def labels_fingerprint(root: str | Path) -> str | None:
+    """A short hash of the labels of the dataset at ``root`` (their arrays, not ``meta``: the same labels
+    written again have the same one); None without labels."""
+    path = Path(root).expanduser() / LABELS
+    if not path.is_file():
+        return None
+    digest = hashlib.sha256()
+    with np.load(path) as f:
+        for key in sorted(k for k in f.files if k != "meta"):
+            digest.update(key.encode() + np.ascontiguousarray(f[key]).tobytes())
+    return digest.hexdigest()[:16]
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     d = LabelConfig()
     parser.add_argument("dir", help="a dataset folder (skipvla record, or a LeRobotDataset of the same schema)")
@@ -183,6 +201,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="gripper closed below this opening [m] (grasp event)")
     parser.add_argument("--open-above", type=float, default=d.open_above,
                         help="gripper open above this opening [m] (release event)")
+    parser.add_argument("--squeeze-m", type=float, default=d.squeeze_m,
+                        help="closed too while the fingers rest this far above the action's gripper opening [m]"
+                             " (an object wider than --close-below; the arbiter's gripper_squeeze_m); 0: the"
+                             " opening alone (a dataset whose action is not the commanded opening)")
     parser.add_argument("--margin", type=float, default=d.margin,
                         help="the end-effector at the event must lie within the nearest box grown by this [m]")
     parser.add_argument("--frame-stride", type=int, default=d.frame_stride, help="label every N-th frame")
@@ -190,10 +212,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run_cli(args) -> int:
-    config = LabelConfig(args.close_below, args.open_above, args.margin, args.frame_stride, args.params)
+    config = LabelConfig(args.close_below, args.open_above, args.squeeze_m, args.margin, args.frame_stride, args.params)
     report = label_dataset(args.dir, config)
     for ep in report["episodes"]:
-        segs = ", ".join(f"{s['kind']} @{s['frames']}: {s['labelled']}/{s['boxed']} labelled"
+        segs = ", ".join(f"{s['kind']}{' (squeeze)' if s['squeeze'] else ''} @{s['frames']}:"
+                         f" {s['labelled']}/{s['boxed']} labelled"
                          f" (targets {s['target_box_counts']})" for s in ep["segments"])
         print(f"episode {ep['episode']} ({ep['task']}, {ep['frames']} frames): {len(ep['segments'])} segments; {segs}")
     print(f"{report['labels']}: {report['labelled']} labelled frames of {report['boxed']} boxed, {report['frames']}"
