@@ -29,7 +29,7 @@ def wired(graph):
         ros.js = ros.subscribe(topics.JOINT_STATES, JointState, maxlen=50)
         ros.modes = ros.subscribe(topics.MODE, String, qos="latched")
         ros.metrics = ros.subscribe(topics.METRICS, DiagnosticArray, qos="events")
-        ros.plan_requests = ros.subscribe(topics.PLANNER_REQUEST, Header, qos="events")
+        ros.plan_requests = ros.subscribe(topics.PLANNER_REQUEST, JointState, qos="events")
         ros.vla_requests = ros.subscribe(topics.VLA_REQUEST, Header, qos="events")
         ros.arm_commands = ros.subscribe(topics.ARM_COMMAND, JointTrajectory)
         ros.plan_pub = ros.publisher(topics.PLANNER_TRAJECTORY, JointTrajectory, qos="events")
@@ -59,8 +59,8 @@ def play_planner(ros, request, hover):
     goal = Kinematics().ik(np.asarray(hover, float), top_down_quat(0.0), seeds=[q0[:6]])
     times = np.linspace(0.1, 1.5, 15)
     path = q0[:6] + (goal - q0[:6]) * (times / times[-1])[:, None]
-    ros.status_pub.publish(status(request.frame_id, "success"))
-    ros.plan_pub.publish(conversions.trajectory_msg(ARM, times, path, frame_id=request.frame_id))
+    ros.status_pub.publish(status(request.header.frame_id, "success"))
+    ros.plan_pub.publish(conversions.trajectory_msg(ARM, times, path, frame_id=request.header.frame_id))
     forwarded = ros.arm_commands.wait(lambda m: len(m.points) == 15 and np.allclose(m.points[-1].positions, goal),
                                       timeout=5)
     assert forwarded is not None
@@ -90,8 +90,8 @@ def test_planner_then_vla_then_planner_on_a_gripper_toggle(wired):
     play_vla(ros, chunk_request, q_now(ros)[:6], 0.0)
     # The gripper closing is a toggle: back to the planner, with a new plan request.
     ros.modes.wait(lambda m: m.data == "planner" and ros.modes.count > 3, timeout=6)
-    second = ros.plan_requests.wait(lambda m: m.frame_id != request.frame_id, timeout=5)
-    assert second.frame_id
+    second = ros.plan_requests.wait(lambda m: m.header.frame_id != request.header.frame_id, timeout=5)
+    assert second.header.frame_id
     modes = [m.data for m in ros.modes.messages]
     assert modes[-3:] == ["planner", "vla", "planner"], modes
     values = metrics_values(ros.metrics.wait(timeout=3, new=True))
@@ -103,7 +103,7 @@ def test_planner_failure_falls_back_to_the_vla(wired):
     ros = wired
     ros.task_pub.publish(String(data="put the red block in the box"))
     request = ros.plan_requests.wait(timeout=5)
-    ros.status_pub.publish(status(request.frame_id, "ik_failure", "no IK solution for the hover pose",
+    ros.status_pub.publish(status(request.header.frame_id, "ik_failure", "no IK solution for the hover pose",
                                   DiagnosticStatus.ERROR))
     ros.modes.wait(lambda m: m.data == "vla", timeout=5)
     ros.vla_requests.wait(timeout=5)
@@ -116,7 +116,7 @@ def test_bad_chunk_is_never_forwarded(wired):
     ros = wired
     ros.task_pub.publish(String(data="put the red block in the box"))
     request = ros.plan_requests.wait(timeout=5)
-    ros.status_pub.publish(status(request.frame_id, "no_target", "no boxes", DiagnosticStatus.ERROR))
+    ros.status_pub.publish(status(request.header.frame_id, "no_target", "no boxes", DiagnosticStatus.ERROR))
     chunk_request = ros.vla_requests.wait(timeout=5)
     q = q_now(ros)
     ros.arm_commands.clear()
@@ -153,7 +153,7 @@ def test_latency_hiding_asks_for_the_chunk_before_the_arrival(graph, wired):
     chunk_request = ros.vla_requests.wait(timeout=8)      # no latency measured yet: asked for on the arrival
     time.sleep(0.6)                                      # a VLA of 0.6 s latency
     play_vla(ros, chunk_request, q_now(ros)[:6], 0.0)    # closes the gripper: back to the planner
-    second = ros.plan_requests.wait(lambda m: m.frame_id != request.frame_id, timeout=8)
+    second = ros.plan_requests.wait(lambda m: m.header.frame_id != request.header.frame_id, timeout=8)
     sent = conversions.from_time(ros.now().to_msg())
     goal = play_planner(ros, second, [0.32, -0.08, 0.2])
     early = ros.vla_requests.wait(lambda m: m.frame_id != chunk_request.frame_id, timeout=5)
@@ -196,7 +196,7 @@ def fake_driver(graph):
             ros.grips = ros.subscribe(topics.GRIPPER_COMMAND, JointTrajectory)
             ros.modes = ros.subscribe(topics.MODE, String, qos="latched")
             ros.metrics = ros.subscribe(topics.METRICS, DiagnosticArray, qos="events")
-            plan_requests = ros.subscribe(topics.PLANNER_REQUEST, Header, qos="events")
+            plan_requests = ros.subscribe(topics.PLANNER_REQUEST, JointState, qos="events")
             ros.vla_requests = ros.subscribe(topics.VLA_REQUEST, Header, qos="events")
             status_pub = ros.publisher(topics.PLANNER_STATUS, DiagnosticStatus, qos="events")
             ros.chunk_pub = ros.publisher(topics.VLA_ACTION_CHUNK, JointTrajectory, qos="events")
@@ -205,7 +205,7 @@ def fake_driver(graph):
                 ros.wait_for_subscribers(pub)
             task_pub.publish(String(data="put the red block in the box"))
             request = plan_requests.wait(timeout=10)
-            status_pub.publish(status(request.frame_id, "no_target", "no boxes", DiagnosticStatus.ERROR))
+            status_pub.publish(status(request.header.frame_id, "no_target", "no boxes", DiagnosticStatus.ERROR))
             ros.first = ros.vla_requests.wait(timeout=5)
             yield ros
         finally:

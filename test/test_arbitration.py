@@ -25,6 +25,7 @@ class Recorder:
 
     def __init__(self):
         self.modes, self.arm, self.gripper, self.plans, self.chunks, self.ended, self.logs = [], [], [], [], [], 0, []
+        self.plan_setpoints: list[float | None] = []   # the gripper set-point each plan request carried
         self.unread: list[str] = []                   # request topics without a reader
 
     def publish_mode(self, mode):
@@ -36,8 +37,9 @@ class Recorder:
     def command_gripper(self, times, openings, velocities=None):
         self.gripper.append((np.asarray(times, float), np.asarray(openings, float)))
 
-    def request_plan(self, plan_id):
+    def request_plan(self, plan_id, gripper_setpoint):
         self.plans.append(plan_id)
+        self.plan_setpoints.append(gripper_setpoint)
 
     def request_chunk(self, chunk_id, not_before):
         self.chunks.append((chunk_id, not_before))
@@ -515,6 +517,8 @@ def test_a_grasp_of_an_object_wider_than_close_below_toggles_once_the_fingers_sq
     assert rig.core.mode == PLANNER
     assert any("gripper closed (opening 70 mm, squeezing)" in text for _, text in rig.out.logs), rig.out.logs
     assert rig.out.gripper[-1][1][-1, 0] == pytest.approx(rig.core.grip_limits.lower[0])   # a grasp: held closed
+    # the plan request says so: the planner reads the fingers 70 mm above it as holding the object
+    assert rig.out.plan_setpoints[0] is None and rig.out.plan_setpoints[-1] == pytest.approx(rig.core.grip_limits.lower[0])
     rig.plan()
     rig.t = rig.core.plan_end
     follow_the_gripper(rig, 1, stop_at=0.07)         # the transit: squeezing on, still closed
@@ -524,6 +528,7 @@ def test_a_grasp_of_an_object_wider_than_close_below_toggles_once_the_fingers_sq
     follow_the_gripper(rig, 10, stop_at=0.07)
     assert rig.core.mode == PLANNER
     assert any("gripper opened" in text for _, text in rig.out.logs)
+    assert rig.out.plan_setpoints[-1] == pytest.approx(0.09, abs=0.002)   # open: at the fingers, not below
 
 
 def squeezed_at_the_place_hover(rig, width: float) -> None:

@@ -165,7 +165,7 @@ def perception(request, tmp_path_factory, tiny_policy):  # noqa: F811
         "vla_request": (topics.VLA_REQUEST, Header, "events"),
         "features_request": (topics.VLA_FEATURES_REQUEST, Header, "events"),
         "latent": (topics.VLA_LATENT, Float32MultiArray, "events"), "boxes": (topics.BOXES, MarkerArray, "latched"),
-        "planner_request": (topics.PLANNER_REQUEST, Header, "events")})
+        "planner_request": (topics.PLANNER_REQUEST, JointState, "events")})
     time.sleep(1.0)  # best-effort (camera) subscriptions matched too
     for _ in range(3):  # good camera_info first (best effort: a few times), so frames are checked further
         for key in ("ws_color_info", "ws_depth_info", "wr_color_info", "obs_info"):
@@ -185,7 +185,7 @@ def control(request, tmp_path_factory):
     wire = Wire(graph, ros)
     wire.diagnostics = ros.subscribe(topics.DIAGNOSTICS, DiagnosticArray, qos="events", maxlen=2000)
     wire.js = ros.subscribe(topics.JOINT_STATES, JointState, maxlen=200)
-    wire.plan_requests = ros.subscribe(topics.PLANNER_REQUEST, Header, qos="events")
+    wire.plan_requests = ros.subscribe(topics.PLANNER_REQUEST, JointState, qos="events")
     wire.vla_requests = ros.subscribe(topics.VLA_REQUEST, Header, qos="events")
     _monitor(ros, wire)
     wire.pubs = _publishers(ros, {
@@ -212,11 +212,13 @@ def new_episode(wire) -> str:
 
 
 def _next(inbox, count_before, timeout=5.0):
+    """The id of the next request (a plan request's header, a VLA request's Header)."""
     deadline = time.monotonic() + timeout
     while inbox.count <= count_before:
         assert time.monotonic() < deadline, "no request"
         time.sleep(0.01)
-    return inbox.last().frame_id
+    msg = inbox.last()
+    return (msg.header if isinstance(msg, JointState) else msg).frame_id
 
 
 def past_lower_limit(q, joint: int, n: int) -> np.ndarray:
@@ -338,8 +340,11 @@ CASES = {
     "boxes_other_frame": Case("perception", pub("boxes", lambda w, c: conversions.box_markers(
         [Box(np.array([0.3, 0.0, 0.02]), np.full(3, 0.04), 10, True)], [1], w.now(), "camera")),
         ((PL, "rejected_boxes_frame"),), "expected 'base'"),
-    "planner_request_no_id": Case("perception", pub("planner_request", lambda w, c: Header(stamp=w.now())),
-                                  ((PL, "rejected_request"),), "without an id"),
+    "planner_request_no_id": Case("perception", pub("planner_request", lambda w, c: JointState(
+        header=Header(stamp=w.now()))), ((PL, "rejected_request"),), "without an id"),
+    "planner_request_setpoint_nan": Case("perception", pub("planner_request", lambda w, c: JointState(
+        header=Header(stamp=w.now(), frame_id="bad-setpoint"), name=["gripper"], position=[float("nan")])),
+        ((PL, "rejected_request_setpoint"),), "NaN"),
     # sim_arm: the command topics (JointTrajectoryController semantics)
     "arm_unknown_joint": Case("control", pub("arm", lambda w, c: trajectory(["joint1", "elbow"], [0.5], [[0, 0]])),
                               ((SIM_ARM, "rejected_arm_unknown_joint"),), "unknown joint names"),

@@ -47,7 +47,7 @@ def planner_graph(module_graph, tmp_path_factory):
                 latent_pub.publish(conversions.latent_msg(TOKENS, msg.frame_id, now_ns(), layout))
 
         ros.node.create_subscription(Header, topics.VLA_FEATURES_REQUEST, answer, topics.qos("events"))
-        pubs = {"request": ros.publisher(topics.PLANNER_REQUEST, Header, qos="events"),
+        pubs = {"request": ros.publisher(topics.PLANNER_REQUEST, JointState, qos="events"),
                 "joints": ros.publisher(topics.JOINT_STATES, JointState, qos="state"),
                 "boxes": ros.publisher(topics.BOXES, MarkerArray, qos="latched")}
         inbox = {"status": ros.subscribe(topics.PLANNER_STATUS, DiagnosticStatus, qos="events"),
@@ -65,8 +65,8 @@ def planner_graph(module_graph, tmp_path_factory):
             pubs["joints"].publish(conversions.joint_state_msg(robot_model.ALL_JOINTS, STATE, np.zeros(7), stamp))
             time.sleep(0.2)                     # delivered before the request
             for earlier in burst:
-                pubs["request"].publish(Header(stamp=stamp, frame_id=earlier))
-            pubs["request"].publish(Header(stamp=stamp, frame_id=request_id))
+                pubs["request"].publish(JointState(header=Header(stamp=stamp, frame_id=earlier)))
+            pubs["request"].publish(JointState(header=Header(stamp=stamp, frame_id=request_id)))
             status = inbox["status"].wait(lambda m: m.name == request_id, timeout=20)
             return status, {kv.key: kv.value for kv in status.values}
 

@@ -185,6 +185,33 @@ def test_load_scene_attaches_a_held_block_and_keeps_the_target_free_above(planne
     assert not planner.world.valid(beside)
 
 
+def test_an_object_wider_than_held_max_opening_is_held_where_the_fingers_squeeze_it(planner):
+    """A 7 cm wide box grasped: the fingers stop at 72 mm, above held_max_opening (60 mm). From the opening
+    alone it is no grasp (an open gripper, the box an obstacle around the fingers, a post-place retreat);
+    with the set-point the arbiter commanded (0: the hand-over after a grasp closes to the lower limit) the
+    fingers squeeze it: it is held. A gripper open at its set-point (after a release) holds nothing."""
+    wide = [0.30, -0.15, 0.03, 0.07, 0.05, 0.06]
+    q = np.append(top_down_at(planner, [0.30, -0.15, 0.045]), 0.072)
+    stages = ("check_request", "load_scene")
+    ctx = context(planner, q, [wide, TRAY], 1, stages)
+    assert not ctx.closed and not ctx.held and ctx.attached is None
+    assert pl._post_place_retreat(ctx) > 0.0
+    ctx = context(planner, q, [wide, TRAY], 1)
+    ctx.request.setpoint = 0.0
+    for name in stages:
+        dict(pl.PIPELINE)[name](ctx)
+    assert ctx.closed and ctx.held == [0] and ctx.attached.source == "box 0"
+    assert pl._post_place_retreat(ctx) == 0.0
+    for setpoint in (0.072, 0.07):                     # at the set-point, or within held_squeeze_m of it
+        ctx = context(planner, q, [wide, TRAY], 1)
+        ctx.request.setpoint = setpoint
+        pl.check_request(ctx)
+        assert not ctx.closed
+    ctx = context(planner, q, [wide, TRAY], 1)
+    ctx.request.setpoint = float("nan")
+    assert failure(pl.check_request, ctx).result is pl.Result.INVALID_START
+
+
 def test_a_block_grasped_at_the_tray_rim_is_held_and_the_tray_stays_the_target(planner):
     """The TCP of a block grasped 2.5 cm from the tray lies inside the tray's box grown by held_tolerance too.
     The largest such box was attached and every one left the obstacles, so the carry to the tray was a

@@ -57,7 +57,7 @@ def _wire(ros):
     ros.modes = ros.subscribe(topics.MODE, String, qos="latched")
     ros.metrics = ros.subscribe(topics.METRICS, DiagnosticArray, qos="events")
     ros.diagnostics = ros.subscribe(topics.DIAGNOSTICS, DiagnosticArray, qos="events")
-    ros.plan_requests = ros.subscribe(topics.PLANNER_REQUEST, Header, qos="events")
+    ros.plan_requests = ros.subscribe(topics.PLANNER_REQUEST, JointState, qos="events")
     ros.vla_requests = ros.subscribe(topics.VLA_REQUEST, Header, qos="events")
     ros.arm_commands = ros.subscribe(topics.ARM_COMMAND, JointTrajectory)
     ros.grip_commands = ros.subscribe(topics.GRIPPER_COMMAND, JointTrajectory)
@@ -137,8 +137,8 @@ def test_stale_joint_states_hold_fault_then_resume(fake_arm_graph):
     ros.task_pub.publish(String(data=TASK))
     request = ros.plan_requests.wait(timeout=5)
     ros.modes.wait(lambda m: m.data == "planner", timeout=5)
-    ros.status_pub.publish(planner_ok(request.frame_id))
-    ros.plan_pub.publish(plan_msg(request.frame_id, Q0, Q0 + 0.3, duration=3.0))
+    ros.status_pub.publish(planner_ok(request.header.frame_id))
+    ros.plan_pub.publish(plan_msg(request.header.frame_id, Q0, Q0 + 0.3, duration=3.0))
     ros.arm_commands.wait(lambda m: len(m.points) == 15, timeout=5)
     time.sleep(0.3)
     t_stall = arm.stall()
@@ -162,12 +162,12 @@ def test_stale_joint_states_hold_fault_then_resume(fake_arm_graph):
     assert ros.plan_requests.count == 1
     # Fresh states again: the planner activity resumes with a new plan request from where the arm is.
     arm.resume()
-    second = ros.plan_requests.wait(lambda m: m.frame_id != request.frame_id, timeout=3)
+    second = ros.plan_requests.wait(lambda m: m.header.frame_id != request.header.frame_id, timeout=3)
     ros.modes.wait(lambda m: m.data == "planner" and ros.modes.count >= 4, timeout=3)
     values = metrics_values(ros.metrics.wait(timeout=3, new=True))
     assert values["result"] == "running" and int(values["faults"]) == 1 and int(values["recoveries"]) == 1
     assert "stale" in values["last_fault"] and float(values["time_fault_s"]) > 0.4
-    assert second.frame_id
+    assert second.header.frame_id
 
 
 def test_chunk_timeout_retries_faults_and_a_probe_resumes(fake_arm_graph):
@@ -209,8 +209,8 @@ def test_overrun_trajectory_is_stopped_and_the_vla_takes_over(fake_arm_graph):
     ros, arm = fake_arm_graph(duration_scale=1.2)
     ros.task_pub.publish(String(data=TASK))
     request = ros.plan_requests.wait(timeout=5)
-    ros.status_pub.publish(planner_ok(request.frame_id))
-    ros.plan_pub.publish(plan_msg(request.frame_id, Q0, Q0 + 0.3, duration=1.0))  # the fake arm never moves
+    ros.status_pub.publish(planner_ok(request.header.frame_id))
+    ros.plan_pub.publish(plan_msg(request.header.frame_id, Q0, Q0 + 0.3, duration=1.0))  # the fake arm never moves
     t_sent = time.monotonic()
     ros.arm_commands.wait(lambda m: len(m.points) == 15, timeout=5)
     ros.modes.wait(lambda m: m.data == "vla", timeout=4)
@@ -259,8 +259,8 @@ def test_estop_holds_within_a_period_refuses_tasks_until_reset(graph):
         q0 = conversions.joint_positions(js.wait(timeout=2, new=True), ALL)
         goal = q0.copy()
         goal[0] += 1.0
-        ros.status_pub.publish(planner_ok(request.frame_id))
-        ros.plan_pub.publish(plan_msg(request.frame_id, q0, goal, duration=2.0))
+        ros.status_pub.publish(planner_ok(request.header.frame_id))
+        ros.plan_pub.publish(plan_msg(request.header.frame_id, q0, goal, duration=2.0))
         ros.arm_commands.wait(lambda m: len(m.points) == 15, timeout=5)
         time.sleep(0.8)  # mid-trajectory, joint1 moving at about 0.5 rad/s
         ros.arm_commands.clear()
@@ -305,5 +305,5 @@ def test_estop_holds_within_a_period_refuses_tasks_until_reset(graph):
         wait_until(lambda: ros.modes.last().data == "idle")
         assert not ros.call(topics.ESTOP_RESET, Trigger).success
         ros.task_pub.publish(String(data=TASK))
-        ros.plan_requests.wait(lambda m: m.frame_id != request.frame_id, timeout=5)
+        ros.plan_requests.wait(lambda m: m.header.frame_id != request.header.frame_id, timeout=5)
         wait_until(lambda: ros.modes.last().data == "planner")

@@ -92,7 +92,8 @@ class Outputs(Protocol):
     def publish_mode(self, mode: str) -> None: ...
     def command_arm(self, names, times, positions, velocities=None) -> None: ...
     def command_gripper(self, times, openings, velocities=None) -> None: ...
-    def request_plan(self, plan_id: str) -> None: ...
+    def request_plan(self, plan_id: str, gripper_setpoint: float | None) -> None:
+        """``gripper_setpoint``: the opening the gripper is commanded to now [m] (None: none commanded yet)."""
     def request_chunk(self, chunk_id: str, not_before: float | None) -> None:
         """``not_before``: the earliest observation time the VLA may use (None: any)."""
     def episode_ended(self) -> None: ...
@@ -346,7 +347,7 @@ class Arbitration:
         self.plan_id = f"plan-{self.episode.number}-{next(self.ids)}-{self.tag}"
         self.plan_sent = self.now()
         self.episode.planner_calls += 1
-        self.out.request_plan(self.plan_id)
+        self.out.request_plan(self.plan_id, self._grip_setpoint(self.plan_sent))
 
     def _enter_vla(self, reason: str, fallback: bool = False) -> None:
         """To VLA mode; the chunk is asked for once the planner trajectory, which still runs (the indicator

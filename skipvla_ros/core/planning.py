@@ -59,8 +59,9 @@ Collision model, held objects and the target (documented choices):
   most 1.4 mm inside the full hulls), twice as fast to check. Self-collision: PyBullet's parent-child
   exclusion plus the pairs in contact at the zero pose (the two fingers); the finger opening is the start
   state's (a transit does not move the gripper).
-- Held object: the gripper is closed on something when its opening is between ``empty_grip_opening``
-  and ``held_max_opening``. A detected box containing the TCP (grown by ``held_tolerance``), no wider
+- Held object: the gripper is closed on something when its opening is above ``empty_grip_opening`` and
+  below ``held_max_opening``, or its fingers stopped more than ``held_squeeze_m`` above the opening commanded
+  (the request's ``setpoint``: squeezing an object wider than that, as the arbiter reads it). A detected box containing the TCP (grown by ``held_tolerance``), no wider
   than the open gripper on its narrower horizontal side and reaching ``HELD_MIN_REACH`` above the fingertips
   (not the block under the one held) is then the held object, of several the one whose
   centre is nearest the TCP (a block grasped at the tray's rim is inside the tray's grown box too); it
@@ -147,6 +148,7 @@ class PlannerConfig:
     release_rise: float = 0.05        # [m] and by at least this much (the surface read may be too low: see below)
     empty_grip_opening: float = 0.004  # [m] at or below: closed on nothing
     held_max_opening: float = 0.06    # [m] below (and above empty_grip_opening): closed on an object
+    held_squeeze_m: float = 0.005     # [m] fingers stopped this far above the set-point: closed on an object
     held_tolerance: float = 0.02      # [m] a box containing the TCP grown by this is the held one
     seed: int = 0                     # IK random seeds and OMPL's (process-wide, set once)
 
@@ -154,7 +156,7 @@ class PlannerConfig:
         if self.clearance < 0.08:
             raise ValueError("clearance must be >= 0.08 m above the target's top face (a realistic hover)")
         for name in ("box_margin", "table_margin", "bounds_tolerance", "retreat_distance", "held_tolerance",
-                     "empty_grip_opening", "release_clearance", "release_rise"):
+                     "empty_grip_opening", "held_squeeze_m", "release_clearance", "release_rise"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0")
         for name in ("check_resolution", "planning_time", "sample_period"):
@@ -581,6 +583,8 @@ class PlanRequest:
                                       # lines up with the faces of the box it is above (the target, or its stack's top)
     sides: np.ndarray | None = None   # [M, 2] each footprint's sides along its yaw and across [m] (detection.Box.sides;
                                       # None or a NaN row: the extents' x, y): which side the grasp closes across
+    setpoint: float | None = None     # the gripper's commanded opening [m] (None: unknown): fingers stopped
+                                      # further above it than held_squeeze_m hold an object, however wide
 
 
 @dataclass
@@ -592,6 +596,7 @@ class PlanningContext:
     q_start: np.ndarray | None = None         # [6] (clipped into the bounds)
     start_pose: tuple | None = None           # its TCP (position [3], quaternion xyzw [4]), base frame
     opening: float = 0.0
+    closed: bool = False                      # the gripper closed on an object (module doc, "Held object")
     boxes: np.ndarray | None = None           # [M, 6] as requested
     yaws: np.ndarray | None = None            # [M] their footprint yaws [rad]
     sides: np.ndarray | None = None           # [M, 2] their footprint sides [m] (NaN: unknown)
@@ -626,6 +631,10 @@ def check_request(ctx: PlanningContext) -> None:
     ctx.q_start = np.clip(q[:N_ARM], lo, hi)
     ctx.start_pose = ctx.planner.kin.fk(ctx.q_start)
     ctx.opening = float(q[N_ARM])
+    if req.setpoint is not None and not np.isfinite(req.setpoint):
+        raise PlanningError(Result.INVALID_START, f"gripper set-point {req.setpoint}: not finite")
+    squeezed = req.setpoint is not None and cfg.held_squeeze_m > 0 and ctx.opening - req.setpoint > cfg.held_squeeze_m
+    ctx.closed = cfg.empty_grip_opening < ctx.opening and (ctx.opening < cfg.held_max_opening or squeezed)
     boxes = np.asarray(req.boxes, dtype=float).reshape(-1, 6)
     if not np.all(usable_boxes(boxes)):
         raise PlanningError(Result.NO_TARGET, f"boxes must be finite with extents in (0, {MAX_BOX_EXTENT}] m and"
@@ -650,8 +659,7 @@ def load_scene(ctx: PlanningContext) -> None:
     """The collision scene: table, inflated boxes (the target not above its top), the held object."""
     cfg, world = ctx.config, ctx.planner.world
     tcp, quat = ctx.start_pose
-    closed = cfg.empty_grip_opening < ctx.opening < cfg.held_max_opening
-    if closed:
+    if ctx.closed:
         t_base_tcp = np.eye(4)
         t_base_tcp[:3, :3], t_base_tcp[:3, 3] = Rotation.from_quat(quat).as_matrix(), tcp
         # and narrow enough to be between the fingers, and reaching up between them: a box whose top is below
@@ -699,9 +707,10 @@ def _retreat_pose(ctx: PlanningContext, d: float, seed: np.ndarray) -> np.ndarra
 def _post_place_retreat(ctx: PlanningContext) -> float:
     """How far [m] an open gripper's TCP is below ``release_clearance`` above the surface under it (the
     highest top of the detected boxes whose footprint holds it and whose bottom is below it, else the
-    table), and at least ``release_rise`` where it is below at all; 0 with the gripper closed."""
+    table), and at least ``release_rise`` where it is below at all; 0 with the gripper closed (on an object,
+    or on nothing)."""
     cfg = ctx.config
-    if ctx.opening < cfg.held_max_opening:
+    if ctx.closed or ctx.opening < cfg.held_max_opening:
         return 0.0
     tcp, _ = ctx.start_pose
     tops = [b[2] + b[5] / 2 for b in ctx.boxes

@@ -141,7 +141,7 @@ class Arbiter(Node):
         self.metrics_pub = self.create_publisher(DiagnosticArray, topics.METRICS, topics.qos("events"))
         self.arm_pub = self.create_publisher(JointTrajectory, topics.ARM_COMMAND, topics.qos("state"))
         self.grip_pub = self.create_publisher(JointTrajectory, topics.GRIPPER_COMMAND, topics.qos("state"))
-        self.plan_req_pub = self.create_publisher(Header, topics.PLANNER_REQUEST, topics.qos("events"))
+        self.plan_req_pub = self.create_publisher(JointState, topics.PLANNER_REQUEST, topics.qos("events"))
         self.vla_req_pub = self.create_publisher(Header, topics.VLA_REQUEST, topics.qos("events"))
         self.diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, topics.qos("events"))
         # The reset releases the drivers' own e-stops too (they hold from `true` until `false`).
@@ -193,8 +193,11 @@ class Arbiter(Node):
     def command_gripper(self, times, openings, velocities=None) -> None:
         self.grip_pub.publish(conversions.trajectory_msg((robot_model.GRIPPER_JOINT,), times, openings, velocities))
 
-    def request_plan(self, plan_id: str) -> None:
-        self.plan_req_pub.publish(Header(stamp=self.get_clock().now().to_msg(), frame_id=plan_id))
+    def request_plan(self, plan_id: str, gripper_setpoint: float | None) -> None:
+        msg = JointState(header=Header(stamp=self.get_clock().now().to_msg(), frame_id=plan_id))
+        if gripper_setpoint is not None:
+            msg.name, msg.position = [robot_model.GRIPPER_JOINT], [float(gripper_setpoint)]
+        self.plan_req_pub.publish(msg)
 
     def request_chunk(self, chunk_id: str, not_before: float | None) -> None:
         header = Header(frame_id=chunk_id)

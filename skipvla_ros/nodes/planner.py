@@ -2,7 +2,9 @@
 the detected boxes and the VLA's VL tokens, then a hover pose above the box it picks) and the motion
 planner P (Eq. 9; ``skipvla_ros.core.planning``: IK, OMPL, Ruckig, on PyBullet).
 
-A request on ``/skipvla/planner/request`` (std_msgs/Header, ``frame_id`` = request id) is served in a worker
+A request on ``/skipvla/planner/request`` (sensor_msgs/JointState: ``header.frame_id`` = request id,
+``header.stamp`` = the switch; ``gripper``'s position, where given, the opening the gripper is commanded to:
+the held-object test reads a squeeze from it) is served in a worker
 thread; when requests queue up behind one being served, only the newest is served and each older one is
 answered at once (result ``superseded``). Serving a request:
 
@@ -35,7 +37,8 @@ Counts and timings on ``/diagnostics`` once a second.
 Bad input is dropped on arrival (the last good input stays), logged with the reason and counted per reason on
 ``/diagnostics`` (``rejected_<reason>``): a joint state without the seven joints or with NaN, a malformed
 latent or one with NaN, a latent of another width than the scorer's, boxes with NaN or non-positive extents
-(kept: only those boxes are dropped, at planning), a request without an id.
+(kept: only those boxes are dropped, at planning), a request without an id (a request whose gripper set-point
+is not finite is served with it unknown).
 """
 
 from __future__ import annotations
@@ -88,7 +91,7 @@ class PlannerParams(robot_model.ArmLimitParams):
                                            " contact (the table after a grasp, the tray after a release), also"
                                            " when lengthened for a free line to the goal [m]", low=0.0, high=0.5)
     release_clearance: float = params.param(_C.release_clearance, "with the gripper open (at or above"
-                                            " held_max_opening), a TCP lower than this above the surface under it"
+                                            " held_max_opening, not squeezing), a TCP lower than this above the surface under it"
                                             " first retreats straight up to it: what the fingers let go of is not"
                                             " seen [m]", low=0.0, high=0.5)
     release_rise: float = params.param(_C.release_rise, "and by at least this much: the object under the one let"
@@ -96,6 +99,10 @@ class PlannerParams(robot_model.ArmLimitParams):
                                        " read the table [m]", low=0.0, high=0.5)
     held_max_opening: float = params.param(_C.held_max_opening, "a gripper opening below this (above"
                                            " empty_grip_opening) holds an object [m]", low=0.0, high=0.2)
+    held_squeeze_m: float = params.param(_C.held_squeeze_m, "so do fingers stopped more than this above the"
+                                         " opening the request says is commanded (an object wider than"
+                                         " held_max_opening squeezed; the arbiter's gripper_squeeze_m); 0: the"
+                                         " opening alone [m]", low=0.0, high=0.1)
     empty_grip_opening: float = params.param(_C.empty_grip_opening, "a gripper opening at or below this is"
                                              " closed on nothing [m]", low=0.0, high=0.2)
     boxes_max_age_s: float = params.param(1.0, "boxes whose frame is older than this are refreshed with a"
@@ -176,7 +183,7 @@ class PlannerNode(Node):
         self.boxes_req_pub = self.create_publisher(Header, topics.BOXES_REQUEST, events)
         self.features_pub = self.create_publisher(Header, topics.VLA_FEATURES_REQUEST, events)
         self.diag_pub = self.create_publisher(DiagnosticArray, topics.DIAGNOSTICS, events)
-        self.create_subscription(Header, topics.PLANNER_REQUEST, self._on_request, events)
+        self.create_subscription(JointState, topics.PLANNER_REQUEST, self._on_request, events)
         self.create_subscription(JointState, topics.JOINT_STATES, self._on_joint_state, topics.qos("state"))
         self.create_subscription(MarkerArray, topics.BOXES, self._on_boxes, topics.qos("latched"))
         self.create_subscription(Float32MultiArray, topics.VLA_LATENT, self._on_latent, events)
@@ -264,12 +271,18 @@ class PlannerNode(Node):
                 self.latent = None          # a latent of another instruction is no use
             self.task = msg.data
 
-    def _on_request(self, msg: Header) -> None:
-        if not msg.frame_id:
+    def _on_request(self, msg: JointState) -> None:
+        if not msg.header.frame_id:
             self._reject("request", "planner request without an id (header.frame_id): its answer could not be"
                                     " matched")
             return
-        self.requests.put((msg.frame_id, msg.stamp))
+        try:
+            setpoint = conversions.joint_state_dict(msg).get(robot_model.GRIPPER_JOINT)
+        except conversions.ConversionError as e:     # NaN, or names and positions that do not pair up
+            self._reject("request_setpoint", f"planner request {msg.header.frame_id}: {e}; served with the gripper's"
+                                             " set-point unknown")
+            setpoint = None
+        self.requests.put((msg.header.frame_id, msg.header.stamp, setpoint))
 
     # ---- inputs (worker thread) ----
     def _now_ns(self) -> int:
@@ -370,9 +383,9 @@ class PlannerNode(Node):
                 request = newer
             if request is None:
                 return
-            request_id, stamp = request
+            request_id, stamp, setpoint = request
             try:
-                self._serve(request_id, stamp)
+                self._serve(request_id, stamp, setpoint)
             except Exception as e:  # a bug must not take the node down: say so on the status
                 reason = f"internal error: {type(e).__name__}: {e}"
                 self.get_logger().error(f"{request_id}: {reason}")
@@ -380,7 +393,7 @@ class PlannerNode(Node):
                     level=DiagnosticStatus.ERROR, name=request_id, message=reason, hardware_id="planner",
                     values=conversions.key_values({"result": planning.Result.PLANNING_FAILURE.value, "request_id": request_id})))
 
-    def _serve(self, request_id: str, stamp) -> None:
+    def _serve(self, request_id: str, stamp, setpoint: float | None) -> None:
         t0 = time.perf_counter()
         values: dict = {}
         try:
@@ -412,7 +425,7 @@ class PlannerNode(Node):
         target = (f"box {ids[index]} (of the {len(boxes)} scored) at [{', '.join(f'{v:.4f}' for v in box[:3])}]"
                   f" (scorer logit {scores[index]:.3f})")
         self._publish_box(box, ids[index])
-        response = self.core.plan(planning.PlanRequest(q, boxes, int(index), yaws, sides))
+        response = self.core.plan(planning.PlanRequest(q, boxes, int(index), yaws, sides, setpoint))
         values.update({f"{name}_ms": f"{ms:.2f}" for name, ms in response.stage_ms.items()})
         values["pipeline_ms"] = f"{response.total_ms:.2f}"
         message = "; ".join([response.message] + notes)

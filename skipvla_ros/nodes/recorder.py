@@ -47,7 +47,7 @@ KNOWN = {
     topics.TASK: (String, "latched"), topics.ESTOP: (Bool, "events"),
     topics.SIM_TASK_SUCCESS: (Bool, "latched"), topics.SIM_OBJECTS: (MarkerArray, "latched"),
     topics.BOXES: (MarkerArray, "latched"),
-    topics.PLANNER_REQUEST: (Header, "events"), topics.PLANNER_TRAJECTORY: (JointTrajectory, "events"),
+    topics.PLANNER_REQUEST: (JointState, "events"), topics.PLANNER_TRAJECTORY: (JointTrajectory, "events"),
     topics.PLANNER_STATUS: (DiagnosticStatus, "events"),
     topics.VLA_REQUEST: (Header, "events"), topics.VLA_FEATURES_REQUEST: (Header, "events"),
     topics.VLA_ACTION_CHUNK: (JointTrajectory, "events"), topics.VLA_STATUS: (DiagnosticStatus, "events"),
