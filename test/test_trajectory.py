@@ -105,6 +105,27 @@ def test_first_segment_checked_from_the_measured_position_when_given():
     assert t.sample(0.0)[0] == 0.0 and t.sample(1.0)[0] == 0.04
 
 
+def test_a_squeeze_let_go_of_starts_from_the_fingers_and_one_kept_from_the_set_point():
+    """Set-point 0, fingers on a 43 mm block. A release ramped from the fingers at the gripper's speed opens
+    them at that speed: from the set-point, its first segment swept 0 -> 46 mm in 1/30 s and the fingers
+    followed from 43 mm at 1.3 m/s. A command that keeps closing keeps the set-point (the squeeze)."""
+    grip = traj.JointLimits.make(("g",), [0.0], [0.09], [0.2])
+    fingers = np.array([0.043])
+    times = np.arange(1, 8) / 30
+    ramp = traj.rate_limit(fingers, np.full((7, 1), 0.065), np.array([0.2 / 30]))
+    t = traj.build(grip, np.zeros(1), 0.0, ["g"], times, ramp, measured=fingers)
+    setpoint = np.array([t.sample(x)[0] for x in np.linspace(0.0, times[-1], 200)])
+    assert setpoint[0] == pytest.approx(0.043)
+    assert np.max(np.diff(setpoint)) / (times[-1] / 199) <= 0.2 * 1.001
+    kept = traj.build(grip, np.zeros(1), 0.0, ["g"], times, np.full((7, 1), 0.041), measured=fingers)
+    assert kept.sample(0.0)[0] == 0.0 and kept.sample(1.0)[0] == pytest.approx(0.041)
+    # an arm joint lagging its set-point and reversed: from where it is, not back through it
+    arm = traj.build(LIMITS, np.array([0.50, 0.0]), 0.0, ["a"], [0.5], [[0.40]], measured=np.array([0.48, 0.0]))
+    assert arm.sample(0.0)[0] == pytest.approx(0.48)
+    ahead = traj.build(LIMITS, np.array([0.50, 0.0]), 0.0, ["a"], [0.5], [[0.60]], measured=np.array([0.48, 0.0]))
+    assert ahead.sample(0.0)[0] == pytest.approx(0.50)            # on its way: from the set-point
+
+
 
 
 def test_a_command_that_ended_before_its_receipt_is_rejected():

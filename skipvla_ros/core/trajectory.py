@@ -163,7 +163,10 @@ def build(limits: JointLimits, current: np.ndarray, start_time: float, joint_nam
     segment's velocity is then checked from it. A gripper squeezing a block has its set-point at 0 but its
     fingers at the block's width, and an arm pressing on an obstacle has its set-point inside it: a command
     from where they are moves them from there (checked from the set-point, every command a sender makes
-    from the measured joints was rejected, and the held set-point kept the arm pinned: seen on `multi`).
+    from the measured joints was rejected, and the held set-point kept the arm pinned: seen on `multi`). A
+    joint whose first point lies on the other side of it from its set-point (the squeeze let go of, the
+    obstacle left) starts from where it is measured; one whose first point is on the set-point's side (a
+    squeeze kept) from the set-point.
     ``now``: the receipt time on the caller's clock; a command that ends before it is rejected (as JTC: a
     stamp on another clock, or one delayed past its end, would jump the set-point to its last point), and one
     stamped before it starts at it, whole (unlike JTC, which skips the part already elapsed: a jump).
@@ -224,10 +227,17 @@ def build(limits: JointLimits, current: np.ndarray, start_time: float, joint_nam
         full[0] = full[1]
         times = times.copy()
         times[0] = min(1e-3, times[1] / 2) if times.size > 1 else 1e-3
+    if measured is not None:
+        measured = np.asarray(measured, dtype=float).reshape(len(limits.names))
+        # A joint whose set-point lies beyond where it is, on the side away from the first point, starts where it
+        # is: from the set-point its first segment swept the set-point through the joint at that segment's
+        # speed, and the joint followed it (a squeeze opened at 0.36 m/s against the gripper's 0.2).
+        behind = (measured - full[0]) * (full[1] - measured) > 0.0
+        full[0, behind] = measured[behind]
     vmax = limits.velocity * (1.0 + velocity_tolerance)
     moves = np.diff(full, axis=0)
     if measured is not None:
-        moves[0] = full[1] - np.asarray(measured, dtype=float).reshape(len(limits.names))
+        moves[0] = full[1] - measured
     implied = np.abs(moves) / np.diff(np.concatenate([[0.0], times]))[:, None]
     over = np.argwhere(implied > vmax[None, :])
     if over.size:

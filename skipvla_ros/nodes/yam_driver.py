@@ -21,8 +21,9 @@ Safety at the driver, whoever sends the commands:
   that do not increase (run backwards). A rejected command is logged with the reason, counted on
   /diagnostics, and the joints hold the current set-point.
 - A new trajectory starts from the current set-point (not the measured position, so replacing a trajectory
-  never makes the set-point jump); its first segment's velocity is checked from the measured position, so a
-  set-point pressed into an obstacle moves back to the joints fast. Start time: the package's one rule for
+  never makes the set-point jump), but for a joint whose first point lies on the other side of it from the
+  set-point (a squeeze let go of, an obstacle left): it starts where it is measured; the first segment's
+  velocity is checked from the measured position. Start time: the package's one rule for
   both drivers (``core.trajectory.start_time``: the header stamp, or the receipt when it is zero; a stamp in
   the future holds until then). A command that ended before it was received is rejected (as JTC); one
   stamped in the past but not over starts on receipt, whole (JTC skips its elapsed part: a set-point jump).
