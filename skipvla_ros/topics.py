@@ -45,7 +45,8 @@ VLA_ACTION_CHUNK = "/skipvla/vla/action_chunk"
 VLA_LATENT = "/skipvla/vla/latent"
 VLA_STATUS = "/skipvla/vla/status"
 
-# Planner: requests (std_msgs/Header, frame_id = request id), its trajectory (same id) and a status per request.
+# Planner: requests (sensor_msgs/JointState: header.frame_id = request id, the gripper's position its set-point),
+# its trajectory (same id) and a status per request.
 PLANNER_REQUEST = "/skipvla/planner/request"
 PLANNER_TRAJECTORY = "/skipvla/planner/trajectory"
 PLANNER_STATUS = "/skipvla/planner/status"

@@ -51,11 +51,15 @@ def write_episode_bag(folder, seed: int, drop_wrist_at: int, bgr_wrist_at: int) 
         if wrist:
             write(topics.OBS_WRIST_RGB, conversions.image_to_msg(sim.render_wrist(160, 120), wrist, stamp, "wr"), t)
 
+    def grip(opening, t):
+        write(topics.GRIPPER_COMMAND, conversions.trajectory_msg([robot_model.GRIPPER_JOINT], [1 / 30], [[opening]],
+                                                                 stamp=conversions.to_time(t)), t)
+
     def on_action(action):
         t = 100.0 + sim.time
-        write(topics.GRIPPER_COMMAND, conversions.trajectory_msg([robot_model.GRIPPER_JOINT], [1 / 30],
-                                                                 [[float(action[6])]], stamp=conversions.to_time(t)), t)
-        commanded.add(float(action[6]))
+        if step["n"]:                  # none at the first step: the first frame has no command of this episode
+            grip(float(action[6]), t)
+            commanded.add(float(action[6]))
         if step["n"] % CAMERA_EVERY == 0:
             observe(t, wrist={drop_wrist_at: None, bgr_wrist_at: "bgr8"}.get(step["obs"], "rgb8"))
             step["obs"] += 1
@@ -64,6 +68,7 @@ def write_episode_bag(folder, seed: int, drop_wrist_at: int, bgr_wrist_at: int) 
         step["n"] += 1
 
     write(topics.MODE, String(data="idle"), 99.0)
+    grip(0.0, 99.2)                                  # the episode before ended squeezing: not this one's
     observe(99.5)                                    # pre-roll: before the episode
     write(topics.TASK, String(data=sim.task_text()), 99.9)
     write(topics.MODE, String(data="vla"), 99.99)
@@ -120,7 +125,8 @@ def test_bags_become_a_dataset_of_the_schema(converted):
     actions = np.stack(ds.lerobot.hf_dataset.with_format("numpy", columns=["action"])[:]["action"])
     assert np.allclose(actions[:-1, :6], ds.state[1:, :6], atol=1e-6)
     commanded = np.array(sorted(COMMANDED["ep1_20261218T000000"]))
-    assert np.all(np.min(np.abs(actions[:, 6, None] - commanded[None]), axis=1) < 1e-6)
+    assert np.all(np.min(np.abs(actions[1:, 6, None] - commanded[None]), axis=1) < 1e-6)
+    assert actions[0, 6] == pytest.approx(ds.state[1, 6])   # no command of its episode yet: the next state
     assert np.sum(actions[:, 6] < ds.state[:, 6] - 0.005) >= 5
     meta = json.loads((out / SIDECAR).read_text())
     T = np.asarray(meta["cameras"]["workspace"]["T_base_camera_optical"])

@@ -58,7 +58,7 @@ SQUEEZE = labels.GripperReading(0.05, 0.06, squeeze_m=0.005, fps=30.0)
 
 def test_an_object_wider_than_close_below_is_a_grasp_once_the_fingers_squeeze_it():
     """A 70 mm object: the action closes the gripper (to 0) at frame 30, the fingers stop on it at 72 mm
-    after 4 frames; the action opens to 94 mm at frame 80 (72 mm: above open_above). Read as the arbiter
+    after 3 frames (at rest from frame 33); the action opens to 94 mm at frame 80 (72 mm: above open_above). Read as the arbiter
     reads it: closed once the fingers rested 0.2 s (6 frames) short of the set-point, open as the set-point
     rises above them."""
     n = 120
@@ -73,7 +73,7 @@ def test_an_object_wider_than_close_below_is_a_grasp_once_the_fingers_squeeze_it
     assert labels.gripper_events(g, SQUEEZE) == []                 # no set-point: the opening alone
     assert labels.gripper_events(g, labels.GripperReading(), setpoint) == []   # squeeze_m 0: off
     events = labels.gripper_events(g, SQUEEZE, setpoint)
-    assert events == [labels.Event(40, labels.GRASP, squeeze=True), labels.Event(80, labels.RELEASE)], events
+    assert events == [labels.Event(39, labels.GRASP, squeeze=True), labels.Event(80, labels.RELEASE)], events
     # A 40 mm block: the same events as from the opening alone (closed below 50 mm before any squeeze)
     block = opening_profile()
     commanded = np.where((np.arange(len(block)) >= 30) & (np.arange(len(block)) < 80), 0.0, block)

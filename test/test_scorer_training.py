@@ -91,6 +91,31 @@ def test_the_labels_fingerprint_is_of_their_content(recorded, tmp_path):
     assert labels_fingerprint(tmp_path) is None
 
 
+def test_an_action_gripper_that_is_no_opening_is_a_clear_error_of_the_squeeze(recorded, tmp_path, capsys):
+    """A dataset whose action's gripper is not an opening in m (here a normalised 0..1 command): the squeeze
+    would read the fingers as stopped short of it throughout; the labeller says so, and labels it with the
+    squeeze off."""
+    import pyarrow.parquet as pq
+
+    ds = copy_dataset(recorded, tmp_path / "ds")
+    for path in (ds / "data").rglob("*.parquet"):
+        table = pq.read_table(path)
+        action = np.stack(table.column("action").to_numpy(zero_copy_only=False))
+        action[:, 6] = action[:, 6] / 0.094
+        column = table.schema.get_field_index("action")
+        table = table.set_column(column, "action", pa_list(action, table.schema.field("action").type))
+        pq.write_table(table, path)
+    assert cli.main(["label", str(ds)]) != 0
+    assert "not an opening in m" in capsys.readouterr().err
+    assert cli.main(["label", str(ds), "--squeeze-m", "0"]) == 0
+
+
+def pa_list(rows: np.ndarray, type_):
+    import pyarrow as pa
+
+    return pa.array([list(map(float, r)) for r in rows], type=type_)
+
+
 @pytest.fixture(scope="module")
 def trained(recorded, tiny_policy, tmp_path_factory):  # noqa: F811
     """The scorer trained through the CLI (3 epochs) and the CLI's output of that run."""

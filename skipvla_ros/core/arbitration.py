@@ -738,18 +738,12 @@ class Arbitration:
         self.arm_command = (now, np.concatenate([[0.0], np.asarray(times, float)]), rows)
 
     def _grip_setpoint(self, now: float) -> float | None:
-        """Where the last gripper command has the opening at ``now`` (linear between its points), None if none."""
-        if self.grip_command is None:
-            return None
-        start, times, openings = self.grip_command
-        return float(np.interp(now - start, times, openings))
+        """Where the last gripper command has the opening at ``now``, None if none."""
+        return traj.commanded(self.grip_command, now)
 
     def _arm_setpoint(self, now: float) -> np.ndarray | None:
-        """Where the last arm command has the joints at ``now`` (linear between its points), None if none."""
-        if self.arm_command is None:
-            return None
-        start, times, rows = self.arm_command
-        return np.array([np.interp(now - start, times, rows[:, j]) for j in range(rows.shape[1])])
+        """Where the last arm command has the joints at ``now``, None if none."""
+        return traj.commanded(self.arm_command, now)
 
     # ---- reports ----
     def metrics(self) -> dict | None:

@@ -61,6 +61,7 @@ GRIPPER_STILL_M = 0.001  # the fingers rest while the opening stays within this 
 # The gripper squeezes (reads closed) once its fingers rested this long with the set-point the squeeze margin
 # below them all the while [s]: longer than a gripper's response to a new set-point.
 GRIPPER_SQUEEZE_S = 0.2
+TIME_EPS = 1e-9   # [s] durations compared with this slack: readings at k / fps come out a hair short of one
 
 
 @dataclass
@@ -76,7 +77,7 @@ class FingerRest:
             self.opening, self.since = opening, now
 
     def at_rest(self, now: float, still_s: float) -> bool:
-        return now - self.since >= still_s
+        return now - self.since >= still_s - TIME_EPS
 
 
 @dataclass
@@ -104,7 +105,7 @@ class Squeeze:
             self.since = None
         elif self.since is None:
             self.since = now
-        elif now - self.since >= GRIPPER_SQUEEZE_S and fingers.at_rest(now, GRIPPER_SQUEEZE_S):
+        elif now - self.since >= GRIPPER_SQUEEZE_S - TIME_EPS and fingers.at_rest(now, GRIPPER_SQUEEZE_S):
             self.squeezing = True
         return self.squeezing
 

@@ -127,6 +127,19 @@ def start_time(stamp: float, ros_now: float, now: float) -> float:
     return stamp - ros_now + now if stamp > 0.0 else now
 
 
+def commanded(command: tuple | None, t: float) -> float | np.ndarray | None:
+    """Where a command sent (start [s], times [P] from it, positions [P] or [P, J]) has the joints at ``t``:
+    linear between its points, at its first before it and at its last after it (a sender's estimate of the
+    set-point, not the driver's: that continues from its own); None for no command."""
+    if command is None:
+        return None
+    start, times, values = command
+    values = np.asarray(values, dtype=float)
+    if values.ndim == 1:
+        return float(np.interp(t - start, times, values))
+    return np.array([np.interp(t - start, times, values[:, j]) for j in range(values.shape[1])])
+
+
 def hold(start_time: float, q: np.ndarray) -> Trajectory:
     """A trajectory that stays at ``q``."""
     q = np.asarray(q, dtype=float)

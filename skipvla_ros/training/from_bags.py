@@ -93,10 +93,11 @@ def read_episode(folder: Path, fps: float, max_state_gap_s: float) -> tuple[list
 
     from skipvla_ros import conversions
     from skipvla_ros.core import robot_model
+    from skipvla_ros.core import trajectory as traj
 
     wanted = _topics()
     states_t, states, info, modes = [], [], None, []
-    commands = []                           # gripper: (bag time [s], start [s], times [P], openings [P])
+    commands = []                           # gripper: (receipt [s], stamp [s], times [P], openings [P])
     images: dict[int, dict] = {}
     received: dict[int, int] = {}           # stamp -> the bag's time of its first image
     with Reader(folder) as reader:
@@ -120,8 +121,7 @@ def read_episode(folder: Path, fps: float, max_state_gap_s: float) -> tuple[list
                 except (conversions.ConversionError, ValueError):
                     continue
                 if len(times):
-                    stamp = conversions.from_time(msg.header.stamp)
-                    commands.append((t_bag * 1e-9, stamp if stamp > 0.0 else t_bag * 1e-9, times,
+                    commands.append((t_bag * 1e-9, conversions.from_time(msg.header.stamp), times,
                                      np.array([p[j] for p in positions], float)))
             elif kind == "info":
                 info = info or msg
@@ -132,8 +132,12 @@ def read_episode(folder: Path, fps: float, max_state_gap_s: float) -> tuple[list
     begin, end = episode_span(modes)
     order = np.argsort(states_t)
     states_t, states = [states_t[k] for k in order], [states[k] for k in order]
-    commands.sort(key=lambda c: c[0])
-    commands_t = [c[0] for c in commands]
+    # The gripper's commands of this episode (one received before it belongs to the episode before, whose end
+    # may have left the gripper squeezing), each from its stamp or its receipt, whichever is later (as the
+    # drivers start them), in that order.
+    commands = sorted((max(start, received), times, openings) for received, start, times, openings in commands
+                      if received >= begin * 1e-9)
+    starts = [c[0] for c in commands]
     counts = {"observations": len(images), "incomplete": 0, "no_state": 0, "outside": 0, "unreadable": 0,
               "info": info}
     frames, last = [], -np.inf
@@ -154,10 +158,9 @@ def read_episode(folder: Path, fps: float, max_state_gap_s: float) -> tuple[list
         if j is None or abs(states_t[j] - t) > max_state_gap_s:
             counts["no_state"] += 1
             continue
-        # the set-point then: where the last gripper command received by then has the opening (linear between
-        # its points, as the arbiter reads its own)
-        c = bisect.bisect_right(commands_t, t) - 1
-        setpoint = None if c < 0 else float(np.interp(t - commands[c][1], commands[c][2], commands[c][3]))
+        # the set-point then: where the last gripper command started by then has the opening
+        c = bisect.bisect_right(starts, t) - 1
+        setpoint = traj.commanded(commands[c], t) if c >= 0 else None
         try:
             frames.append({"workspace": conversions.msg_to_image(observation["workspace"], "rgb8"),
                            "depth": conversions.depth_metres(observation["depth"]),

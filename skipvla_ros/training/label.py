@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 LABELS = "meta/skipvla_labels.npz"
+SQUEEZE_RANGE_SLACK = 0.005   # [m] an action's gripper this far outside the travel is still an opening
 
 
 @dataclasses.dataclass
@@ -78,6 +79,12 @@ def label_dataset(root: str | Path, config: LabelConfig = LabelConfig(), progres
     detector, remove_arm, arm_margin, settings = make_detector(config.params)
     cam = ds.workspace_camera
     reading = core.GripperReading(config.close_below, config.open_above, config.squeeze_m, ds.fps)
+    grip = ds.action[:, 6]
+    travel = (-SQUEEZE_RANGE_SLACK, robot_model.GRIPPER_MAX_OPENING + SQUEEZE_RANGE_SLACK)
+    if config.squeeze_m > 0 and len(grip) and not travel[0] <= grip.min() <= grip.max() <= travel[1]:
+        raise ValueError(f"{ds.root}: the action's gripper spans [{grip.min():.4f}, {grip.max():.4f}], not an opening"
+                         f" in m within the gripper's travel [0, {robot_model.GRIPPER_MAX_OPENING:.4f}]: the squeeze"
+                         " reads it as the opening commanded (label with --squeeze-m 0 to read the opening alone)")
     arm = ArmBoxes() if remove_arm else None
     kin = Kinematics()
     rows, segs, episodes = [], [], []
