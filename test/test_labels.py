@@ -58,9 +58,9 @@ SQUEEZE = labels.GripperReading(0.05, 0.06, squeeze_m=0.005, fps=30.0)
 
 def test_an_object_wider_than_close_below_is_a_grasp_once_the_fingers_squeeze_it():
     """A 70 mm object: the action closes the gripper (to 0) at frame 30, the fingers stop on it at 72 mm
-    after 3 frames (at rest from frame 33); the action opens to 94 mm at frame 80 (72 mm: above open_above). Read as the arbiter
-    reads it: closed once the fingers rested 0.2 s (6 frames) short of the set-point, open as the set-point
-    rises above them."""
+    after 3 frames (at rest from frame 33); the action opens to 94 mm at frame 80 (72 mm: above
+    open_above). Read as the arbiter reads it: closed once the fingers rested 0.2 s (6 frames) short of the
+    set-point, open as the set-point rises above them."""
     n = 120
     setpoint = np.full(n, PREGRASP)
     setpoint[30:80] = 0.0
