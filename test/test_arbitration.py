@@ -518,7 +518,8 @@ def test_a_grasp_of_an_object_wider_than_close_below_toggles_once_the_fingers_sq
     assert any("gripper closed (opening 70 mm, squeezing)" in text for _, text in rig.out.logs), rig.out.logs
     assert rig.out.gripper[-1][1][-1, 0] == pytest.approx(rig.core.grip_limits.lower[0])   # a grasp: held closed
     # the plan request says so: the planner reads the fingers 70 mm above it as holding the object
-    assert rig.out.plan_setpoints[0] is None and rig.out.plan_setpoints[-1] == pytest.approx(rig.core.grip_limits.lower[0])
+    assert rig.out.plan_setpoints[0] is None
+    assert rig.out.plan_setpoints[-1] == pytest.approx(rig.core.grip_limits.lower[0])
     rig.plan()
     rig.t = rig.core.plan_end
     follow_the_gripper(rig, 1, stop_at=0.07)         # the transit: squeezing on, still closed

@@ -162,17 +162,21 @@ def toggle_requests(task: str, seed: int, sim, boxes_of=truth_boxes, watch=None)
     target) each."""
     from skipvla_ros.core import arbitration as arb
     from skipvla_ros.core import indicator as ind
+    from skipvla_ros.core import robot_model
     from skipvla_ros.core.planning import PlanRequest
     from skipvla_ros.standins.expert import ScriptedExpert, run_episode
 
     sim.reset(seed)
     gripper = ind.Indicator().gripper
     gripper.update(sim.joint_positions()[6])
-    states = [("start", sim.joint_positions(), sim.objects(), sim.tcp_pose()[0], boxes_of(sim))]
+    # each with the gripper's set-point the arbiter's request carries: none at the start, its lower limit after a
+    # grasp (the hand-over closes the gripper to it), the last chunk's (the expert's action) after a release
+    states = [("start", sim.joint_positions(), sim.objects(), sim.tcp_pose()[0], boxes_of(sim), None)]
     fingers = ind.FingerRest()
     released_at = None    # read open then, the fingers not yet at rest
+    lower = float(robot_model.joint_limits().lower[-1])
 
-    def on_action(_action) -> None:
+    def on_action(action) -> None:
         nonlocal released_at
         if watch is not None:
             watch(sim)
@@ -182,11 +186,11 @@ def toggle_requests(task: str, seed: int, sim, boxes_of=truth_boxes, watch=None)
         if gripper.update(q[6]) != was:
             released_at = None if gripper.closed else now
             if gripper.closed:
-                states.append(("close", q, sim.objects(), sim.tcp_pose()[0], boxes_of(sim)))
+                states.append(("close", q, sim.objects(), sim.tcp_pose()[0], boxes_of(sim), lower))
         elif released_at is not None and (fingers.at_rest(now, arb.RELEASE_STILL_S)
                                           or now - released_at >= arb.RELEASE_WAIT_S):
             released_at = None
-            states.append(("release", q, sim.objects(), sim.tcp_pose()[0], boxes_of(sim)))
+            states.append(("release", q, sim.objects(), sim.tcp_pose()[0], boxes_of(sim), float(action[6])))
 
     expert = ScriptedExpert(task, control_rate_hz=30.0)
     try:
@@ -195,7 +199,7 @@ def toggle_requests(task: str, seed: int, sim, boxes_of=truth_boxes, watch=None)
         expert.close()
     tcp_next = [state[3] for state in states[1:]] + [sim.tcp_pose()[0]]
     requests = []
-    for k, (event, q, objects, tcp, (boxes, yaws, sides)) in enumerate(states):
+    for k, (event, q, objects, tcp, (boxes, yaws, sides), setpoint) in enumerate(states):
         nxt = tcp_next[k]
         names = [o.name for o in objects]
         held = int(np.argmin([np.linalg.norm(o.position - tcp) for o in objects])) if event == "close" else None
@@ -211,7 +215,7 @@ def toggle_requests(task: str, seed: int, sim, boxes_of=truth_boxes, watch=None)
         at = [i for i in range(len(boxes)) if np.linalg.norm(boxes[i, :2] - objects[target].position[:2]) < 0.03]
         box = max(at, key=lambda i: boxes[i, 2] + boxes[i, 5] / 2) if at else None    # the top one there
         requests.append((f"{task} {seed} {event} {k}", names[target], held is not None,
-                         None if box is None else PlanRequest(q, boxes, box, yaws, sides)))
+                         None if box is None else PlanRequest(q, boxes, box, yaws, sides, setpoint)))
     return requests
 
 

@@ -61,8 +61,8 @@ Collision model, held objects and the target (documented choices):
   state's (a transit does not move the gripper).
 - Held object: the gripper is closed on something when its opening is above ``empty_grip_opening`` and
   below ``held_max_opening``, or its fingers stopped more than ``held_squeeze_m`` above the opening commanded
-  (the request's ``setpoint``: squeezing an object wider than that, as the arbiter reads it). A detected box containing the TCP (grown by ``held_tolerance``), no wider
-  than the open gripper on its narrower horizontal side and reaching ``HELD_MIN_REACH`` above the fingertips
+  (the request's ``setpoint``: squeezing an object wider than that, as the arbiter reads it). A detected
+  box containing the TCP (grown by ``held_tolerance``), no wider than the open gripper on its narrower horizontal side and reaching ``HELD_MIN_REACH`` above the fingertips
   (not the block under the one held) is then the held object, of several the one whose
   centre is nearest the TCP (a block grasped at the tray's rim is inside the tray's grown box too); it
   leaves the obstacles and rides on the TCP as a cuboid of its extents, and the others stay obstacles.

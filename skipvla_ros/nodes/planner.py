@@ -91,9 +91,9 @@ class PlannerParams(robot_model.ArmLimitParams):
                                            " contact (the table after a grasp, the tray after a release), also"
                                            " when lengthened for a free line to the goal [m]", low=0.0, high=0.5)
     release_clearance: float = params.param(_C.release_clearance, "with the gripper open (at or above"
-                                            " held_max_opening, not squeezing), a TCP lower than this above the surface under it"
-                                            " first retreats straight up to it: what the fingers let go of is not"
-                                            " seen [m]", low=0.0, high=0.5)
+                                            " held_max_opening, not squeezing), a TCP lower than this above the"
+                                            " surface under it first retreats straight up to it: what the"
+                                            " fingers let go of is not seen [m]", low=0.0, high=0.5)
     release_rise: float = params.param(_C.release_rise, "and by at least this much: the object under the one let"
                                        " go of may be hidden too (a tower's base under the arm), and the surface"
                                        " read the table [m]", low=0.0, high=0.5)
