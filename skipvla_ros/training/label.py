@@ -191,13 +191,12 @@ def load_labels(root: str | Path) -> dict:
 def labels_fingerprint(root: str | Path) -> str | None:
     """A short hash of the labels of the dataset at ``root`` (their arrays, not ``meta``: the same labels
     written again have the same one); None without labels."""
-    path = Path(root).expanduser() / LABELS
-    if not path.is_file():
+    if not (Path(root).expanduser() / LABELS).is_file():
         return None
+    labels = load_labels(root)
     digest = hashlib.sha256()
-    with np.load(path) as f:
-        for key in sorted(k for k in f.files if k != "meta"):
-            digest.update(key.encode() + np.ascontiguousarray(f[key]).tobytes())
+    for key in sorted(k for k in labels if k != "meta"):
+        digest.update(key.encode() + np.ascontiguousarray(labels[key]).tobytes())
     return digest.hexdigest()[:16]
 
 
