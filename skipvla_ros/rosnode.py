@@ -112,18 +112,22 @@ def run(factory: Callable[[], rclpy.node.Node], name: str, args=None,
     return 0
 
 
-def every(period: float, running: Callable[[], bool]) -> Iterator[None]:
+def every(period: float, running: Callable[[], bool], wake: threading.Event | None = None) -> Iterator[None]:
     """A node thread's schedule: yields once every ``period`` s (perf_counter) while ``running()``; a pass that
-    takes longer than the period starts the next at once, not a burst of the missed ones."""
+    takes longer than the period starts the next at once, not a burst of the missed ones. ``wake``, once set,
+    yields at once (and is cleared): an extra pass, the schedule of the others unchanged."""
     next_at = time.perf_counter()
     while running():
         yield
-        next_at += period
+        now = time.perf_counter()
+        if now >= next_at:                  # the scheduled pass (a woken one leaves the schedule as it is)
+            next_at = max(next_at + period, now)
         delay = next_at - time.perf_counter()
         if delay > 0:
-            time.sleep(delay)
-        else:
-            next_at = time.perf_counter()
+            if wake is None:
+                time.sleep(delay)
+            elif wake.wait(delay):
+                wake.clear()
 
 
 def start_thread(target: Callable[[], None], name: str) -> threading.Thread:

@@ -162,13 +162,28 @@ def test_box_detector_boxes_on_rate_and_request_hidden_and_bad_input(graph):
         footprints = conversions.box_footprints_from_markers(msg)   # and their footprints' sides their extents
         assert all(np.allclose(footprints[i][1], extents[:2], atol=0.004) for i, _, extents in found), footprints
 
-        # On request: the latest boxes at once, not at the next 2 s tick.
+        # On request, the boxes of a frame at or after its stamp, not at the next 2 s tick: the latest at once
+        # where they are; else the first such frame's, detected when it comes (a request before it, or after).
+        def stamped(t):
+            return lambda m: conversions.from_time(m.markers[0].header.stamp) == t
+
         time.sleep(0.3)
-        n = boxes.count
         tic = time.monotonic()
-        pubs["request"].publish(Header(stamp=ros.now().to_msg(), frame_id="req-1"))
-        boxes.wait(lambda m: True, timeout=1.5, new=True)
-        assert time.monotonic() - tic < 1.0 and boxes.count > n
+        pubs["request"].publish(Header(stamp=conversions.to_time(10.0), frame_id="req-1"))
+        boxes.wait(stamped(10.0), timeout=1.5, new=True)
+        assert time.monotonic() - tic < 1.0
+        for t, request_first in ((10.5, True), (10.8, False)):
+            boxes.wait(lambda m: True, timeout=3.0, new=True)        # a tick: the next is 2 s away
+            tic = time.monotonic()
+            if request_first:
+                pubs["request"].publish(Header(stamp=conversions.to_time(t), frame_id=f"req-{t}"))
+                time.sleep(0.1)
+            send(depth, t)
+            if not request_first:
+                time.sleep(0.1)
+                pubs["request"].publish(Header(stamp=conversions.to_time(t), frame_id=f"req-{t}"))
+            boxes.wait(stamped(t), timeout=3.0, new=True)
+            assert time.monotonic() - tic < 1.2, t
 
         # Bad input: all-NaN depth is counted and the last boxes stay; the ids stay within the episode.
         send(np.full_like(depth, np.nan), 11.0)

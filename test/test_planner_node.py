@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PoseStamped
+from rclpy.duration import Duration
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float32MultiArray, Header
 from trajectory_msgs.msg import JointTrajectory
@@ -47,6 +48,15 @@ def planner_graph(module_graph, tmp_path_factory):
                 latent_pub.publish(conversions.latent_msg(TOKENS, msg.frame_id, now_ns(), layout))
 
         ros.node.create_subscription(Header, topics.VLA_FEATURES_REQUEST, answer, topics.qos("events"))
+        detector = {"asked": [], "reply": None}
+
+        def answer_boxes(msg: Header):          # the test as the detector: ``reply`` (boxes) of a frame taken now
+            detector["asked"].append(msg)
+            if detector["reply"] is not None:
+                pubs["boxes"].publish(conversions.box_markers(detector["reply"], [7] * len(detector["reply"]),
+                                                              ros.now().to_msg(), "base"))
+
+        ros.node.create_subscription(Header, topics.BOXES_REQUEST, answer_boxes, topics.qos("events"))
         pubs = {"request": ros.publisher(topics.PLANNER_REQUEST, JointState, qos="events"),
                 "joints": ros.publisher(topics.JOINT_STATES, JointState, qos="state"),
                 "boxes": ros.publisher(topics.BOXES, MarkerArray, qos="latched")}
@@ -58,10 +68,13 @@ def planner_graph(module_graph, tmp_path_factory):
         ros.wait_for_subscribers(latent_pub, timeout=10)
         ros.wait_for_subscribers(vla_status_pub, timeout=10)
 
-        def request(request_id, boxes, ids, burst=()):
-            """``burst``: ids of requests published just before this one, at once."""
-            stamp = ros.now().to_msg()
-            pubs["boxes"].publish(conversions.box_markers(boxes, ids, stamp, "base"))
+        def request(request_id, boxes, ids, burst=(), boxes_before_s=0.0):
+            """``burst``: ids of requests published just before this one, at once; ``boxes_before_s``: the boxes'
+            frame taken this long before the request's stamp."""
+            now = ros.now()
+            stamp = now.to_msg()
+            boxes_stamp = (now - Duration(nanoseconds=int(boxes_before_s * 1e9))).to_msg()
+            pubs["boxes"].publish(conversions.box_markers(boxes, ids, boxes_stamp, "base"))
             pubs["joints"].publish(conversions.joint_state_msg(robot_model.ALL_JOINTS, STATE, np.zeros(7), stamp))
             time.sleep(0.2)                     # delivered before the request
             for earlier in burst:
@@ -70,7 +83,7 @@ def planner_graph(module_graph, tmp_path_factory):
             status = inbox["status"].wait(lambda m: m.name == request_id, timeout=20)
             return status, {kv.key: kv.value for kv in status.values}
 
-        yield request, inbox, scorer, features, (latent_pub, now_ns, vla_status_pub)
+        yield request, inbox, scorer, features, (latent_pub, now_ns, vla_status_pub), detector
 
 
 def box(center, extents=(0.04, 0.04, 0.04)):
@@ -78,7 +91,7 @@ def box(center, extents=(0.04, 0.04, 0.04)):
 
 
 def test_a_request_gives_a_trajectory_with_its_id_and_a_success_status(planner_graph):
-    request, inbox, scorer, features, _ = planner_graph
+    request, inbox, scorer, features, *_ = planner_graph
     boxes = [box([0.30, -0.15, 0.02]), box([np.nan, 0.0, 0.02]), box([0.28, 0.12, 0.025], (0.16, 0.16, 0.05))]
     status, values = request("plan-1", boxes, [4, 5, 6])
     assert values["result"] == "success", status.message
@@ -152,7 +165,7 @@ def test_an_answer_kept_from_a_restarted_arbiters_request_of_the_same_id_is_not_
     """A restarted arbiter numbers its requests from 1 again while this node lives on: the VLA's error for the
     last arbiter's request of the same id is not an answer to this one (in a benchmark run, the height mode's
     first plan failed so with the error of the skipvla mode's first)."""
-    request, _, _, features, (_, _, vla_status_pub) = planner_graph
+    request, _, _, features, (_, _, vla_status_pub), _ = planner_graph
     vla_status_pub.publish(DiagnosticStatus(level=DiagnosticStatus.ERROR, name="vla: request",
                                             message="no task", hardware_id="plan-again/features"))
     time.sleep(0.2)
@@ -165,10 +178,31 @@ def test_a_latent_from_before_the_request_stamp_is_refreshed(planner_graph):
     """The arbiter stamps a request with the switch (a gripper event): tokens of the scene before it belong to
     the segment before it, so a latent of an older observation is not used however fresh, and the features
     request asks the VLA for an observation at or after the stamp."""
-    request, _, _, features, (latent_pub, now_ns, _) = planner_graph
+    request, _, _, features, (latent_pub, now_ns, _), _ = planner_graph
     before = now_ns()
     latent_pub.publish(conversions.latent_msg(TOKENS, "chunk-before-the-switch", before))   # 0.2 s old at planning
     status, values = request("after-switch", [box([0.30, -0.15, 0.02])], [1])
     assert values["result"] == "success", status.message
     asked = [m for m in features if m.frame_id == "after-switch/features"]
     assert asked and conversions.time_ns(asked[0].stamp) > before
+
+
+def test_boxes_of_a_frame_before_the_request_stamp_are_refreshed(planner_graph):
+    """The boxes of a frame before the switch show the scene before it: at an episode's start the last layout,
+    whose boxes the scorer picked in the graph (8 first targets of 20 `single` episodes). The planner asks the
+    detector for a frame at or after the request's stamp and plans on its reply; with none, no_target, not
+    the old boxes."""
+    request, _, _, _, _, detector = planner_graph
+    old, new = box([0.30, -0.15, 0.02]), box([0.25, 0.10, 0.02])
+    detector["reply"] = [new]
+    status, values = request("new-layout", [old], [1], boxes_before_s=0.3)
+    assert values["result"] == "success", status.message
+    assert values["target_box_id"] == "7" and np.allclose([float(v) for v in values["target_box"].split()[:3]],
+                                                          new.center, atol=1e-4)
+    asked = [m for m in detector["asked"] if m.frame_id == "new-layout"]
+    assert len(asked) == 1
+    detector["reply"] = None
+    status, values = request("no-new-boxes", [old], [1], boxes_before_s=0.3)
+    assert values["result"] == "no_target" and "of a frame at or after the request" in status.message, status.message
+    assert "0.30 s before it" in status.message
+    assert [m for m in detector["asked"] if m.frame_id == "no-new-boxes"]

@@ -147,6 +147,21 @@ def test_every_yields_while_running_and_skips_missed_periods():
     assert passes[2] - passes[1] >= 0.0009
 
 
+def test_every_wakes_at_once_and_keeps_its_schedule():
+    import threading
+    import time
+
+    from skipvla_ros import rosnode
+
+    wake, passes = threading.Event(), []
+    threading.Timer(0.05, wake.set).start()
+    for _ in rosnode.every(0.5, lambda: len(passes) < 3, wake):
+        passes.append(time.perf_counter())
+    assert 0.04 < passes[1] - passes[0] < 0.3        # woken, not at the next period
+    assert 0.45 < passes[2] - passes[0] < 0.8        # the scheduled pass where it was due
+    assert not wake.is_set()
+
+
 def test_a_graph_in_a_found_domain_leaves_no_domain_id_behind(monkeypatch):
     """A graph whose domain was found free (and locked) and its in-process client do not export that id as
     the caller's own: the next graph of the process, after the first released its lock, finds one of its own

@@ -6,9 +6,11 @@ source), ``/joint_states`` (the arm's links are cut out of the points at the joi
 ``/skipvla/task`` (a new task is a new episode: box ids start over). Publishes a MarkerArray on
 ``/skipvla/boxes`` (frame ``base``: a CUBE per box in namespace ``box`` with its track id, a text label
 beside it; see ``conversions.box_markers``; transient local, so a late subscriber gets the last set)
-every ``1 / rate_hz`` s from the newest frame, and at once on a ``/skipvla/boxes/request``
-(std_msgs/Header; the reply is the latest boxes, stamped with their frame's time), so a planner never
-waits for the next frame.
+every ``1 / rate_hz`` s from the newest frame, and on a ``/skipvla/boxes/request`` (std_msgs/Header) the boxes
+of a frame taken at or after the request's ``stamp`` (zero: any), stamped with their frame's time: the latest
+at once where they are, else those of the first frame at or after it, detected as soon as it arrives (not at the
+next tick). A planner asks with the time of the switch it plans for: the boxes of a frame before it show the
+scene before it (the last layout at an episode's start, seen picked as the target).
 
 A box that a frame does not detect is still published, with its last pose and labelled "hidden: remembered",
 while that frame does not see past its top face (``remember_hidden``, ``core.detection.hidden``): at a release
@@ -115,6 +117,9 @@ class BoxDetector(Node):
         # (stamp [s], joints) of the last 2 s at 100 Hz: the arm is cut out where it was at the frame's stamp
         self.joints: deque[tuple[float, dict[str, float]]] = deque(maxlen=200)
         self.markers: MarkerArray | None = None
+        self.markers_ns = -1                  # the stamp [ns] of the frame they are of
+        self.pending_ns: int | None = None    # the newest request's stamp not answered yet (a newer frame wanted)
+        self.wake = threading.Event()         # a pass of the detection thread at once
         self.done_stamp = None
         self.errors: Counter = Counter()
         self.last_error = ""
@@ -134,7 +139,8 @@ class BoxDetector(Node):
         self.create_subscription(Header, topics.BOXES_REQUEST, self._on_request, topics.qos("events"))
         self.create_subscription(String, topics.TASK, self._on_task, topics.qos("latched"))
         self.create_timer(self.p.diagnostics_period_s, self._publish_diagnostics)
-        # Detection in its own thread, at the rate: requests and episode resets are answered while one runs.
+        # Detection in its own thread, at the rate and on a request: requests and episode resets are taken while
+        # one runs.
         self.running = True
         self.worker = rosnode.start_thread(self._detection_loop, "detection")
         self.get_logger().info(f"mask source {self.detector.source.name}, boxes at {self.p.rate_hz:.1f} Hz on"
@@ -169,6 +175,9 @@ class BoxDetector(Node):
 
     def _on_depth(self, msg: Image) -> None:
         self.depth = msg
+        pending = self.pending_ns
+        if pending is not None and conversions.time_ns(msg.header.stamp) >= pending:
+            self.wake.set()
 
     def _on_rgb(self, msg: Image) -> None:
         self.rgb.append(msg)
@@ -186,14 +195,18 @@ class BoxDetector(Node):
             self.tracker.reset()
         self.get_logger().info(f"new task {msg.data!r}: box ids start over")
 
-    def _on_request(self, _msg: Header) -> None:
+    def _on_request(self, msg: Header) -> None:
+        wanted = conversions.time_ns(msg.stamp)
         with self.lock:
-            markers = self.markers
-        if markers is None:
-            self.get_logger().warn("box request before any frame was detected: nothing to send",
-                                   throttle_duration_sec=5.0)
+            markers = self.markers if self.markers is not None and self.markers_ns >= wanted else None
+            if markers is None:       # answered by the detection thread, from the first frame at or after it
+                self.pending_ns = max(self.pending_ns or 0, wanted)
+        if markers is not None:
+            self.pub.publish(markers)
             return
-        self.pub.publish(markers)
+        depth = self.depth
+        if depth is not None and conversions.time_ns(depth.header.stamp) >= wanted:
+            self.wake.set()
 
     def _error(self, reason: str) -> None:
         with self.lock:   # from the executor and the detection thread
@@ -201,9 +214,9 @@ class BoxDetector(Node):
             self.last_error = reason
         self.get_logger().warn(f"frame not used: {reason}", throttle_duration_sec=5.0)
 
-    # ---- detection, at the rate (worker thread) ----
+    # ---- detection, at the rate and on a request (worker thread) ----
     def _detection_loop(self) -> None:
-        for _ in rosnode.every(1.0 / self.p.rate_hz, lambda: self.running):
+        for _ in rosnode.every(1.0 / self.p.rate_hz, lambda: self.running, self.wake):
             self._tick()
 
     def _tick(self) -> None:
@@ -258,6 +271,9 @@ class BoxDetector(Node):
                 kept = dict(self.tracker.remembered)
                 self.markers = conversions.box_markers(boxes + list(kept.values()), ids + list(kept),
                                                        depth_msg.header.stamp, self.p.base_frame, remembered=set(kept))
+                self.markers_ns = conversions.time_ns(depth_msg.header.stamp)
+                if self.pending_ns is not None and self.markers_ns >= self.pending_ns:
+                    self.pending_ns = None          # published by this pass
         except detection.DetectionError as exc:
             reason = str(exc)
             self._error(reason if ":" in reason.split(" ", 1)[0] else f"detection: {reason}")

@@ -8,9 +8,10 @@ the held-object test reads a squeeze from it) is served in a worker
 thread; when requests queue up behind one being served, only the newest is served and each older one is
 answered at once (result ``superseded``). Serving a request:
 
-1. inputs: the latest ``/joint_states``; the latest boxes from ``/skipvla/boxes`` (older than
-   ``boxes_max_age_s``: a ``/skipvla/boxes/request`` and up to ``boxes_wait_s`` for the reply; boxes with
-   NaN are dropped with a warning); a latent from ``/skipvla/vla/latent`` whose observation is at most
+1. inputs: the latest ``/joint_states``; the latest boxes from ``/skipvla/boxes`` if their frame was taken at
+   or after the request's ``header.stamp`` and at most ``boxes_max_age_s`` ago, else a ``/skipvla/boxes/request``
+   with that stamp and up to ``boxes_wait_s`` for the reply, the latent's wait meanwhile (boxes with NaN are
+   dropped with a warning); a latent from ``/skipvla/vla/latent`` whose observation is at most
    ``latent_max_age_s`` old and taken at or after the request's ``header.stamp`` (the arbiter stamps it with
    the switch: tokens of the scene before a gripper event belong to the segment before it), else a
    features-only request on ``/skipvla/vla/features_request`` with the id ``<request id>/features`` and the
@@ -105,10 +106,11 @@ class PlannerParams(robot_model.ArmLimitParams):
                                          " opening alone [m]", low=0.0, high=0.1)
     empty_grip_opening: float = params.param(_C.empty_grip_opening, "a gripper opening at or below this is"
                                              " closed on nothing [m]", low=0.0, high=0.2)
-    boxes_max_age_s: float = params.param(1.0, "boxes whose frame is older than this are refreshed with a"
-                                          " /skipvla/boxes/request [s]", low=0.0, high=3600.0)
-    boxes_wait_s: float = params.param(0.5, "how long to wait for the detector's reply [s]; then the last"
-                                       " boxes are used", low=0.0, high=10.0)
+    boxes_max_age_s: float = params.param(1.0, "boxes whose frame is older than this, or taken before the"
+                                          " request's stamp, are refreshed with a /skipvla/boxes/request [s]",
+                                          low=0.0, high=3600.0)
+    boxes_wait_s: float = params.param(1.0, "how long to wait for the detector's reply from asking (the wait for"
+                                       " the latent runs meanwhile) [s]; then no_target", low=0.0, high=10.0)
     latent_max_age_s: float = params.param(0.5, "a latent whose observation is older than this is refreshed"
                                            " with a features-only request [s]", low=0.0, high=3600.0)
     latent_wait_s: float = params.param(3.0, "how long to wait for the VLA's latent [s]; then no_target",
@@ -299,28 +301,40 @@ class PlannerNode(Node):
         except conversions.ConversionError as e:
             raise InputError(planning.Result.INVALID_START, f"joint state: {e}") from None
 
-    def _boxes(self, request_id: str) -> tuple[list[int], np.ndarray, np.ndarray, np.ndarray, list[str]]:
-        """(track ids, boxes [M, 6], their footprint yaws [M] (0 where none or not finite) and sides [M, 2]
-        (NaN where none), notes): fresh boxes, unusable ones dropped (planning.finite_boxes)."""
-        notes = []
+    def _fresh_boxes(self, boxes: tuple[float, MarkerArray] | None, not_before_ns: int) -> bool:
+        """Boxes of a frame taken at or after ``not_before_ns`` and at most boxes_max_age_s old."""
+        stamp_ns = conversions.time_ns(boxes[1].markers[0].header.stamp) if boxes and boxes[1].markers else -1
+        return stamp_ns >= not_before_ns and (self._now_ns() - stamp_ns) * 1e-9 <= self.p.boxes_max_age_s
+
+    def _ask_boxes(self, request_id: str, not_before) -> float | None:
+        """Unless the latest boxes are fresh for a request stamped ``not_before``, a /skipvla/boxes/request for a
+        frame at or after it (answered while the VLA computes the latent); when it was asked (monotonic)."""
         with self.cond:
+            if self._fresh_boxes(self.boxes, conversions.time_ns(not_before)):
+                return None
+        self.boxes_req_pub.publish(Header(stamp=not_before, frame_id=request_id))
+        return time.monotonic()
+
+    def _boxes(self, request_id: str, not_before,
+               asked: float | None) -> tuple[list[int], np.ndarray, np.ndarray, np.ndarray, list[str]]:
+        """(track ids, boxes [M, 6], their footprint yaws [M] (0 where none or not finite) and sides [M, 2]
+        (NaN where none), notes): boxes of a frame at or after ``not_before`` (:meth:`_fresh_boxes`; up to
+        boxes_wait_s from ``asked``), unusable ones dropped (planning.finite_boxes). The boxes of a frame
+        before the switch show the scene before it: at an episode's start the last layout, whose boxes the
+        scorer picked (8 first targets of 20 episodes on `single`, until 2026-12-23)."""
+        notes = []
+        wanted = conversions.time_ns(not_before)
+        with self.cond:
+            if asked is not None:
+                self.cond.wait_for(lambda: self._fresh_boxes(self.boxes, wanted),
+                                   max(0.0, asked + self.p.boxes_wait_s - time.monotonic()))
             cached = self.boxes
-        age = None
-        if cached is not None:
-            stamp = conversions.from_time(cached[1].markers[0].header.stamp) if cached[1].markers else 0.0
-            age = self._now_ns() * 1e-9 - stamp if stamp > 0 else time.monotonic() - cached[0]
-        if cached is None or age > self.p.boxes_max_age_s:
-            asked = time.monotonic()
-            self.boxes_req_pub.publish(Header(stamp=self.get_clock().now().to_msg(), frame_id=request_id))
-            with self.cond:
-                self.cond.wait_for(lambda: self.boxes is not None and self.boxes[0] > asked, self.p.boxes_wait_s)
-                reply = self.boxes
-            if reply is not None and reply[0] > asked:
-                cached = reply
-            elif cached is not None:
-                notes.append(f"detector did not answer within {self.p.boxes_wait_s} s: boxes {age:.2f} s old")
-        if cached is None:
-            raise InputError(planning.Result.NO_TARGET, f"no boxes on {topics.BOXES}")
+        if not self._fresh_boxes(cached, wanted):
+            latest = "none received" if cached is None or not cached[1].markers else \
+                f"the latest of a frame {(wanted - conversions.time_ns(cached[1].markers[0].header.stamp)) * 1e-9:.2f} s before it"
+            raise InputError(planning.Result.NO_TARGET, f"no boxes on {topics.BOXES} of a frame at or after the request"
+                             f" (and at most {self.p.boxes_max_age_s} s old) within {self.p.boxes_wait_s} s of"
+                             f" asking ({latest})")
         found = conversions.boxes_from_markers(cached[1])
         ids = [i for i, _, _ in found]
         raw = np.array([np.concatenate([c, e]) for _, c, e in found]).reshape(-1, 6)
@@ -398,13 +412,14 @@ class PlannerNode(Node):
         values: dict = {}
         try:
             self._state()           # no joint state: fail before asking the VLA for tokens
-            ids, boxes, yaws, sides, notes = self._boxes(request_id)
-            values["boxes_ms"] = f"{(time.perf_counter() - t0) * 1e3:.2f}"
+            asked = self._ask_boxes(request_id, stamp)
+            tokens = self._tokens(request_id, stamp)
+            values["latent_ms"] = f"{(time.perf_counter() - t0) * 1e3:.2f}"
+            t_boxes = time.perf_counter()
+            ids, boxes, yaws, sides, notes = self._boxes(request_id, stamp, asked)
+            values["boxes_ms"] = f"{(time.perf_counter() - t_boxes) * 1e3:.2f}"
             if len(boxes) == 0:
                 raise InputError(planning.Result.NO_TARGET, "no boxes detected" + (f" ({'; '.join(notes)})" if notes else ""))
-            t_latent = time.perf_counter()
-            tokens = self._tokens(request_id, stamp)
-            values["latent_ms"] = f"{(time.perf_counter() - t_latent) * 1e3:.2f}"
             q = self._state()       # after the waits for boxes and tokens: the plan starts where the arm is now
             values["inputs_ms"] = f"{(time.perf_counter() - t0) * 1e3:.2f}"
             t1 = time.perf_counter()
