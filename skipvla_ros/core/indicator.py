@@ -36,6 +36,13 @@ from enum import Enum
 import numpy as np
 
 KINDS = ("skipvla", "vla_only", "height")
+# How the gripper's state is read, by default, in one place for the arbiter (its gripper_* parameters), the
+# labeller (skipvla label) and the planner's held test: closed below CLOSE_BELOW (a 4 cm block stops the fingers
+# at 40 mm), open above OPEN_ABOVE (the stand-in expert releases to 65 mm), and squeezing while the fingers rest
+# SQUEEZE_M short of the opening commanded (an object wider than CLOSE_BELOW) [m].
+CLOSE_BELOW = 0.05
+OPEN_ABOVE = 0.06
+SQUEEZE_M = 0.005
 
 
 class Source(Enum):
@@ -132,8 +139,8 @@ class GripperState:
 
 
 class Indicator:
-    def __init__(self, kind: str = "skipvla", eps_d: float = 0.02, close_below: float = 0.05,
-                 open_above: float = 0.06, height_threshold: float = 0.03):
+    def __init__(self, kind: str = "skipvla", eps_d: float = 0.02, close_below: float = CLOSE_BELOW,
+                 open_above: float = OPEN_ABOVE, height_threshold: float = 0.03):
         if kind not in KINDS:
             raise ValueError(f"indicator kind {kind!r}: one of {KINDS}")
         self.kind, self.eps_d, self.height_threshold = kind, eps_d, height_threshold

@@ -27,7 +27,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from skipvla_ros.core.detection import CameraModel, project
-from skipvla_ros.core.indicator import FingerRest, GripperState, Squeeze
+from skipvla_ros.core.indicator import CLOSE_BELOW, OPEN_ABOVE, FingerRest, GripperState, Squeeze
 
 GRASP, RELEASE = "grasp", "release"
 
@@ -53,8 +53,8 @@ class Segment:
 class GripperReading:
     """How the gripper state is read: the hysteresis [m], and the squeeze (``squeeze_m`` [m], 0: the opening
     alone; the arbiter's ``gripper_squeeze_m``) from the opening commanded, at ``fps`` frames per second."""
-    close_below: float = 0.05
-    open_above: float = 0.06
+    close_below: float = CLOSE_BELOW
+    open_above: float = OPEN_ABOVE
     squeeze_m: float = 0.0
     fps: float = 30.0
 

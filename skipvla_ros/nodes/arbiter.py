@@ -52,13 +52,13 @@ class ArbiterParams(robot_model.LimitParams):
                              " height: the ablation, object height change ends a skill", choices=ind.KINDS)
     task: str = params.param("", "task for /skipvla/episode/start (a task on /skipvla/task starts an episode too)")
     eps_d: float = params.param(0.02, "arrival tolerance eps_d of Eq. 10 [m]", low=0.001, high=0.2)
-    gripper_close_below: float = params.param(0.05, "gripper state: closed when the opening falls below this [m]",
-                                              low=0.0, high=0.2)
-    gripper_open_above: float = params.param(0.06, "gripper state: open when the opening rises above this [m]"
-                                             " (skipvla label's --open-above; the stand-in releases to 65 mm)",
+    gripper_close_below: float = params.param(ind.CLOSE_BELOW, "gripper state: closed when the opening falls below"
+                                              " this [m]", low=0.0, high=0.2)
+    gripper_open_above: float = params.param(ind.OPEN_ABOVE, "gripper state: open when the opening rises above this"
+                                             " [m] (skipvla label's --open-above; the stand-in releases to 65 mm)",
                                              low=0.0, high=0.2)
     gripper_squeeze_m: float = params.param(
-        0.005, "gripper state: closed also while the fingers rest this far short of the set-point the arbiter"
+        ind.SQUEEZE_M, "gripper state: closed also while the fingers rest this far short of the set-point the arbiter"
         " commanded, for 0.2 s (an object wider than gripper_close_below, or one turned onto an edge in the"
         " grasp), until the set-point is no longer below them [m]; 0: the opening alone", low=0.0, high=0.1)
     release_still_s: float = params.param(

@@ -32,16 +32,18 @@ from pathlib import Path
 
 import numpy as np
 
+from skipvla_ros.core import indicator
+
 LABELS = "meta/skipvla_labels.npz"
 SQUEEZE_RANGE_SLACK = 0.005   # [m] an action's gripper this far outside the travel is still an opening
 
 
 @dataclasses.dataclass
 class LabelConfig:
-    close_below: float = 0.05     # [m] gripper closed below this opening (a 4 cm block stops it at 0.04)
-    open_above: float = 0.06      # [m] open above this (the sim expert releases to 0.065)
-    squeeze_m: float = 0.005      # [m] closed too while the fingers rest this far above the action's opening
-                                  # (the arbiter's gripper_squeeze_m); 0: the opening alone
+    close_below: float = indicator.CLOSE_BELOW   # [m] gripper closed below this opening
+    open_above: float = indicator.OPEN_ABOVE     # [m] open above this
+    squeeze_m: float = indicator.SQUEEZE_M       # [m] closed too while the fingers rest this far above the
+                                                 # action's opening (the arbiter's gripper_squeeze_m); 0: off
     margin: float = 0.03          # [m] p_ee_event within the nearest box grown by this, or no label
     frame_stride: int = 1         # label every N-th frame of a segment
     params: str = "sim.yaml"      # ROS params file whose box_detector section sets the detector
