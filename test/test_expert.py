@@ -339,3 +339,17 @@ def test_a_job_out_of_reach_holds_the_arm_with_one_warning(make, caplog):
     warnings = [r.getMessage() for r in caplog.records if "holds" in r.getMessage()]
     assert len(warnings) == 1 and "red_block -> box out of reach" in warnings[0], warnings
     assert "opening" in warnings[0] and "not held" in warnings[0], warnings
+
+
+def test_of_equal_room_the_box_slot_is_the_one_the_wrist_is_nearest(make):
+    """`multi`: the first block goes to one of the empty box's four slots, two of each yaw a quarter turn apart.
+    The first of them was taken: after the planner's carry to a hover at the other yaw (lined up with the box's
+    faces) the wrist turned 90 deg there, about 3 s. Of equal room, the slot whose yaw the wrist is nearest."""
+    from skipvla_ros.standins.expert import _Job, _yaw
+
+    sim, expert = make("multi", 2)
+    objs = {o.name: o for o in sim.objects()}
+    box_yaw = _yaw(objs["box"].quat_xyzw)
+    for yaw_now in (box_yaw, box_yaw + np.pi / 2, box_yaw - np.pi + 0.1):
+        yaw = expert._place_target(_Job("red_block", "box"), objs, yaw_now)[3]
+        assert abs((yaw - yaw_now + np.pi / 2) % np.pi - np.pi / 2) < 0.2, (np.degrees(yaw_now), np.degrees(yaw))

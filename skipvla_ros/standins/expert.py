@@ -422,8 +422,9 @@ class ScriptedExpert:
             raise _Unreachable(f"top-down pose at {pos}")
         return found
 
-    def _place_target(self, job: _Job, objs):
-        """(TCP xy of the block's goal, block-centre z at release, hover z, yaw and symmetry of the grasp)."""
+    def _place_target(self, job: _Job, objs, yaw_now: float):
+        """(TCP xy of the block's goal, block-centre z at release, hover z, yaw and symmetry of the grasp);
+        ``yaw_now``: the TCP's yaw where the job starts."""
         if job.place == "table":
             spot = self._table_spot(job.block, objs)
             return spot, BLOCK_SIZE / 2 + 0.004, BLOCK_SIZE + self.clearance, _yaw(objs[job.block].quat_xyzw), 4
@@ -449,8 +450,14 @@ class ScriptedExpert:
                 slot = box.position[:2] + sign * 0.035 * axes[:, a]
                 room = min([np.linalg.norm(slot - o) for o in others], default=1.0)
                 options.append((room, slot, box_yaw + (np.pi / 2 if a == 0 else 0.0)))
-        options.sort(key=lambda o: -o[0])
-        return options[0][1], z_block, hover, options[0][2], 2
+        # the most room; of equal room (an empty box) the slot whose yaw the wrist is nearest: until 2026-12-23
+        # the first, which after a carry to the box from a hover at the other yaw (the planner's, lined up with
+        # the box's faces) turned the wrist 90 deg there, about 3 s (8 of 20 `multi` episodes in SkipVLA mode)
+        def turn(yaw: float) -> float:
+            return abs((yaw - yaw_now + np.pi / 2) % np.pi - np.pi / 2)
+
+        best = min(options, key=lambda o: (-round(o[0], 6), turn(o[2])))
+        return best[1], z_block, hover, best[2], 2
 
     def _job_plan(self, q: np.ndarray, job: _Job, objs, held: bool, release: float = RELEASE_OPENING):
         """Segments [(phase, samples [n, 7])] of one job from state ``q``, and where the block ends; the
@@ -459,7 +466,7 @@ class ScriptedExpert:
         block = objs[job.block]
         top = block.position[2] + BLOCK_SIZE / 2
         tcp, tcp_quat = self.kin.fk(q[:6])
-        place_xy, z_block, place_hover, place_yaw, place_sym = self._place_target(job, objs)
+        place_xy, z_block, place_hover, place_yaw, place_sym = self._place_target(job, objs, _yaw(tcp_quat))
         carry = place_hover if held else max(place_hover, top + self.clearance)
         if not held:
             hover_z = top + self.clearance
