@@ -95,6 +95,9 @@ planner:
     acceleration_scale: 0.5
     sample_period: 0.02
     torch_threads: 1
+    # Each plan waits for the boxes of a camera frame taken after its switch (a detection of the next frame):
+    # this must cover a box_detector pass (FastSAM) on this PC. Not measured on the robot.
+    boxes_wait_s: 1.0
 
 arbiter:
   ros__parameters:

@@ -115,7 +115,8 @@ def run(factory: Callable[[], rclpy.node.Node], name: str, args=None,
 def every(period: float, running: Callable[[], bool], wake: threading.Event | None = None) -> Iterator[None]:
     """A node thread's schedule: yields once every ``period`` s (perf_counter) while ``running()``; a pass that
     takes longer than the period starts the next at once, not a burst of the missed ones. ``wake``, once set,
-    yields at once (and is cleared): an extra pass, the schedule of the others unchanged."""
+    yields at once (and is cleared): an extra pass, the others kept to their times (one it runs past is not
+    made up: the woken pass stands in for it)."""
     next_at = time.perf_counter()
     while running():
         yield

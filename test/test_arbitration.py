@@ -299,7 +299,8 @@ def test_chunks_that_fail_are_retried_then_fault_and_a_probe_answered_resumes():
         rig.step()
     assert rig.core.mode == FAULT and "policy raised, after 2 requests" in rig.core.episode.last_fault
     rig.step(rig.p.fault_probe_period_s)
-    assert rig.core.chunk_id is not None            # the probe
+    assert rig.core.chunk_id is not None            # the probe, of an observation at or after it
+    assert rig.out.chunks[-1] == (rig.core.chunk_id, rig.core.now())
     rig.chunk(arm_delta=0.001)
     assert rig.core.mode == VLA and rig.core.episode.recoveries == 1
     _, steps, _ = rig.out.arm[-1]

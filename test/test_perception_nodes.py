@@ -212,6 +212,20 @@ def test_box_detector_boxes_on_rate_and_request_hidden_and_bad_input(graph):
             time.sleep(0.1)
         assert f"box {block_id} not detected, hidden" in graph.logs() and f"box {block_id} forgotten" in graph.logs()
 
+        # A new task (an episode) answers a request from a frame detected after it, even one stamped before: the
+        # boxes kept (remembered, hidden, their ids) are of the last layout. Without the block forgotten above
+        # the ids have a gap; after the task they start over.
+        send(empty.render(cam)[0], 120.0)
+        old = conversions.boxes_from_markers(boxes.wait(stamped(120.0), timeout=8))
+        assert sorted(i for i, _, _ in old) != list(range(len(old)))
+        pubs["task"].publish(String(data="put the red block in the box"))
+        time.sleep(0.2)
+        tic = time.monotonic()
+        pubs["request"].publish(Header(stamp=conversions.to_time(120.0), frame_id="req-new-task"))
+        msg = boxes.wait(lambda m: stamped(120.0)(m) and sorted(i for i, _, _ in conversions.boxes_from_markers(m))
+                         == list(range(len(old))), timeout=3.0, new=True)
+        assert time.monotonic() - tic < 1.2 and len(conversions.boxes_from_markers(msg)) == len(old)
+
         # The arm is cut out at the joint state of the frame's stamp: none within joint_state_timeout_s of
         # it (here only a much newer one) and the frame is not used.
         send(depth, 100.0, joints_t=130.0)

@@ -3,6 +3,7 @@ and the VLA (a latent for each features-only request), with an untrained scorer 
 
 from __future__ import annotations
 
+import threading
 import time
 
 import numpy as np
@@ -11,18 +12,19 @@ from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PoseStamped
 from rclpy.duration import Duration
 from sensor_msgs.msg import JointState
-from std_msgs.msg import Float32MultiArray, Header
+from std_msgs.msg import Float32MultiArray, Header, String
 from trajectory_msgs.msg import JointTrajectory
 from visualization_msgs.msg import Marker, MarkerArray
 
 from skipvla_ros import conversions, topics
 from skipvla_ros.core import robot_model
 from skipvla_ros.core.detection import Box
-from skipvla_ros.core.kinematics import Kinematics
+from skipvla_ros.core.kinematics import Kinematics, top_down_quat
 from skipvla_ros.core.scorer import ScorerConfig, TargetScorer
 from skipvla_ros.standins.yam_sim import HOME_Q
 
 TOKENS = np.random.default_rng(0).normal(size=(8, 16)).astype(np.float32)
+SLOW_S = 0.8      # the test's VLA and detector answer requests of id "slow-..." this late
 STATE = np.array(list(HOME_Q) + [robot_model.GRIPPER_MAX_OPENING])
 
 
@@ -38,6 +40,18 @@ def planner_graph(module_graph, tmp_path_factory):
         vla_status_pub = ros.publisher(topics.VLA_STATUS, DiagnosticStatus, qos="events")
         features = []
 
+        def later(msg: Header, publish):       # requests of id "slow-...": answered SLOW_S after they arrive
+            if not msg.frame_id.startswith("slow-"):
+                publish()
+                return
+
+            def then():                         # the arm's joint states went on meanwhile
+                pubs["joints"].publish(conversions.joint_state_msg(robot_model.ALL_JOINTS, STATE, np.zeros(7),
+                                                                   ros.now().to_msg()))
+                publish()
+
+            threading.Timer(SLOW_S, then).start()
+
         def answer(msg: Header):                # the test as the VLA: a latent per features-only request
             features.append(msg)
             if msg.frame_id.startswith("vla-fails"):
@@ -45,16 +59,17 @@ def planner_graph(module_graph, tmp_path_factory):
                                                         message="no wrist image", hardware_id=msg.frame_id))
             else:
                 layout = "other0layout" if msg.frame_id.startswith("other-layout") else "trained0layout"
-                latent_pub.publish(conversions.latent_msg(TOKENS, msg.frame_id, now_ns(), layout))
+                later(msg, lambda: latent_pub.publish(conversions.latent_msg(TOKENS, msg.frame_id, now_ns(), layout)))
 
         ros.node.create_subscription(Header, topics.VLA_FEATURES_REQUEST, answer, topics.qos("events"))
-        detector = {"asked": [], "reply": None}
+        detector = {"asked": [], "reply": None, "task": ros.publisher(topics.TASK, String, qos="latched")}
 
-        def answer_boxes(msg: Header):          # the test as the detector: ``reply`` (boxes) of a frame taken now
+        def answer_boxes(msg: Header):          # the test as the detector: ``reply`` (boxes) of a frame taken then
             detector["asked"].append(msg)
-            if detector["reply"] is not None:
-                pubs["boxes"].publish(conversions.box_markers(detector["reply"], [7] * len(detector["reply"]),
-                                                              ros.now().to_msg(), "base"))
+            reply = detector["reply"]
+            if reply is not None:
+                later(msg, lambda: pubs["boxes"].publish(conversions.box_markers(reply, [7] * len(reply),
+                                                                                 ros.now().to_msg(), "base")))
 
         ros.node.create_subscription(Header, topics.BOXES_REQUEST, answer_boxes, topics.qos("events"))
         pubs = {"request": ros.publisher(topics.PLANNER_REQUEST, JointState, qos="events"),
@@ -68,14 +83,14 @@ def planner_graph(module_graph, tmp_path_factory):
         ros.wait_for_subscribers(latent_pub, timeout=10)
         ros.wait_for_subscribers(vla_status_pub, timeout=10)
 
-        def request(request_id, boxes, ids, burst=(), boxes_before_s=0.0):
+        def request(request_id, boxes, ids, burst=(), boxes_before_s=0.0, state=STATE):
             """``burst``: ids of requests published just before this one, at once; ``boxes_before_s``: the boxes'
-            frame taken this long before the request's stamp."""
+            frame taken this long before the request's stamp; ``state``: the joint state."""
             now = ros.now()
             stamp = now.to_msg()
             boxes_stamp = (now - Duration(nanoseconds=int(boxes_before_s * 1e9))).to_msg()
             pubs["boxes"].publish(conversions.box_markers(boxes, ids, boxes_stamp, "base"))
-            pubs["joints"].publish(conversions.joint_state_msg(robot_model.ALL_JOINTS, STATE, np.zeros(7), stamp))
+            pubs["joints"].publish(conversions.joint_state_msg(robot_model.ALL_JOINTS, state, np.zeros(7), stamp))
             time.sleep(0.2)                     # delivered before the request
             for earlier in burst:
                 pubs["request"].publish(JointState(header=Header(stamp=stamp, frame_id=earlier)))
@@ -201,8 +216,40 @@ def test_boxes_of_a_frame_before_the_request_stamp_are_refreshed(planner_graph):
                                                           new.center, atol=1e-4)
     asked = [m for m in detector["asked"] if m.frame_id == "new-layout"]
     assert len(asked) == 1
+    # asked for before the latent, answered while the VLA computes it: both SLOW_S, not one after the other
+    status, values = request("slow-new-layout", [old], [1], boxes_before_s=0.3)
+    assert values["result"] == "success", status.message
+    assert SLOW_S * 1e3 < float(values["inputs_ms"]) < SLOW_S * 1.6e3, values
     detector["reply"] = None
     status, values = request("no-new-boxes", [old], [1], boxes_before_s=0.3)
     assert values["result"] == "no_target" and "of a frame at or after the request" in status.message, status.message
     assert "0.30 s before it" in status.message
     assert [m for m in detector["asked"] if m.frame_id == "no-new-boxes"]
+
+
+def test_a_carry_holds_the_box_the_last_transit_went_to_within_the_episode(planner_graph):
+    """The detector cuts the part of a tall block between the fingers out and leaves the part below: the
+    planner holds the block whole as the box its last transit went to (planning.load_scene), until a new task."""
+    request, _, _, _, _, detector = planner_graph
+    ros_task = detector["task"]
+    ros_task.publish(String(data="put the tall block in the box"))
+    time.sleep(0.3)
+    tall = box([0.30, -0.15, 0.06], (0.04, 0.04, 0.12))
+    status, values = request("to-tall", [tall], [3])
+    assert values["result"] == "success", status.message
+    kin = Kinematics()
+    q = kin.ik([0.30, -0.15, 0.11], top_down_quat(0.0), seeds=[np.array(HOME_Q)])
+    kin.close()
+    closed = np.append(q, 0.04)
+    cut = 0.11 - robot_model.FINGERTIP_LENGTH - 0.02
+    part = box([0.30, -0.15, cut / 2], (0.04, 0.04, cut))
+
+    def held_whole(status) -> bool:
+        return "held: the box the last transit went to" in status.message or "is the one held" in status.message
+
+    status, _ = request("carry-tall", [part], [4], state=closed)
+    assert held_whole(status), status.message
+    ros_task.publish(String(data="a new episode"))
+    time.sleep(0.3)
+    status, _ = request("carry-after-a-new-task", [part], [4], state=closed)
+    assert not held_whole(status), status.message

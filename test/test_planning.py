@@ -31,9 +31,9 @@ def top_down_at(planner, pos, yaw=0.0):
     return q
 
 
-def context(planner, q_start, boxes, target, stages=()):
-    """A context after running ``stages`` (names from PIPELINE) in order."""
-    ctx = pl.PlanningContext(pl.PlanRequest(np.asarray(q_start, float), np.asarray(boxes, float), target),
+def context(planner, q_start, boxes, target, stages=(), **request):
+    """A context after running ``stages`` (names from PIPELINE) in order (``request``: more PlanRequest fields)."""
+    ctx = pl.PlanningContext(pl.PlanRequest(np.asarray(q_start, float), np.asarray(boxes, float), target, **request),
                              planner.config, planner)
     for name, stage in pl.PIPELINE:
         if name in stages:
@@ -270,6 +270,43 @@ def test_the_block_under_the_one_held_is_not_held(planner):
     q = np.append(top_down_at(planner, [0.30, -0.15, 0.055]), 0.043)   # closed on a block resting on it
     ctx = context(planner, q, [under, TRAY], 1, ("check_request", "load_scene"))
     assert not ctx.held and ctx.attached.source == "opening"
+
+
+def test_a_tall_object_cut_by_the_detector_is_held_whole_as_the_box_the_last_transit_went_to(planner):
+    """The live detector cuts the points around the fingers out (arm_margin, 2 cm): of a 12 cm block grasped
+    1 cm under its top it leaves the part below as a box whose top is below the fingertips, which the held test
+    takes for a block under the one held. Without more, that part stays an obstacle, a cube as wide as the
+    opening is attached and the hover is not raised: the block's bottom would hang into the tray. With the box
+    the last transit went to (as the planner node passes it), the block is held whole, that part with it."""
+    tall = np.array([0.30, -0.15, 0.06, 0.04, 0.04, 0.12])
+    q = np.append(top_down_at(planner, [0.30, -0.15, 0.11]), 0.04)
+    cut = 0.11 - robot_model.FINGERTIP_LENGTH - 0.02
+    below = [0.30, -0.15, cut / 2, 0.04, 0.04, cut]
+    stages = ("check_request", "load_scene")
+    ctx = context(planner, q, [below, TRAY], 1, stages)
+    assert not ctx.held and ctx.attached.source == "opening"                  # as before: not raised
+    tray_top = TRAY[2] + TRAY[5] / 2
+    response = planner.plan(pl.PlanRequest(q, np.array([below, TRAY]), 1, grasped=tall))
+    assert response.success, response.message
+    ctx = response.context
+    assert ctx.held == [0] and ctx.attached.source == "grasped" and np.allclose(ctx.attached.extents, tall[3:])
+    assert "held: the box the last transit went to (boxes [0]" in response.message
+    assert ctx.hover[0][2] - 0.11 >= tray_top + planner.config.box_margin, ctx.hover   # its bottom above the tray
+    # a block taken off another: the one beneath is not inside the box grasped, and stays an obstacle
+    under, held = [0.30, -0.15, 0.02, 0.04, 0.04, 0.04], np.array([0.30, -0.15, 0.06, 0.04, 0.04, 0.04])
+    q = np.append(top_down_at(planner, [0.30, -0.15, 0.064]), 0.04)
+    ctx = context(planner, q, [under, TRAY], 1, stages, grasped=held)
+    assert not ctx.held and ctx.attached.source == "grasped" and np.allclose(ctx.attached.extents, 0.04)
+    # a block grasped beside the one the last transit went to (the VLA took its neighbour): the opening's cube
+    ctx = context(planner, q, [under, TRAY], 1, stages, grasped=held + [0.04, 0.0, 0.0, 0.0, 0.0, 0.0])
+    assert ctx.attached.source == "opening"
+    # the tall block on a plate: its part below the fingers is held with it, the plate under it is not
+    on_plate, plate = tall + [0, 0, 0.01, 0, 0, 0], [0.30, -0.15, 0.005, 0.06, 0.06, 0.01]
+    q = np.append(top_down_at(planner, [0.30, -0.15, 0.12]), 0.04)
+    cut = 0.12 - robot_model.FINGERTIP_LENGTH - 0.02
+    part = [0.30, -0.15, (0.01 + cut) / 2, 0.04, 0.04, cut - 0.01]
+    ctx = context(planner, q, [part, plate, TRAY], 2, stages, grasped=on_plate)
+    assert ctx.held == [0] and ctx.attached.source == "grasped"
 
 
 def test_stack_top_is_the_box_resting_on_the_target_and_on_it_in_turn():

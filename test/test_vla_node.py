@@ -86,7 +86,7 @@ def latent_of(inbox, request_id: str, timeout: float = 10.0):
 @pytest.fixture(scope="module")
 def vla(module_graph, tiny_policy):
     module_graph.start("vla", params={"backend": "lerobot", "policy_path": tiny_policy, "control_rate_hz": RATE,
-                                      "queue_size": 2})
+                                      "queue_size": 2, "max_obs_age_s": 5.0})   # an older one is not stale
     with module_graph.client("test_vla") as ros:
         client = VlaClient(ros)
         client.task.publish(String(data=TASK))
@@ -137,6 +137,17 @@ def test_a_request_waits_for_an_observation_at_or_after_its_stamp(vla, ahead_s):
     fresh = vla.publish_obs(make_observation(seed=6))
     chunk = vla.chunks.wait(lambda m: m.header.frame_id == request_id, timeout=20)
     assert chunk.header.stamp == fresh
+
+
+def test_no_observation_at_or_after_the_stamp_fails_the_request(vla):
+    """The cameras stalled over a gripper event: the newest observation shows the scene before it, which the
+    chunk would act on (and the planner's scorer read). The request fails with the reason, as the wait ends."""
+    vla.publish_obs(make_observation(seed=7))
+    later = conversions.to_time(conversions.from_time(vla.ros.now().to_msg()) + 0.3)
+    request_id = vla.request(not_before=later)
+    status = vla.status_of(request_id, timeout=5)
+    assert status.level == DiagnosticStatus.ERROR and "no observation at or after the request's stamp" in status.message
+    assert not [m for m in vla.chunks.messages if m.header.frame_id == request_id]
 
 
 def test_a_request_before_the_task_waits_for_it(graph, tiny_policy):

@@ -199,6 +199,7 @@ def toggle_requests(task: str, seed: int, sim, boxes_of=truth_boxes, watch=None)
         expert.close()
     tcp_next = [state[3] for state in states[1:]] + [sim.tcp_pose()[0]]
     requests = []
+    last = None       # the box the request before went to, as the planner node passes it (as if it succeeded)
     for k, (event, q, objects, tcp, (boxes, yaws, sides), setpoint) in enumerate(states):
         nxt = tcp_next[k]
         names = [o.name for o in objects]
@@ -215,7 +216,8 @@ def toggle_requests(task: str, seed: int, sim, boxes_of=truth_boxes, watch=None)
         at = [i for i in range(len(boxes)) if np.linalg.norm(boxes[i, :2] - objects[target].position[:2]) < 0.03]
         box = max(at, key=lambda i: boxes[i, 2] + boxes[i, 5] / 2) if at else None    # the top one there
         requests.append((f"{task} {seed} {event} {k}", names[target], held is not None,
-                         None if box is None else PlanRequest(q, boxes, box, yaws, sides, setpoint)))
+                         None if box is None else PlanRequest(q, boxes, box, yaws, sides, setpoint, last)))
+        last = None if box is None else boxes[box].copy()
     return requests
 
 

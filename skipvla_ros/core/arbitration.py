@@ -94,8 +94,8 @@ class Outputs(Protocol):
     def command_gripper(self, times, openings, velocities=None) -> None: ...
     def request_plan(self, plan_id: str, gripper_setpoint: float | None) -> None:
         """``gripper_setpoint``: the opening the gripper is commanded to now [m] (None: none commanded yet)."""
-    def request_chunk(self, chunk_id: str, not_before: float | None) -> None:
-        """``not_before``: the earliest observation time the VLA may use (None: any)."""
+    def request_chunk(self, chunk_id: str, not_before: float) -> None:
+        """``not_before``: the earliest observation time the VLA may use."""
     def episode_ended(self) -> None: ...
     def unheard(self) -> list[str]:
         """The request topics this mode uses that no reader subscribes to yet (DDS discovery after a start):
@@ -371,12 +371,12 @@ class Arbitration:
                 and self.plan_end - now < self.vla_latency_s):
             self._request_chunk(not_before=self.plan_end)
 
-    def _request_chunk(self, not_before: float | None = None) -> None:
+    def _request_chunk(self, not_before: float) -> None:
         self.chunk_id = f"chunk-{self.episode.number}-{next(self.ids)}-{self.tag}"
         self.chunk_error = None
         # A request made early (latency hiding) is answered no sooner than for an observation at not_before: its
         # latency and its timeout count from then.
-        self.chunk_from = max(self.now(), not_before or 0.0)
+        self.chunk_from = max(self.now(), not_before)
         self.episode.chunk_queries += 1
         self.out.request_chunk(self.chunk_id, not_before)
 
@@ -671,10 +671,11 @@ class Arbitration:
             if now - self.q_stamp <= self.p.joint_state_timeout_s:
                 self._resume("/joint_states fresh again")
             return
-        # VLA: one probe request at a time; a valid chunk answering it resumes (see chunk()).
+        # VLA: one probe request at a time; a valid chunk answering it resumes (see chunk()), executed from where
+        # the arm is held: of an observation at or after the probe, not the newest whatever its age.
         if self.chunk_id is None:
             if now >= self.next_chunk_at:
-                self._request_chunk()
+                self._request_chunk(not_before=now)
         elif self._chunk_failure(now) is not None:
             self.chunk_id, self.chunk_error = None, None
             self.next_chunk_at = now + self.p.fault_probe_period_s

@@ -67,8 +67,10 @@ Collision model, held objects and the target (documented choices):
   centre is nearest the TCP (a block grasped at the tray's rim is inside the tray's grown box too); it
   leaves the obstacles and rides on the TCP as a cuboid of its extents, and the others stay obstacles.
   With none
-  detected (the detector cuts the points around the gripper out) a cube as wide as the opening is
-  attached. The attached cuboid collides with the table, the boxes and the arm, not the gripper and
+  detected (the detector cuts the points around the gripper out): the request's ``grasped`` box (the one
+  the last transit went to, before the grasp), where it passes the same test, whole, with the boxes inside it
+  (its part below the cut: a tall object leaves a box of its own there, which looked like a block under the
+  one held); else a cube as wide as the opening. The attached cuboid collides with the table, the boxes and the arm, not the gripper and
   fingers holding it. The held box cannot be the target (NO_TARGET).
 - Open fingers: an object the gripper just let go of is between them, where the detector cuts the points
   out, so it is no obstacle, and a transit from there can sweep it away (the height ablation ends a place
@@ -99,6 +101,7 @@ import pybullet as p
 from scipy.spatial.transform import Rotation
 
 from skipvla_ros.core import robot_model
+from skipvla_ros.core.indicator import SQUEEZE_M
 from skipvla_ros.core.kinematics import Kinematics, top_down_quat
 from skipvla_ros.core.trajectory import JointLimits
 
@@ -148,7 +151,7 @@ class PlannerConfig:
     release_rise: float = 0.05        # [m] and by at least this much (the surface read may be too low: see below)
     empty_grip_opening: float = 0.004  # [m] at or below: closed on nothing
     held_max_opening: float = 0.06    # [m] below (and above empty_grip_opening): closed on an object
-    held_squeeze_m: float = 0.005     # [m] fingers stopped this far above the set-point: closed on an object
+    held_squeeze_m: float = SQUEEZE_M  # [m] fingers stopped this far above the set-point: closed on an object
     held_tolerance: float = 0.02      # [m] a box containing the TCP grown by this is the held one
     seed: int = 0                     # IK random seeds and OMPL's (process-wide, set once)
 
@@ -295,7 +298,8 @@ class Attached:
     """An object held in the gripper: a cuboid of ``extents`` at ``tcp_T_object`` (4x4) in the TCP frame."""
     extents: np.ndarray
     tcp_T_object: np.ndarray
-    source: str                       # "box 3" (a detected box) or "opening" (a cube as wide as the opening)
+    source: str                       # "box 3" (a detected box), "grasped" (the request's: the box the last transit
+                                      # went to) or "opening" (a cube as wide as the opening)
 
 
 class CollisionWorld(robot_model.PyBulletClient):
@@ -585,6 +589,9 @@ class PlanRequest:
                                       # None or a NaN row: the extents' x, y): which side the grasp closes across
     setpoint: float | None = None     # the gripper's commanded opening [m] (None: unknown): fingers stopped
                                       # further above it than held_squeeze_m hold an object, however wide
+    grasped: np.ndarray | None = None  # [6] the box the last transit went to (None: none): the object the VLA
+                                      # grasped there, whole, where the detector now sees only its part below the
+                                      # fingers (module doc, "Held object")
 
 
 @dataclass
@@ -662,22 +669,40 @@ def load_scene(ctx: PlanningContext) -> None:
     if ctx.closed:
         t_base_tcp = np.eye(4)
         t_base_tcp[:3, :3], t_base_tcp[:3, 3] = Rotation.from_quat(quat).as_matrix(), tcp
-        # and narrow enough to be between the fingers, and reaching up between them: a box whose top is below
-        # the fingertips (the block under the one held, that one cut out by the detector) is not held
         fingertips_z = float((tcp + robot_model.FINGERTIP_LENGTH * t_base_tcp[:3, 2])[2])
-        inside = [k for k, b in enumerate(ctx.boxes)
-                  if np.all(np.abs(tcp - b[:3]) <= b[3:] / 2 + cfg.held_tolerance)
-                  and min(b[3], b[4]) <= robot_model.GRIPPER_MAX_OPENING
-                  and b[2] + b[5] / 2 > fingertips_z + HELD_MIN_REACH]
+
+        def holds(b, tolerance: float) -> bool:
+            """Containing the TCP (grown by ``tolerance``), narrow enough to be between the fingers, and reaching
+            up between them: a box whose top is below the fingertips (the block under the one held, that one cut
+            out by the detector) is not held."""
+            return bool(np.all(np.abs(tcp - b[:3]) <= b[3:] / 2 + tolerance)
+                        and min(b[3], b[4]) <= robot_model.GRIPPER_MAX_OPENING
+                        and b[2] + b[5] / 2 > fingertips_z + HELD_MIN_REACH)
+
+        def attach(b, source: str) -> None:
+            t_base_obj = np.eye(4)
+            t_base_obj[:3, 3] = b[:3]
+            ctx.attached = Attached(np.asarray(b[3:], dtype=float).copy(), np.linalg.inv(t_base_tcp) @ t_base_obj,
+                                    source)
+
+        inside = [k for k, b in enumerate(ctx.boxes) if holds(b, cfg.held_tolerance)]
+        grasped = None if ctx.request.grasped is None else np.asarray(ctx.request.grasped, dtype=float).reshape(-1)
         if inside:
             # until 2026-12-22 any box, the largest, and all of them left the obstacles: a block grasped at the
             # tray's rim attached the tray (bench planner --starts toggles, stack seed 2008: no hover free of
             # it), with the block cut out by the detector too
             k = min(inside, key=lambda i: float(np.linalg.norm(ctx.boxes[i, :3] - tcp)))
             ctx.held = [k]
-            t_base_obj = np.eye(4)
-            t_base_obj[:3, 3] = ctx.boxes[k, :3]
-            ctx.attached = Attached(ctx.boxes[k, 3:].copy(), np.linalg.inv(t_base_tcp) @ t_base_obj, f"box {k}")
+            attach(ctx.boxes[k], f"box {k}")
+        elif grasped is not None and grasped.shape == (6,) and np.all(np.isfinite(grasped)) and holds(grasped, 0.0):
+            # the TCP inside it, with no tolerance: a block grasped beside it (touching it) is not it; the boxes
+            # inside it (grown by held_tolerance on its sides, HELD_MIN_REACH below and above): not a plate under it
+            slack = np.array([cfg.held_tolerance, cfg.held_tolerance, HELD_MIN_REACH])
+            ctx.held = [k for k, b in enumerate(ctx.boxes)
+                        if np.all(np.abs(b[:3] - grasped[:3]) <= (grasped[3:] - b[3:]) / 2 + slack)]
+            attach(grasped, "grasped")
+            ctx.notes.append("held: the box the last transit went to" + (
+                f" (boxes {ctx.held}: its part below the fingers)" if ctx.held else " (not seen)"))
         else:
             ctx.attached = Attached(np.full(3, ctx.opening), np.eye(4), "opening")
         if int(ctx.request.target) in ctx.held:

@@ -199,11 +199,8 @@ class Arbiter(Node):
             msg.name, msg.position = [robot_model.GRIPPER_JOINT], [float(gripper_setpoint)]
         self.plan_req_pub.publish(msg)
 
-    def request_chunk(self, chunk_id: str, not_before: float | None) -> None:
-        header = Header(frame_id=chunk_id)
-        if not_before is not None:
-            header.stamp = conversions.to_time(not_before)
-        self.vla_req_pub.publish(header)
+    def request_chunk(self, chunk_id: str, not_before: float) -> None:
+        self.vla_req_pub.publish(Header(stamp=conversions.to_time(not_before), frame_id=chunk_id))
 
     def episode_ended(self) -> None:
         self._publish_metrics()

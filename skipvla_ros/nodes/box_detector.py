@@ -120,6 +120,7 @@ class BoxDetector(Node):
         self.markers_ns = -1                  # the stamp [ns] of the frame they are of
         self.pending_ns: int | None = None    # the newest request's stamp not answered yet (a newer frame wanted)
         self.wake = threading.Event()         # a pass of the detection thread at once
+        self.generation = 0                   # counts the tasks (episodes)
         self.done_stamp = None
         self.errors: Counter = Counter()
         self.last_error = ""
@@ -175,12 +176,22 @@ class BoxDetector(Node):
 
     def _on_depth(self, msg: Image) -> None:
         self.depth = msg
-        pending = self.pending_ns
-        if pending is not None and conversions.time_ns(msg.header.stamp) >= pending:
-            self.wake.set()
+        self._wake_if_ready()
 
     def _on_rgb(self, msg: Image) -> None:
         self.rgb.append(msg)
+        self._wake_if_ready()
+
+    def _wake_if_ready(self) -> None:
+        """A pass of the detection thread at once for a pending request, once the newest depth frame is at or
+        after its stamp, with the rgb image of that stamp where the mask source needs one (without it the
+        frame would be lost: no_rgb)."""
+        pending, depth = self.pending_ns, self.depth
+        if pending is None or depth is None or conversions.time_ns(depth.header.stamp) < pending:
+            return
+        if self.detector.source.needs_rgb and not any(m.header.stamp == depth.header.stamp for m in list(self.rgb)):
+            return
+        self.wake.set()
 
     def _on_joints(self, msg: JointState) -> None:
         try:
@@ -193,6 +204,9 @@ class BoxDetector(Node):
     def _on_task(self, msg: String) -> None:
         with self.lock:
             self.tracker.reset()
+            # A request is answered from a detection after this (no box, id or memory of the last layout), of
+            # the newest frame again if need be; a detection running now is dropped (see _detect).
+            self.markers_ns, self.done_stamp, self.generation = -1, None, self.generation + 1
         self.get_logger().info(f"new task {msg.data!r}: box ids start over")
 
     def _on_request(self, msg: Header) -> None:
@@ -203,10 +217,8 @@ class BoxDetector(Node):
                 self.pending_ns = max(self.pending_ns or 0, wanted)
         if markers is not None:
             self.pub.publish(markers)
-            return
-        depth = self.depth
-        if depth is not None and conversions.time_ns(depth.header.stamp) >= wanted:
-            self.wake.set()
+        else:
+            self._wake_if_ready()
 
     def _error(self, reason: str) -> None:
         with self.lock:   # from the executor and the detection thread
@@ -258,6 +270,7 @@ class BoxDetector(Node):
 
     def _detect(self, depth_msg: Image) -> None:
         tic = time.perf_counter()
+        generation = self.generation
         try:
             depth, camera, rgb, exclude = self._frame(depth_msg)
             boxes = self.detector.detect(depth, camera, self.T, rgb=rgb, exclude_boxes=exclude)
@@ -266,6 +279,8 @@ class BoxDetector(Node):
                 def still_there(box):
                     return detection.hidden(box, depth, camera, self.T, exclude, self.p.hidden_tolerance)
             with self.lock:
+                if generation != self.generation:   # a task came meanwhile: the frame is detected again, its boxes
+                    return                          # tracked anew (not matched to the last layout's)
                 before = set(self.tracker.remembered)
                 ids = self.tracker.update(boxes, still_there)
                 kept = dict(self.tracker.remembered)

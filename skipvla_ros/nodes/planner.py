@@ -18,7 +18,9 @@ answered at once (result ``superseded``). Serving a request:
    request's stamp (the VLA waits for an observation at or after it), and up to ``latent_wait_s`` for its
    latent;
 2. the scorer (``scorer_path``) picks the target box from the boxes, the VL tokens and the joint state;
-3. the planner core plans to the hover pose above it.
+3. the planner core plans to the hover pose above it, with the box the episode's last transit went to (the
+   object the VLA grasped there, whole: the held test where the detector cut all but its part below the
+   fingers out; none after a failed request, whose transit the VLA drives).
 
 Publishes ``/skipvla/target_box`` (visualization_msgs/Marker, the chosen box), ``/skipvla/target_pose``
 (geometry_msgs/PoseStamped, frame ``base``, the hover pose the goal reaches), ``/skipvla/planner/trajectory``
@@ -27,8 +29,9 @@ every ``sample_period`` s from the first sample after the start, positions and v
 it starts on receipt) and, for EVERY request, ``/skipvla/planner/status`` (diagnostic_msgs/DiagnosticStatus:
 ``name`` = request id, ``level`` OK / WARN (a planning result other than success) / ERROR (an internal
 error), ``message`` = the reason, ``values``: ``result`` = success | no_target | ik_failure |
-planning_failure | invalid_start | superseded, the time of each stage ``<stage>_ms``, ``boxes_ms`` and ``latent_ms`` (the
-waits for the inputs), ``inputs_ms`` (both), ``scorer_ms``, ``pipeline_ms`` (the planning stages together),
+planning_failure | invalid_start | superseded, the time of each stage ``<stage>_ms``, ``latent_ms`` (the wait
+for the latent) and ``boxes_ms`` (the wait for the boxes left after it: they are asked for first; until 2026-12-23
+the boxes' wait came first), ``inputs_ms`` (both), ``scorer_ms``, ``pipeline_ms`` (the planning stages together),
 ``total_ms`` (from the request to the status), and the target: ``target_box_id``, ``target_box`` (centre and
 extents [m]), ``target_score``, ``scores`` (the scorer's logits) and ``scored_box_ids`` (the box of each score:
 those of /skipvla/boxes in its order, less any dropped as unusable); the
@@ -169,6 +172,10 @@ class PlannerNode(Node):
         self.latent: tuple[float, np.ndarray, str, int] | None = None  # (receipt, tokens, id, stamp ns)
         self.vla_error: tuple[str, str] | None = None   # (features request id, the VLA's reason), the last
         self.task = ""
+        # The box the last transit of this episode went to (None: none, or the VLA took it): what the VLA grasped
+        # there, whole, for the held test where the detector cuts all but its part below the fingers out.
+        self.last_target: np.ndarray | None = None
+        self.episode = 0                    # counts the tasks: a request served across one keeps no last_target
         self.counts: Counter = Counter()
         self.rejected: Counter = Counter()
         self.last_rejection = ""
@@ -272,6 +279,7 @@ class PlannerNode(Node):
             if msg.data != self.task:
                 self.latent = None          # a latent of another instruction is no use
             self.task = msg.data
+            self.last_target, self.episode = None, self.episode + 1     # a new episode
 
     def _on_request(self, msg: JointState) -> None:
         if not msg.header.frame_id:
@@ -324,14 +332,20 @@ class PlannerNode(Node):
         scorer picked (8 first targets of 20 episodes on `single`, until 2026-12-23)."""
         notes = []
         wanted = conversions.time_ns(not_before)
+        if asked is None:           # fresh when asked for, they may have aged during the latent's wait
+            asked = self._ask_boxes(request_id, not_before)
         with self.cond:
             if asked is not None:
                 self.cond.wait_for(lambda: self._fresh_boxes(self.boxes, wanted),
                                    max(0.0, asked + self.p.boxes_wait_s - time.monotonic()))
             cached = self.boxes
         if not self._fresh_boxes(cached, wanted):
-            latest = "none received" if cached is None or not cached[1].markers else \
-                f"the latest of a frame {(wanted - conversions.time_ns(cached[1].markers[0].header.stamp)) * 1e-9:.2f} s before it"
+            if cached is None or not cached[1].markers:
+                latest = "none received"
+            else:
+                stamp_ns = conversions.time_ns(cached[1].markers[0].header.stamp)
+                latest = (f"the latest of a frame {(wanted - stamp_ns) * 1e-9:.2f} s before it" if stamp_ns < wanted
+                          else f"the latest {(self._now_ns() - stamp_ns) * 1e-9:.2f} s old")
             raise InputError(planning.Result.NO_TARGET, f"no boxes on {topics.BOXES} of a frame at or after the request"
                              f" (and at most {self.p.boxes_max_age_s} s old) within {self.p.boxes_wait_s} s of"
                              f" asking ({latest})")
@@ -401,6 +415,8 @@ class PlannerNode(Node):
             try:
                 self._serve(request_id, stamp, setpoint)
             except Exception as e:  # a bug must not take the node down: say so on the status
+                with self.cond:
+                    self.last_target = None         # the VLA takes this transit
                 reason = f"internal error: {type(e).__name__}: {e}"
                 self.get_logger().error(f"{request_id}: {reason}")
                 self.status_pub.publish(DiagnosticStatus(
@@ -413,8 +429,9 @@ class PlannerNode(Node):
         try:
             self._state()           # no joint state: fail before asking the VLA for tokens
             asked = self._ask_boxes(request_id, stamp)
+            t_latent = time.perf_counter()
             tokens = self._tokens(request_id, stamp)
-            values["latent_ms"] = f"{(time.perf_counter() - t0) * 1e3:.2f}"
+            values["latent_ms"] = f"{(time.perf_counter() - t_latent) * 1e3:.2f}"
             t_boxes = time.perf_counter()
             ids, boxes, yaws, sides, notes = self._boxes(request_id, stamp, asked)
             values["boxes_ms"] = f"{(time.perf_counter() - t_boxes) * 1e3:.2f}"
@@ -429,6 +446,8 @@ class PlannerNode(Node):
                 raise InputError(planning.Result.NO_TARGET, f"scorer: {e}") from None
             values["scorer_ms"] = f"{(time.perf_counter() - t1) * 1e3:.2f}"
         except InputError as e:
+            with self.cond:
+                self.last_target = None     # the VLA takes this transit, wherever it goes
             values["total_ms"] = f"{(time.perf_counter() - t0) * 1e3:.2f}"
             self._status(request_id, DiagnosticStatus.WARN, e.result, str(e), values)
             return
@@ -440,7 +459,12 @@ class PlannerNode(Node):
         target = (f"box {ids[index]} (of the {len(boxes)} scored) at [{', '.join(f'{v:.4f}' for v in box[:3])}]"
                   f" (scorer logit {scores[index]:.3f})")
         self._publish_box(box, ids[index])
-        response = self.core.plan(planning.PlanRequest(q, boxes, int(index), yaws, sides, setpoint))
+        with self.cond:
+            grasped, episode = self.last_target, self.episode
+        response = self.core.plan(planning.PlanRequest(q, boxes, int(index), yaws, sides, setpoint, grasped))
+        with self.cond:
+            if episode == self.episode:
+                self.last_target = response.context.boxes[response.context.target].copy() if response.success else None
         values.update({f"{name}_ms": f"{ms:.2f}" for name, ms in response.stage_ms.items()})
         values["pipeline_ms"] = f"{response.total_ms:.2f}"
         message = "; ".join([response.message] + notes)

@@ -252,9 +252,9 @@ class SimArm(Node):
     # ---- cameras, in a worker process ----
     def _camera_loop(self) -> None:
         for _ in rosnode.every(1.0 / self.p.camera_rate_hz, lambda: self.running and rclpy.ok()):
-            with self.lock:
+            with self.lock:     # stamped with the snapshot: a frame of the scene before a reset is stamped before it
                 snapshot = self.sim.snapshot()
-            stamp = self.get_clock().now().to_msg()
+                stamp = self.get_clock().now().to_msg()
             tic = time.perf_counter()
             try:
                 frame = self.render.render(snapshot, (self.p.workspace_width, self.p.workspace_height),

@@ -4,7 +4,7 @@ A request on ``/skipvla/vla/request`` (std_msgs/Header, ``frame_id`` = request i
 the newest synchronised observation (workspace and wrist RGB from camera_bridge, the joint state nearest
 their stamp, the task) taken at or after the request's ``header.stamp`` (zero: any; the arbiter asks for
 the arm at rest where the chunk will start; it waits up to ``max_obs_wait_s`` past that stamp for one, then
-takes the newest) and publishes
+fails the request: an observation before the stamp shows the scene before the switch) and publishes
 
 - ``/skipvla/vla/action_chunk``: trajectory_msgs/JointTrajectory, K points over ``joint1..joint6,
   gripper``, point k at (k+1)/``control_rate_hz``; ``header.frame_id`` = the request id, ``header.stamp`` =
@@ -90,7 +90,7 @@ class VlaParams:
                                      low=0.0, high=1.0)
     max_obs_wait_s: float = params.param(
         1.0, "longest wait for an observation at or after a request's header.stamp, counted from that stamp"
-        " where it lies ahead (then the newest), and for a task when a request comes before it [s]",
+        " where it lies ahead (then the request fails), and for a task when a request comes before it [s]",
         low=0.0, high=10.0)
     joint_state_buffer: int = params.param(200, "joint states kept to match the image stamp", low=1, high=10000)
     max_state_skew_s: float = params.param(
@@ -323,8 +323,9 @@ class VlaNode(Node):
         return backends.Observation(arrays, state, stamp, sim_objects), task, ref_msg.header.stamp
 
     def _observation_after(self, not_before: float):
-        """:meth:`_observation`, waiting up to ``max_obs_wait_s`` for one taken at or after ``not_before``,
-        then the newest, with a warning. A failing one is tried again for ``INCOMPLETE_RETRY_S`` (the wrist
+        """:meth:`_observation`, waiting up to ``max_obs_wait_s`` for one taken at or after ``not_before``; then
+        an ObservationError (an older one shows the scene before the switch the request is for: the chunk would
+        act on it, the planner's scorer read it; until 2026-12-23 the newest was used, with a warning). A failing one is tried again for ``INCOMPLETE_RETRY_S`` (the wrist
         image of the newest pair may not be in yet) before its error is raised. Without a task it waits up
         to ``max_obs_wait_s`` for one: the operator's task reaches the arbiter, whose requests can come
         first, and this node over separate connections. A stamp that lies ahead (latency hiding asks before
@@ -351,10 +352,10 @@ class VlaNode(Node):
             elif now >= deadline:
                 break
             time.sleep(0.005)
-        found = self._observation()
-        self.get_logger().warn(f"no observation at or after the request's stamp within {self.p.max_obs_wait_s} s;"
-                               f" the newest is {not_before - found[0].stamp:.3f} s older", throttle_duration_sec=5.0)
-        return found
+        found = self._observation()     # its own reason first, where there is one (no task, no image, too old)
+        raise backends.ObservationError(f"no observation at or after the request's stamp within"
+                                        f" {self.p.max_obs_wait_s} s: the newest is {not_before - found[0].stamp:.3f} s"
+                                        " older (a camera stalled?)")
 
     # ---- inference (worker thread) ----
     def _work(self) -> None:
