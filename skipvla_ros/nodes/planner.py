@@ -168,7 +168,7 @@ class PlannerNode(Node):
 
         self.cond = threading.Condition()
         self.joint_state: tuple[float, JointState] | None = None     # (receipt monotonic, msg)
-        self.boxes: tuple[float, MarkerArray] | None = None
+        self.boxes: MarkerArray | None = None
         self.latent: tuple[float, np.ndarray, str, int] | None = None  # (receipt, tokens, id, stamp ns)
         self.vla_error: tuple[str, str] | None = None   # (features request id, the VLA's reason), the last
         self.task = ""
@@ -236,7 +236,7 @@ class PlannerNode(Node):
         if bad_yaws:
             self._reject("boxes", f"boxes {bad_yaws}: footprint yaw not finite (taken as 0 when planning)")
         with self.cond:
-            self.boxes = (time.monotonic(), msg)
+            self.boxes = msg
             self.cond.notify_all()
 
     def _on_vla_status(self, msg: DiagnosticStatus) -> None:
@@ -309,10 +309,15 @@ class PlannerNode(Node):
         except conversions.ConversionError as e:
             raise InputError(planning.Result.INVALID_START, f"joint state: {e}") from None
 
-    def _fresh_boxes(self, boxes: tuple[float, MarkerArray] | None, not_before_ns: int) -> bool:
+    def _recent(self, stamp_ns: int, not_before_ns: int, max_age_s: float) -> bool:
+        """An input of an observation taken at ``stamp_ns``: at or after ``not_before_ns`` (the switch) and at
+        most ``max_age_s`` old."""
+        return stamp_ns >= not_before_ns and (self._now_ns() - stamp_ns) * 1e-9 <= max_age_s
+
+    def _fresh_boxes(self, boxes: MarkerArray | None, not_before_ns: int) -> bool:
         """Boxes of a frame taken at or after ``not_before_ns`` and at most boxes_max_age_s old."""
-        stamp_ns = conversions.time_ns(boxes[1].markers[0].header.stamp) if boxes and boxes[1].markers else -1
-        return stamp_ns >= not_before_ns and (self._now_ns() - stamp_ns) * 1e-9 <= self.p.boxes_max_age_s
+        stamp_ns = conversions.time_ns(boxes.markers[0].header.stamp) if boxes and boxes.markers else -1
+        return self._recent(stamp_ns, not_before_ns, self.p.boxes_max_age_s)
 
     def _ask_boxes(self, request_id: str, not_before) -> float | None:
         """Unless the latest boxes are fresh for a request stamped ``not_before``, a /skipvla/boxes/request for a
@@ -340,16 +345,16 @@ class PlannerNode(Node):
                                    max(0.0, asked + self.p.boxes_wait_s - time.monotonic()))
             cached = self.boxes
         if not self._fresh_boxes(cached, wanted):
-            if cached is None or not cached[1].markers:
+            if cached is None or not cached.markers:
                 latest = "none received"
             else:
-                stamp_ns = conversions.time_ns(cached[1].markers[0].header.stamp)
+                stamp_ns = conversions.time_ns(cached.markers[0].header.stamp)
                 latest = (f"the latest of a frame {(wanted - stamp_ns) * 1e-9:.2f} s before it" if stamp_ns < wanted
                           else f"the latest {(self._now_ns() - stamp_ns) * 1e-9:.2f} s old")
             raise InputError(planning.Result.NO_TARGET, f"no boxes on {topics.BOXES} of a frame at or after the request"
                              f" (and at most {self.p.boxes_max_age_s} s old) within {self.p.boxes_wait_s} s of"
                              f" asking ({latest})")
-        found = conversions.boxes_from_markers(cached[1])
+        found = conversions.boxes_from_markers(cached)
         ids = [i for i, _, _ in found]
         raw = np.array([np.concatenate([c, e]) for _, c, e in found]).reshape(-1, 6)
         boxes, keep = planning.finite_boxes(raw)
@@ -359,7 +364,7 @@ class PlannerNode(Node):
             self.get_logger().warn(f"{request_id}: dropped boxes {dropped} (not finite, too large or too far)")
             notes.append(f"dropped boxes {dropped}")
         kept = [ids[k] for k in keep]
-        footprint = conversions.box_footprints_from_markers(cached[1])
+        footprint = conversions.box_footprints_from_markers(cached)
         yaws = np.array([footprint[i][0] if i in footprint else 0.0 for i in kept])
         sides = np.array([footprint[i][1] if i in footprint and footprint[i][1] is not None else [np.nan, np.nan]
                           for i in kept], dtype=float).reshape(-1, 2)
@@ -371,8 +376,7 @@ class PlannerNode(Node):
         not_before_ns = conversions.time_ns(not_before)
 
         def fresh(latent) -> bool:
-            return latent is not None and latent[3] >= not_before_ns \
-                and (self._now_ns() - latent[3]) * 1e-9 <= self.p.latent_max_age_s
+            return latent is not None and self._recent(latent[3], not_before_ns, self.p.latent_max_age_s)
 
         with self.cond:
             latent = self.latent
