@@ -606,6 +606,21 @@ def test_height_mode_a_place_ended_while_the_fingers_open_leaves_them_open():
     assert all(openings[-1, 0] >= 0.05 for _, openings in rig.out.gripper[sent:]), rig.out.gripper[sent:]
 
 
+def test_height_mode_objects_of_a_frame_before_the_episode_are_the_last_layouts():
+    """At an episode's start the height rule's objects are gone; those of a frame taken before the start (the
+    last layout's, the reset moved them since) are dropped, the next ones kept."""
+    rig = ready_rig(mode="height")
+    rig.core.set_objects({"red_block/0": (0.3, 0.0, 0.02)}, rig.t)
+    assert rig.core.objects == {"red_block/0": (0.3, 0.0, 0.02)}        # between episodes: kept
+    rig.t += 1.0
+    rig.core.start_episode("stack")
+    assert rig.core.objects is None
+    rig.core.set_objects({"red_block/0": (0.3, 0.0, 0.02)}, rig.t - 0.1)
+    assert rig.core.objects is None
+    rig.core.set_objects({"red_block/1": (0.2, 0.1, 0.02)}, rig.t)
+    assert rig.core.objects == {"red_block/1": (0.2, 0.1, 0.02)}
+
+
 def place_opening(rig):
     """A grasp, the transit, and a place whose chunk opens the gripper: VLA mode, the fingers on the block."""
     chunk_at_the_hover(rig, 0.0)

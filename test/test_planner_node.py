@@ -83,14 +83,17 @@ def planner_graph(module_graph, tmp_path_factory):
         ros.wait_for_subscribers(latent_pub, timeout=10)
         ros.wait_for_subscribers(vla_status_pub, timeout=10)
 
-        def request(request_id, boxes, ids, burst=(), boxes_before_s=0.0, state=STATE):
+        def request(request_id, boxes, ids, burst=(), boxes_before_s=0.0, state=STATE, state_before_s=0.0):
             """``burst``: ids of requests published just before this one, at once; ``boxes_before_s``: the boxes'
-            frame taken this long before the request's stamp; ``state``: the joint state."""
+            frame taken this long before the request's stamp; ``state``: the joint state, stamped
+            ``state_before_s`` before the request."""
             now = ros.now()
             stamp = now.to_msg()
             boxes_stamp = (now - Duration(nanoseconds=int(boxes_before_s * 1e9))).to_msg()
+            state_stamp = (now - Duration(nanoseconds=int(state_before_s * 1e9))).to_msg()
             pubs["boxes"].publish(conversions.box_markers(boxes, ids, boxes_stamp, "base"))
-            pubs["joints"].publish(conversions.joint_state_msg(robot_model.ALL_JOINTS, state, np.zeros(7), stamp))
+            pubs["joints"].publish(conversions.joint_state_msg(robot_model.ALL_JOINTS, state, np.zeros(7),
+                                                               state_stamp))
             time.sleep(0.2)                     # delivered before the request
             for earlier in burst:
                 pubs["request"].publish(JointState(header=Header(stamp=stamp, frame_id=earlier)))
@@ -146,6 +149,16 @@ def test_a_failing_request_gives_a_failure_status(planner_graph):
     assert values["result"] == "no_target" and "no boxes" in status.message
     with pytest.raises(TimeoutError):
         inbox["trajectory"].wait(lambda m: m.header.frame_id in ("plan-far", "plan-none"), timeout=0.5)
+
+
+def test_a_joint_state_stamped_long_ago_is_no_start(planner_graph):
+    """A driver that stalls and sends its last state again: received now, stamped a second ago (over
+    joint_state_max_age_s, 0.5 s): no plan from it, with the reason; a state stamped now is."""
+    request, inbox, *_ = planner_graph
+    status, values = request("plan-old-state", [box([0.30, -0.15, 0.02])], [1], state_before_s=1.0)
+    assert values["result"] == "invalid_start" and "by its stamp" in status.message, status.message
+    status, values = request("plan-new-state", [box([0.30, -0.15, 0.02])], [1])
+    assert values["result"] == "success", status.message
 
 
 def test_a_burst_of_requests_serves_the_newest_and_answers_each_older_one_at_once(planner_graph):

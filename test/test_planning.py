@@ -166,6 +166,12 @@ def test_check_request(planner):
         ctx = context(planner, home(), [BLOCK], 0)
         ctx.request.yaws = yaws
         assert failure(pl.check_request, ctx).result is pl.Result.NO_TARGET
+    for grasped in ([np.nan] * 6, BLOCK[:5], [0.3, -0.15, 0.02, 0.04, 0.04, 0.0]):   # one usable box, or None
+        e = failure(pl.check_request, context(planner, home(), [BLOCK], 0, grasped=grasped))
+        assert e.result is pl.Result.INVALID_START and "grasped" in str(e)
+    ctx = context(planner, home(), [BLOCK], 0, grasped=BLOCK)
+    pl.check_request(ctx)
+    assert np.allclose(ctx.grasped, BLOCK)
 
 
 def test_load_scene_attaches_a_held_block_and_keeps_the_target_free_above(planner):

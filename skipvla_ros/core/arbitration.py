@@ -237,6 +237,13 @@ class Arbitration:
         self.q_stamp = min(stamp, now) if stamp > 0.0 else now
         self.js_order = self.q_stamp if stamp > 0.0 else self.js_order
 
+    def set_objects(self, objects: dict[str, tuple[float, float, float]], stamp: float) -> None:
+        """The height mode's objects by name, of a frame taken at ``stamp`` [s]; those of a frame before the
+        running episode's start are the last layout's (a reset moved the objects since): dropped."""
+        if self.running and stamp < self.episode.start:
+            return
+        self.objects = objects
+
     def set_success(self, success: bool) -> None:
         """The task's success; the settle time counts from the first of a run of successes (a source may
         publish it again and again)."""
@@ -276,6 +283,7 @@ class Arbitration:
         self.grip_command = None
         self.squeeze = ind.Squeeze(self.p.gripper_squeeze_m)   # (the last episode's squeeze is not this one's)
         self.arm_command = None                            # so is the arm's (a reset has moved it since)
+        self.objects = None                                # and the height mode's objects (set_objects)
         self.indicator = ind.Indicator(self.p.mode, self.p.eps_d, self.p.gripper_close_below,
                                        self.p.gripper_open_above, self.p.height_threshold)
         self.out.log("info", f"episode {self.episodes}: {task!r} in {self.p.mode} mode")

@@ -607,6 +607,7 @@ class PlanningContext:
     boxes: np.ndarray | None = None           # [M, 6] as requested
     yaws: np.ndarray | None = None            # [M] their footprint yaws [rad]
     sides: np.ndarray | None = None           # [M, 2] their footprint sides [m] (NaN: unknown)
+    grasped: np.ndarray | None = None         # [6] the box the last transit went to (None: none)
     target: int = 0                           # the box the hover is above: the requested one, or the top of its stack
     attached: Attached | None = None
     held: list[int] = field(default_factory=list)      # index of the held box, if any (not an obstacle)
@@ -624,7 +625,7 @@ class PlanningContext:
 
 def check_request(ctx: PlanningContext) -> None:
     """Start state finite and within the bounds (clipped within ``bounds_tolerance``); boxes [M, 6]
-    finite; a target index in range (the caller drops NaN boxes first: :func:`finite_boxes`)."""
+    finite; the grasped box usable, if any; a target index in range (the caller drops NaN boxes first: :func:`finite_boxes`)."""
     req, cfg, lim = ctx.request, ctx.config, ctx.planner.limits
     q = np.asarray(req.q_start, dtype=float).reshape(-1)
     if q.size != N_ARM + 1 or not np.all(np.isfinite(q)):
@@ -656,6 +657,12 @@ def check_request(ctx: PlanningContext) -> None:
         raise PlanningError(Result.NO_TARGET, f"sides must be [{len(boxes)}, 2] values > 0 (NaN: unknown), got"
                             f" {sides.tolist()}")
     ctx.sides = sides
+    if req.grasped is not None:
+        grasped = np.asarray(req.grasped, dtype=float).reshape(-1)
+        if grasped.shape != (6,) or not np.all(usable_boxes(grasped)):
+            raise PlanningError(Result.INVALID_START, f"grasped must be None or one box [6], finite, extents in"
+                                f" (0, {MAX_BOX_EXTENT}] m, its centroid within {MAX_BOX_DISTANCE} m; got {grasped.tolist()}")
+        ctx.grasped = grasped
     if req.target is None or len(boxes) == 0:
         raise PlanningError(Result.NO_TARGET, "no target box" if len(boxes) else "no boxes detected")
     if not 0 <= int(req.target) < len(boxes):
@@ -686,7 +693,7 @@ def load_scene(ctx: PlanningContext) -> None:
                                     source)
 
         inside = [k for k, b in enumerate(ctx.boxes) if holds(b, cfg.held_tolerance)]
-        grasped = None if ctx.request.grasped is None else np.asarray(ctx.request.grasped, dtype=float).reshape(-1)
+        grasped = ctx.grasped
         if inside:
             # until 2026-12-22 any box, the largest, and all of them left the obstacles: a block grasped at the
             # tray's rim attached the tray (bench planner --starts toggles, stack seed 2008: no hover free of
@@ -694,7 +701,7 @@ def load_scene(ctx: PlanningContext) -> None:
             k = min(inside, key=lambda i: float(np.linalg.norm(ctx.boxes[i, :3] - tcp)))
             ctx.held = [k]
             attach(ctx.boxes[k], f"box {k}")
-        elif grasped is not None and grasped.shape == (6,) and np.all(np.isfinite(grasped)) and holds(grasped, 0.0):
+        elif grasped is not None and holds(grasped, 0.0):
             # the TCP inside it, with no tolerance: a block grasped beside it (touching it) is not it; the boxes
             # inside it (grown by held_tolerance on its sides, HELD_MIN_REACH below and above): not a plate under it
             slack = np.array([cfg.held_tolerance, cfg.held_tolerance, HELD_MIN_REACH])

@@ -241,10 +241,11 @@ class Arbiter(Node):
 
     def _on_objects(self, msg: MarkerArray) -> None:
         """The height ablation's objects (not the sim's container box), by marker namespace and id."""
-        objects = {f"{m.ns}/{m.id}": (m.pose.position.x, m.pose.position.y, m.pose.position.z)
-                   for m in msg.markers if m.type == m.CUBE and m.text != "box" and m.ns != "box_label"}
+        cubes = [m for m in msg.markers if m.type == m.CUBE and m.text != "box" and m.ns != "box_label"]
+        objects = {f"{m.ns}/{m.id}": (m.pose.position.x, m.pose.position.y, m.pose.position.z) for m in cubes}
+        stamp = conversions.from_time(cubes[0].header.stamp) if cubes else float("inf")
         with self.lock:
-            self.core.objects = objects
+            self.core.set_objects(objects, stamp)
 
     def _on_task(self, msg: String, info: dict) -> None:
         with self.lock:

@@ -118,8 +118,8 @@ class PlannerParams(robot_model.ArmLimitParams):
                                            " with a features-only request [s]", low=0.0, high=3600.0)
     latent_wait_s: float = params.param(3.0, "how long to wait for the VLA's latent [s]; then no_target",
                                         low=0.0, high=60.0)
-    joint_state_max_age_s: float = params.param(0.5, "the joint state must be this recent [s]", low=0.0,
-                                                high=3600.0)
+    joint_state_max_age_s: float = params.param(0.5, "the joint state must be this recent, by its stamp (by its"
+                                                " receipt where unstamped) [s]", low=0.0, high=3600.0)
     base_frame: str = params.param("base", "frame of /skipvla/target_pose and /skipvla/target_box (the boxes"
                                    " and the planning are in the arm's base frame)")
     torch_threads: int = params.param(1, "torch intra-op threads of the scorer (a tiny model: 1 avoids"
@@ -301,9 +301,16 @@ class PlannerNode(Node):
     def _state(self) -> np.ndarray:
         with self.cond:
             js = self.joint_state
-        if js is None or time.monotonic() - js[0] > self.p.joint_state_max_age_s:
-            raise InputError(planning.Result.INVALID_START, f"no joint state on {topics.JOINT_STATES} within the last"
-                             f" {self.p.joint_state_max_age_s} s")
+        if js is None:
+            raise InputError(planning.Result.INVALID_START, f"no joint state received on {topics.JOINT_STATES}")
+        # aged by its stamp (a driver that stalls and sends its last state again is no arm at rest there), by
+        # its receipt where it has none, as the arbiter does
+        stamp_ns = conversions.time_ns(js[1].header.stamp)
+        age = (self._now_ns() - stamp_ns) * 1e-9 if stamp_ns > 0 else time.monotonic() - js[0]
+        if age > self.p.joint_state_max_age_s:
+            raise InputError(planning.Result.INVALID_START, f"the newest joint state on {topics.JOINT_STATES} is"
+                             f" {age:.2f} s old {'by its stamp' if stamp_ns > 0 else 'unstamped, by its receipt'}"
+                             f" (joint_state_max_age_s {self.p.joint_state_max_age_s})")
         try:
             return conversions.joint_positions(js[1], robot_model.ALL_JOINTS)
         except conversions.ConversionError as e:

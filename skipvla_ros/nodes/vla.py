@@ -270,9 +270,9 @@ class VlaNode(Node):
         self.requests.put(request)
 
     # ---- observation ----
-    def _observation(self) -> tuple[backends.Observation, str, object]:
-        """The newest synchronised observation, the task and the observation's stamp (as received);
-        ObservationError says what is wrong."""
+    def _newest(self) -> tuple[dict, list, str, list, object, float]:
+        """What an observation is built from (images per camera, joint states, task, objects), the newest
+        reference image and its stamp [s]; ObservationError where there is no task, no image or it is too old."""
         with self.lock:
             images = {cam: list(buf) for cam, buf in self.images.items()}
             states = list(self.joint_states)
@@ -289,6 +289,13 @@ class VlaNode(Node):
             if age > self.p.max_obs_age_s:
                 raise backends.ObservationError(f"stale observation: the newest {ref} image is {age:.2f} s old"
                                                 f" (max_obs_age_s {self.p.max_obs_age_s})")
+        return images, states, task, objects, ref_msg, stamp
+
+    def _observation(self) -> tuple[backends.Observation, str, object]:
+        """The newest synchronised observation, the task and the observation's stamp (as received);
+        ObservationError says what is wrong."""
+        images, states, task, objects, ref_msg, stamp = self._newest()
+        ref = self.backend.cameras[0]
         arrays = {}
         for cam, msgs in images.items():
             match = min(msgs, key=lambda m: abs(conversions.from_time(m.header.stamp) - stamp), default=None)
@@ -352,9 +359,9 @@ class VlaNode(Node):
             elif now >= deadline:
                 break
             time.sleep(0.005)
-        found = self._observation()     # its own reason first, where there is one (no task, no image, too old)
+        stamp = self._newest()[-1]      # its own reason first, where there is one (no task, no image, too old)
         raise backends.ObservationError(f"no observation at or after the request's stamp within"
-                                        f" {self.p.max_obs_wait_s} s: the newest is {not_before - found[0].stamp:.3f} s"
+                                        f" {self.p.max_obs_wait_s} s: the newest is {not_before - stamp:.3f} s"
                                         " older (a camera stalled?)")
 
     # ---- inference (worker thread) ----
