@@ -163,12 +163,12 @@ def test_tracker_keeps_ids():
         return Box(np.array([x, y, 0.02]), np.full(3, 0.04), 100, True)
 
     tracker = BoxTracker(max_distance=0.05)
-    assert tracker.update([box(0.3, 0.0), box(0.5, 0.1)]) == [0, 1]
-    assert tracker.update([box(0.51, 0.1), box(0.3, 0.01)]) == [1, 0]           # reordered, moved a little
-    assert tracker.update([box(0.3, 0.0)]) == [0]                                 # one hidden
-    assert tracker.update([box(0.5, 0.1), box(0.3, 0.0), box(0.2, -0.2)]) == [1, 0, 2]
+    assert tracker.update([box(0.3, 0.0), box(0.5, 0.1)])[0] == [0, 1]
+    assert tracker.update([box(0.51, 0.1), box(0.3, 0.01)])[0] == [1, 0]        # reordered, moved a little
+    assert tracker.update([box(0.3, 0.0)])[0] == [0]                              # one hidden
+    assert tracker.update([box(0.5, 0.1), box(0.3, 0.0), box(0.2, -0.2)])[0] == [1, 0, 2]
     tracker.reset()
-    assert tracker.update([box(0.5, 0.1)]) == [0]
+    assert tracker.update([box(0.5, 0.1)])[0] == [0]
 
 
 def test_a_block_hidden_behind_the_arm_is_remembered_until_its_place_is_seen():
@@ -177,7 +177,8 @@ def test_a_block_hidden_behind_the_arm_is_remembered_until_its_place_is_seen():
     def frame(scene, exclude=()):
         depth, _ = scene.render(CAM)
         boxes = detector.detect(depth, CAM, CAMERA_POSE, exclude_boxes=exclude)
-        return boxes, tracker.update(boxes, lambda b: hidden(b, depth, CAM, CAMERA_POSE, exclude))
+        ids, boxes = tracker.update(boxes, lambda b: hidden(b, depth, CAM, CAMERA_POSE, exclude))
+        return boxes, ids
 
     block = standard_scene().centers()[0]
     boxes, ids = frame(standard_scene())
@@ -222,7 +223,7 @@ def test_a_remembered_box_overlapped_by_a_box_seen_is_dropped():
 
     tracker = BoxTracker(max_distance=0.01)
     tracker.update([box(0.3, 0.0), box(0.5, 0.1)], lambda b: True)
-    assert tracker.update([box(0.5, 0.1)], lambda b: True) == [1] and list(tracker.remembered) == [0]
+    assert tracker.update([box(0.5, 0.1)], lambda b: True)[0] == [1] and list(tracker.remembered) == [0]
     tracker.update([box(0.5, 0.1), box(0.315, 0.0)], lambda b: True)    # moved 1.5 cm: a new id over it
     assert tracker.remembered == {}
 
@@ -362,4 +363,53 @@ def test_stand_in_objects_yaw_from_their_depth():
                 checked += 1
         assert checked == 12
     finally:
+        sim.close()
+
+
+def test_a_towers_top_hidden_behind_the_arm_is_kept_until_its_place_is_seen():
+    """`stack` seed 2013 (stand-in): the tower (red, green on it) at [0.288, 0.231], the arm grasping blue 14 cm
+    in front of it. From the workspace camera the arm hides green's top face, and the tower's box came out 3 cm
+    lower: the planner's carry swept blue into green. Its last top is kept while the frame does not see past it;
+    lowered once green is gone and its place seen; not kept when green is in the gripper (inside the arm)."""
+    from skipvla_ros.core import robot_model
+    from skipvla_ros.core.arm_boxes import ArmBoxes
+    from skipvla_ros.core.kinematics import Kinematics
+    from skipvla_ros.standins.yam_sim import YamSim
+
+    sim, kin, arm, tracker = YamSim("stack", seed=2013), Kinematics(), ArmBoxes(), BoxTracker()
+    camera, detector = CameraModel(640, 480, *sim.intrinsics(640, 480)), Detector()
+    T = sim.workspace_extrinsics()
+    tower = np.array([0.288, 0.231])
+
+    def top(tcp, green=(*tower, 0.0645), opening=0.06, tracked=True) -> float:
+        """The tower's box top [m] in a frame with the TCP at ``tcp`` (top-down), green at ``green``."""
+        sim.set_arm_target(kin.ik_top_down(tcp, 0.0)[0])
+        sim.set_gripper_target(opening)
+        for _ in range(30):                        # the blocks held in place while the arm gets there
+            sim.set_object_pose("red_block", [*tower, 0.0215])
+            sim.set_object_pose("green_block", green)
+            sim.set_object_pose("blue_block", [0.286, 0.092, 0.0215])
+            sim.step(8)
+        _, depth = sim.render_workspace(camera.width, camera.height)
+        exclude = arm.at(dict(zip(robot_model.ALL_JOINTS, sim.joint_positions())))
+        boxes = detector.detect(depth, camera, T, exclude_boxes=exclude)
+        if tracked:
+            _, boxes = tracker.update(boxes, lambda b: hidden(b, depth, camera, T, exclude))
+        b = next(b for b in boxes if np.linalg.norm(b.center[:2] - tower) < 0.03)
+        return float(b.center[2] + b.extents[2] / 2)
+
+    try:
+        hover, grasp = [0.286, 0.092, 0.13], [0.286, 0.092, 0.03]
+        full = top(hover)
+        assert full > 0.075                                      # two blocks of 4.3 cm
+        assert top(grasp, tracked=False) < full - 0.02           # the case: seen alone, a block lower
+        assert top(grasp) == pytest.approx(full, abs=0.002)      # kept, frame after frame
+        assert top(grasp) == pytest.approx(full, abs=0.002)
+        assert top(hover, green=(0.5, 0.3, 0.0215)) < 0.05       # green gone, its place seen: lowered
+        tracker.reset()
+        assert top(hover) > 0.075
+        assert top([*tower, 0.10], green=(*tower, 0.0965), opening=0.04) < 0.05   # green lifted in the gripper
+    finally:
+        arm.close()
+        kin.close()
         sim.close()

@@ -92,7 +92,7 @@ class DetectedBoxes:
         T = sim.workspace_extrinsics()
         exclude = self.arm.at(dict(zip(robot_model.ALL_JOINTS, sim.joint_positions())))
         found = self.detector.detect(depth, self.camera, T, rgb=rgb, exclude_boxes=exclude)
-        self.tracker.update(found, lambda b: hidden(b, depth, self.camera, T, exclude))
+        _, found = self.tracker.update(found, lambda b: hidden(b, depth, self.camera, T, exclude))
         found = found + list(self.tracker.remembered.values())
         sides = np.array([b.sides if b.sides is not None else [np.nan, np.nan] for b in found]).reshape(-1, 2)
         return np.array([[*b.center, *b.extents] for b in found]).reshape(-1, 6), np.array([b.yaw for b in found]), sides

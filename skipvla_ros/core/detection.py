@@ -35,7 +35,7 @@ off the table is boxed by its part inside.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Protocol, Sequence
 
@@ -493,6 +493,9 @@ def _overlap(a: Box, b: Box, margin: float = 0.01) -> bool:
     return bool(np.all(np.abs(np.asarray(a.center) - b.center) < (np.asarray(a.extents) + b.extents) / 2 - margin))
 
 
+HELD_REACH = 0.03   # [m] over a box's top, where the fingers of a grasp of it are (BoxTracker, hidden tops)
+
+
 class BoxTracker:
     """Stable ids within an episode: each frame's boxes take the id of the nearest known box (greedy,
     closest pairs first, within ``max_distance``); the others get new ids. Ids of boxes not seen (under
@@ -501,10 +504,19 @@ class BoxTracker:
     Memory of hidden boxes: a box not detected in a frame stays in :attr:`remembered` (id -> its last box)
     while ``still_there(box)``, given to :meth:`update` (:func:`hidden` on that frame), holds and no box seen
     overlaps it; without ``still_there`` nothing is remembered. The workspace camera does not see a block
-    behind the arm at a release, where the planner picks the next target."""
+    behind the arm at a release, where the planner picks the next target.
 
-    def __init__(self, max_distance: float = 0.05):
+    Hidden tops, the same way: a box seen lower than its last box by more than ``top_tolerance`` keeps the last
+    top while the part between (the last box's footprint from this top to that) is ``still_there`` and no
+    other box seen overlaps it, nor the space ``HELD_REACH`` over it (the fingers around a part lifted between
+    two frames). The arm in front of a tower's upper block hid its top face from the workspace camera, the
+    tower's box came out a block lower, and the planner's carry to it swept the block held into the one on
+    top (seen on `stack`: the tower knocked over). A part taken away is seen past, or in the arm (grasped):
+    the box is lowered."""
+
+    def __init__(self, max_distance: float = 0.05, top_tolerance: float = 0.01):
         self.max_distance = max_distance
+        self.top_tolerance = top_tolerance
         self.reset()
 
     def reset(self) -> None:
@@ -513,8 +525,9 @@ class BoxTracker:
         self._last: dict[int, Box] = {}
         self._next = 0
 
-    def update(self, boxes: Sequence[Box], still_there=None) -> list[int]:
-        """The id of each box, in order; :attr:`remembered` is updated (see the class)."""
+    def update(self, boxes: Sequence[Box], still_there=None) -> tuple[list[int], list[Box]]:
+        """The id of each box and the boxes, in order, those with a hidden top raised to it; :attr:`remembered`
+        is updated (see the class)."""
         ids = [-1] * len(boxes)
         known = list(self.tracks)
         if known and boxes:
@@ -526,13 +539,31 @@ class BoxTracker:
                     break
                 if ids[i] < 0 and known[j] is not None:
                     ids[i], known[j] = known[j], None
+        boxes = list(boxes)
         for i, box in enumerate(boxes):
             if ids[i] < 0:
                 ids[i], self._next = self._next, self._next + 1
+            elif still_there is not None and ids[i] in self._last:
+                boxes[i] = self._hidden_top(box, self._last[ids[i]], boxes, still_there)
             self.tracks[ids[i]] = np.asarray(box.center, dtype=float)
         seen_ids = set(ids)
         unseen = {k: b for k, b in self._last.items() if k not in seen_ids}
         self.remembered = {k: b for k, b in unseen.items() if still_there is not None and still_there(b)
                            and not any(_overlap(b, seen) for seen in boxes)}
         self._last = {**self.remembered, **dict(zip(ids, boxes))}
-        return ids
+        return ids, boxes
+
+    def _hidden_top(self, box: Box, last: Box, boxes: Sequence[Box], still_there) -> Box:
+        """``box`` up to ``last``'s top where that is hidden (see the class), else ``box``."""
+        top, last_top = (float(b.center[2] + b.extents[2] / 2) for b in (box, last))
+        if last_top - top <= self.top_tolerance:
+            return box
+        part = Box(np.array([*last.center[:2], (top + last_top) / 2]), np.array([*last.extents[:2], last_top - top]),
+                   0, False)
+        over = Box(np.array([*last.center[:2], last_top + HELD_REACH / 2]), np.array([*last.extents[:2], HELD_REACH]),
+                   0, False)
+        if not (still_there(part) and still_there(over)) or any(_overlap(part, b) for b in boxes if b is not box):
+            return box
+        bottom = min(float(box.center[2] - box.extents[2] / 2), float(last.center[2] - last.extents[2] / 2))
+        return replace(box, center=np.array([*box.center[:2], (bottom + last_top) / 2]),
+                       extents=np.array([*box.extents[:2], last_top - bottom]))

@@ -17,7 +17,9 @@ while that frame does not see past its top face (``remember_hidden``, ``core.det
 the arm hides the next block from the workspace camera just when the planner picks the next target. It is
 forgotten once a frame sees the table (or whatever lies beyond) where its top face was, when a box seen overlaps
 it, or at once when it lies inside the arm's link boxes (grasped). Each box remembered and each forgotten is
-logged.
+logged. A box seen lower than before keeps its last top the same way while the frame does not see past that
+(the arm in front of a tower's upper block: the tower came out a block lower, and the planner's carry swept the
+block held into it).
 
 Bad input (a frame the detector cannot use, a missing or unusable camera_info, a joint state without the
 arm's joints or with NaN) is logged with the reason and counted on ``/diagnostics``; the last good boxes stay.
@@ -87,7 +89,8 @@ class BoxDetectorParams:
                                          low=0.001, high=1.0)
     remember_hidden: bool = params.param(True, "keep publishing a box that a frame does not detect while that frame"
                                          " does not see past its top face (hidden behind the arm), with its last"
-                                         " pose; a box inside the arm's link boxes (grasped) is not kept")
+                                         " pose, and a box's top while the frame does not see past it; a box"
+                                         " (or top) inside the arm's link boxes (grasped) is not kept")
     hidden_tolerance: float = params.param(0.01, "a frame sees past a remembered box where its depth lies more than"
                                            " this beyond the box's top face [m]", low=0.001, high=0.2)
     diagnostics_period_s: float = params.param(1.0, "/diagnostics publish period [s]", low=0.1, high=60.0)
@@ -282,7 +285,7 @@ class BoxDetector(Node):
                 if generation != self.generation:   # a task came meanwhile: the frame is detected again, its boxes
                     return                          # tracked anew (not matched to the last layout's)
                 before = set(self.tracker.remembered)
-                ids = self.tracker.update(boxes, still_there)
+                ids, boxes = self.tracker.update(boxes, still_there)
                 kept = dict(self.tracker.remembered)
                 self.markers = conversions.box_markers(boxes + list(kept.values()), ids + list(kept),
                                                        depth_msg.header.stamp, self.p.base_frame, remembered=set(kept))
