@@ -619,6 +619,13 @@ def test_height_mode_objects_of_a_frame_before_the_episode_are_the_last_layouts(
     assert rig.core.objects is None
     rig.core.set_objects({"red_block/1": (0.2, 0.1, 0.02)}, rig.t)
     assert rig.core.objects == {"red_block/1": (0.2, 0.1, 0.02)}
+    rig.core.set_objects({"red_block/2": (0.2, 0.1, 0.02)}, 0.0)         # unstamped: taken now
+    assert rig.core.objects == {"red_block/2": (0.2, 0.1, 0.02)}
+    assert not any(level == "warn" for level, _ in rig.out.logs)
+    rig.t += 2.0                                                           # still before the start, 2 s in
+    rig.core.set_objects({"red_block/0": (0.3, 0.0, 0.02)}, rig.t - 3.0)
+    assert rig.core.objects == {"red_block/2": (0.2, 0.1, 0.02)}
+    assert any(level == "warn" and "before the episode's start" in text for level, text in rig.out.logs)
 
 
 def place_opening(rig):

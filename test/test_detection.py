@@ -404,8 +404,9 @@ def test_a_towers_top_hidden_behind_the_arm_is_kept_until_its_place_is_seen():
         assert full > 0.075                                      # two blocks of 4.3 cm
         assert top(grasp, tracked=False) < full - 0.02           # the case: seen alone, a block lower
         assert top(grasp) == pytest.approx(full, abs=0.002)      # kept, frame after frame
-        assert top(grasp) == pytest.approx(full, abs=0.002)
-        assert top(hover, green=(0.5, 0.3, 0.0215)) < 0.05       # green gone, its place seen: lowered
+        assert top(grasp) == pytest.approx(full, abs=0.002) and list(tracker.raised.values()) == [
+            pytest.approx(full, abs=0.002)]
+        assert top(hover, green=(0.5, 0.3, 0.0215)) < 0.05 and not tracker.raised   # green gone, its place seen
         tracker.reset()
         assert top(hover) > 0.075
         assert top([*tower, 0.10], green=(*tower, 0.0965), opening=0.04) < 0.05   # green lifted in the gripper

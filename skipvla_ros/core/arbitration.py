@@ -238,9 +238,13 @@ class Arbitration:
         self.js_order = self.q_stamp if stamp > 0.0 else self.js_order
 
     def set_objects(self, objects: dict[str, tuple[float, float, float]], stamp: float) -> None:
-        """The height mode's objects by name, of a frame taken at ``stamp`` [s]; those of a frame before the
-        running episode's start are the last layout's (a reset moved the objects since): dropped."""
-        if self.running and stamp < self.episode.start:
+        """The height mode's objects by name, of a frame taken at ``stamp`` [s] (0: unstamped, taken now); those
+        of a frame before the running episode's start are the last layout's (a reset moved the objects since):
+        dropped, with a warning once the episode is a second old (a camera clock behind the arbiter's)."""
+        if self.running and 0 < stamp < self.episode.start:
+            if self.now() - self.episode.start > 1.0:
+                self.out.log("warn", f"height mode: objects of a frame {self.episode.start - stamp:.2f} s before the"
+                                     " episode's start dropped (is the camera's clock behind this one?)", 5.0)
             return
         self.objects = objects
 

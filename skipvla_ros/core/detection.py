@@ -512,7 +512,7 @@ class BoxTracker:
     two frames). The arm in front of a tower's upper block hid its top face from the workspace camera, the
     tower's box came out a block lower, and the planner's carry to it swept the block held into the one on
     top (seen on `stack`: the tower knocked over). A part taken away is seen past, or in the arm (grasped):
-    the box is lowered."""
+    the box is lowered. :attr:`raised` holds the ids of the last frame's boxes with a kept top."""
 
     def __init__(self, max_distance: float = 0.05, top_tolerance: float = 0.01):
         self.max_distance = max_distance
@@ -522,12 +522,13 @@ class BoxTracker:
     def reset(self) -> None:
         self.tracks: dict[int, np.ndarray] = {}
         self.remembered: dict[int, Box] = {}
+        self.raised: dict[int, float] = {}      # id -> the top [m] kept of each box of the last frame (hidden tops)
         self._last: dict[int, Box] = {}
         self._next = 0
 
     def update(self, boxes: Sequence[Box], still_there=None) -> tuple[list[int], list[Box]]:
         """The id of each box and the boxes, in order, those with a hidden top raised to it; :attr:`remembered`
-        is updated (see the class)."""
+        and :attr:`raised` are updated (see the class)."""
         ids = [-1] * len(boxes)
         known = list(self.tracks)
         if known and boxes:
@@ -539,12 +540,14 @@ class BoxTracker:
                     break
                 if ids[i] < 0 and known[j] is not None:
                     ids[i], known[j] = known[j], None
-        boxes = list(boxes)
+        boxes, self.raised = list(boxes), {}
         for i, box in enumerate(boxes):
             if ids[i] < 0:
                 ids[i], self._next = self._next, self._next + 1
             elif still_there is not None and ids[i] in self._last:
                 boxes[i] = self._hidden_top(box, self._last[ids[i]], boxes, still_there)
+                if boxes[i] is not box:
+                    self.raised[ids[i]] = float(boxes[i].center[2] + boxes[i].extents[2] / 2)
             self.tracks[ids[i]] = np.asarray(box.center, dtype=float)
         seen_ids = set(ids)
         unseen = {k: b for k, b in self._last.items() if k not in seen_ids}

@@ -8,7 +8,8 @@ is a plain function ``stage(ctx: PlanningContext) -> None`` that reads and fills
 :meth:`Planner.plan` runs them, timing each:
 
 1. ``check_request``: start state finite and within the joint bounds (an excursion up to
-   ``bounds_tolerance`` is clipped, as MoveIt's FixStartStateBounds), boxes finite, a target given.
+   ``bounds_tolerance`` is clipped, as MoveIt's FixStartStateBounds), boxes finite, the box grasped (if
+   given) usable, a target given.
 2. ``load_scene``: the collision scene on a PyBullet DIRECT client: the table (top at ``table_height``,
    raised by ``table_margin``), every detected box as a static cuboid inflated by ``box_margin``,
    self-collision of the arm (the corrected URDF), and a held object attached to the gripper.

@@ -89,10 +89,12 @@ class BoxDetectorParams:
                                          low=0.001, high=1.0)
     remember_hidden: bool = params.param(True, "keep publishing a box that a frame does not detect while that frame"
                                          " does not see past its top face (hidden behind the arm), with its last"
-                                         " pose, and a box's top while the frame does not see past it; a box"
-                                         " (or top) inside the arm's link boxes (grasped) is not kept")
-    hidden_tolerance: float = params.param(0.01, "a frame sees past a remembered box where its depth lies more than"
-                                           " this beyond the box's top face [m]", low=0.001, high=0.2)
+                                         " pose, and a box's top (seen more than 1 cm lower) while the frame"
+                                         " does not see past it; a box (or top) in the arm's link boxes"
+                                         " (grasped) is not kept")
+    hidden_tolerance: float = params.param(0.01, "a frame sees past a remembered box (or a kept top) where its"
+                                           " depth lies more than this beyond that top face [m]", low=0.001,
+                                           high=0.2)
     diagnostics_period_s: float = params.param(1.0, "/diagnostics publish period [s]", low=0.1, high=60.0)
 
 
@@ -284,9 +286,9 @@ class BoxDetector(Node):
             with self.lock:
                 if generation != self.generation:   # a task came meanwhile: the frame is detected again, its boxes
                     return                          # tracked anew (not matched to the last layout's)
-                before = set(self.tracker.remembered)
+                before, raised_before = set(self.tracker.remembered), set(self.tracker.raised)
                 ids, boxes = self.tracker.update(boxes, still_there)
-                kept = dict(self.tracker.remembered)
+                kept, raised = dict(self.tracker.remembered), dict(self.tracker.raised)
                 self.markers = conversions.box_markers(boxes + list(kept.values()), ids + list(kept),
                                                        depth_msg.header.stamp, self.p.base_frame, remembered=set(kept))
                 self.markers_ns = conversions.time_ns(depth_msg.header.stamp)
@@ -303,6 +305,11 @@ class BoxDetector(Node):
         for i in sorted(set(kept) - before):
             self.get_logger().info(f"box {i} not detected, hidden (its top face not seen past): remembered at"
                                    f" [{', '.join(f'{v:.3f}' for v in kept[i].center)}]")
+        for i in sorted(set(raised) - raised_before):
+            self.get_logger().info(f"box {i} seen lower: its top kept at {raised[i]:.3f} m (hidden: the frame does"
+                                   " not see past it)")
+        for i in sorted(raised_before - set(raised)):
+            self.get_logger().info(f"box {i}: its top no longer kept (seen, seen past, or in the arm)")
         for i in sorted(before - set(kept)):
             self.get_logger().info(f"box {i} " + ("seen again" if i in ids else "forgotten: its place seen, a box seen"
                                                   " over it, or inside the arm (grasped)"))
